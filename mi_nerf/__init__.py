@@ -1,0 +1,1 @@
+"""mi_nerf: NeRF on Mitsuba 3 and Dr.Jit."""

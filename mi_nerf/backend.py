@@ -1,0 +1,138 @@
+"""Pick a working libLLVM before Dr.Jit loads, and the Mitsuba variant, in one place.
+
+Dr.Jit 1.5 looks for libLLVM once, when ``drjit`` is first imported. LLVM 15 and 16 abort
+the whole process at the first kernel that uses ``dr.minimum``/``dr.maximum`` (every
+Mitsuba render does), and Python cannot catch that abort. So before the first import we
+point ``DRJIT_LIBLLVM_PATH`` at the newest libLLVM >= 17 on the system (unless the user set
+it), and after the import we check the version Dr.Jit actually loaded.
+
+Every module that needs Mitsuba or Dr.Jit calls :func:`use` (directly or through
+:func:`mitsuba`), never ``import mitsuba`` at module level.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+import sys
+
+from mi_nerf.errors import UserError
+
+MINIMUM_LLVM = 17
+VARIANTS = {"llvm": "llvm_ad_rgb", "cuda": "cuda_ad_rgb"}
+LLVM_FIX = (
+    "install libLLVM 17 or newer (Debian/Ubuntu: `sudo apt-get install -y libllvm19`, "
+    "or run scripts/setup.sh), or set DRJIT_LIBLLVM_PATH to such a libLLVM.so"
+)
+
+_active_backend: str | None = None
+
+
+class BackendError(UserError):
+    """The requested compute backend cannot be used (a user-fixable environment problem)."""
+
+
+def _llvm_major(path: str) -> int | None:
+    """Major version encoded in a libLLVM file name, e.g. libLLVM.so.19.1 -> 19."""
+    match = re.search(r"libLLVM(?:-(\d+))?[^/]*?\.so(?:\.(\d+))?", os.path.basename(path))
+    if not match:
+        return None
+    major = match.group(1) or match.group(2)
+    return int(major) if major else None
+
+
+def find_libllvm() -> str | None:
+    """The newest libLLVM >= 17 in the usual system folders, or None."""
+    patterns = [
+        "/usr/lib/*-linux-gnu/libLLVM*.so*",
+        "/usr/lib/libLLVM*.so*",
+        "/usr/lib64/libLLVM*.so*",
+        "/usr/local/lib/libLLVM*.so*",
+        "/usr/lib/llvm-*/lib/libLLVM*.so*",
+    ]
+    candidates = []
+    for pattern in patterns:
+        for path in glob.glob(pattern):
+            major = _llvm_major(path)
+            if major is not None and major >= MINIMUM_LLVM and os.path.isfile(path):
+                candidates.append((major, len(path), path))
+    if not candidates:
+        return None
+    candidates.sort(key=lambda item: (-item[0], item[1]))
+    return candidates[0][2]
+
+
+def prepare_llvm() -> None:
+    """Set DRJIT_LIBLLVM_PATH to a working libLLVM unless the user chose one.
+
+    Must run before ``drjit`` is imported; afterwards it has no effect.
+    """
+    if "drjit" in sys.modules or os.environ.get("DRJIT_LIBLLVM_PATH"):
+        return
+    path = find_libllvm()
+    if path is not None:
+        os.environ["DRJIT_LIBLLVM_PATH"] = path
+
+
+def _check_llvm(drjit_module) -> None:
+    version = drjit_module.detail.llvm_version()
+    loaded = os.environ.get("DRJIT_LIBLLVM_PATH", "the default search")
+    if not drjit_module.has_backend(drjit_module.JitBackend.LLVM) or version is None:
+        raise BackendError(f"Dr.Jit could not load libLLVM (tried {loaded}); {LLVM_FIX}")
+    major = version[0] if isinstance(version, tuple) else int(str(version).split(".")[0])
+    if major < MINIMUM_LLVM:
+        raise BackendError(
+            f"Dr.Jit loaded libLLVM {major} from {loaded}, which aborts on x86-64 "
+            f"(needs >= {MINIMUM_LLVM}); {LLVM_FIX}"
+        )
+
+
+def use(backend: str = "llvm"):
+    """Load Mitsuba with the variant for ``backend`` ('llvm' or 'cuda') and return it.
+
+    The first call fixes the backend for the process; asking for another one later is an
+    error, because Dr.Jit arrays of two backends cannot be mixed.
+    """
+    global _active_backend
+    if backend not in VARIANTS:
+        raise BackendError(f"unknown backend {backend!r}; choose one of: {', '.join(VARIANTS)}")
+    if _active_backend is not None and _active_backend != backend:
+        raise BackendError(f"backend {_active_backend!r} is already active; cannot switch to {backend!r}")
+    prepare_llvm()
+    import drjit
+    import mitsuba
+
+    if backend == "llvm":
+        _check_llvm(drjit)
+    elif not drjit.has_backend(drjit.JitBackend.CUDA):
+        raise BackendError("the CUDA backend is not available (no NVIDIA GPU or driver found); use --backend llvm")
+    variant = VARIANTS[backend]
+    if mitsuba.variant() != variant:
+        mitsuba.set_variant(variant)
+    _active_backend = backend
+    return mitsuba
+
+
+def active() -> str:
+    """The backend in use, loading the default ('llvm') when none was chosen yet."""
+    if _active_backend is None:
+        use("llvm")
+    return _active_backend  # type: ignore[return-value]
+
+
+def mitsuba():
+    """The Mitsuba module with the active variant set (default backend if none chosen)."""
+    return use(active())
+
+
+def array_types():
+    """(Float, UInt32, TensorXf, Bool) Dr.Jit types of the active backend, with autodiff."""
+    import drjit
+
+    if active() == "cuda":
+        from drjit.cuda.ad import Bool, Float, TensorXf, UInt32
+    else:
+        from drjit.llvm.ad import Bool, Float, TensorXf, UInt32
+    del drjit
+    return Float, UInt32, TensorXf, Bool

@@ -1,0 +1,196 @@
+"""Read and validate datasets in the Blender / NeRF-synthetic format (see README, "Dataset format").
+
+Three layouts are read:
+- mi_nerf datasets: ``transforms_{train,val,test}.json`` with ``camera_angle_x``,
+  ``{split}/r_{i}.png`` and ``{split}/r_{i}_depth.exr`` (channels Z, A), ``dataset.json``;
+- the original NeRF-synthetic datasets: the same without depth and ``dataset.json``;
+- a single ``transforms.json`` with explicit intrinsics (``fl_x``, ``fl_y``, ``cx``, ``cy``,
+  ``w``, ``h``), as instant-ngp and nerfstudio write. Every 8th frame (0, 8, 16, ...) is
+  held out as both the val and the test split, the rest is the train split.
+
+Every problem is a :class:`~mi_nerf.errors.UserError` whose message names the file (and
+frame) and what is wrong.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mi_nerf import files
+from mi_nerf.cameras import Intrinsics, rigidity_error
+from mi_nerf.errors import UserError
+
+SPLITS = ("train", "val", "test")
+HOLDOUT_EVERY = 8
+RIGIDITY_TOLERANCE = 1e-3
+DEPTH_SUFFIX = "_depth.exr"
+
+
+@dataclass
+class Split:
+    """One split of a dataset, loaded into memory.
+
+    images: (N, H, W, 4) float32 in [0, 1], sRGB colour with straight alpha.
+    camera_to_world: (N, 4, 4) float64, Blender/OpenGL convention.
+    depth: (N, H, W) float32 z-depth in scene units (0 where no hit), or None.
+    depth_mask: (N, H, W) float32, 1 where the pixel-centre ray hits a surface, or None.
+    """
+
+    name: str
+    images: np.ndarray
+    camera_to_world: np.ndarray
+    intrinsics: Intrinsics
+    file_paths: list[str]
+    depth: np.ndarray | None = None
+    depth_mask: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def read_info(root: str | Path) -> dict | None:
+    """The contents of ``dataset.json`` (scene, bounding box, near/far, ...), or None if absent."""
+    path = Path(root) / "dataset.json"
+    if not path.exists():
+        return None
+    info = files.read_json(path)
+    box = info.get("bounding_box")
+    if box is not None:
+        box_array = np.asarray(box, dtype=np.float64)
+        if box_array.shape != (2, 3) or not np.all(np.isfinite(box_array)) or np.any(box_array[1] <= box_array[0]):
+            raise UserError(f"{path}: bounding_box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min < max")
+    return info
+
+
+def _transforms_file(root: Path, split: str) -> tuple[Path, slice | None]:
+    """The transforms file for ``split`` and, for a shared transforms.json, which frames."""
+    if split not in SPLITS:
+        raise UserError(f"unknown split {split!r}; choose one of: {', '.join(SPLITS)}")
+    if not root.is_dir():
+        raise UserError(f"{root}: dataset folder not found")
+    per_split = root / f"transforms_{split}.json"
+    if per_split.exists():
+        return per_split, None
+    shared = root / "transforms.json"
+    if shared.exists():
+        return shared, ("train" if split == "train" else "holdout")
+    raise UserError(f"{root}: no transforms_{split}.json or transforms.json; is this a dataset folder?")
+
+
+def _select_frames(frames: list, selection) -> list:
+    if selection is None:
+        return frames
+    if selection == "train":
+        return [frame for index, frame in enumerate(frames) if index % HOLDOUT_EVERY != 0]
+    return frames[::HOLDOUT_EVERY]
+
+
+def _intrinsics(transforms: dict, path: Path, width: int, height: int) -> Intrinsics:
+    explicit = [key for key in ("fl_x", "fl_y", "cx", "cy", "w", "h") if key in transforms]
+    if explicit:
+        missing = [key for key in ("fl_x", "cx", "cy", "w", "h") if key not in transforms]
+        if missing:
+            raise UserError(f"{path}: explicit intrinsics need keys {', '.join(missing)}")
+        try:
+            values = {key: float(transforms[key]) for key in ("fl_x", "cx", "cy", "w", "h")}
+            values["fl_y"] = float(transforms.get("fl_y", values["fl_x"]))
+        except (TypeError, ValueError):
+            raise UserError(f"{path}: intrinsics fl_x, fl_y, cx, cy, w, h must be numbers") from None
+        if (int(values["w"]), int(values["h"])) != (width, height):
+            raise UserError(f"{path}: w x h = {int(values['w'])} x {int(values['h'])} but the images are "
+                            f"{width} x {height}")
+        if not all(math.isfinite(v) for v in values.values()) or values["fl_x"] <= 0 or values["fl_y"] <= 0:
+            raise UserError(f"{path}: focal lengths must be finite and positive")
+        return Intrinsics(width, height, values["fl_x"], values["fl_y"], values["cx"], values["cy"])
+    if "camera_angle_x" not in transforms:
+        raise UserError(f"{path}: missing key 'camera_angle_x' (or explicit fl_x, cx, cy, w, h)")
+    angle = transforms["camera_angle_x"]
+    if not isinstance(angle, (int, float)) or not 0 < angle < math.pi:
+        raise UserError(f"{path}: camera_angle_x must be a number in (0, pi) radians, got {angle!r}")
+    return Intrinsics.from_fov_x(width, height, float(angle))
+
+
+def _frame_matrix(frame, path: Path, index: int) -> np.ndarray:
+    where = f"{path}: frame {index}"
+    if not isinstance(frame, dict):
+        raise UserError(f"{where}: expected an object with file_path and transform_matrix")
+    for key in ("file_path", "transform_matrix"):
+        if key not in frame:
+            raise UserError(f"{where}: missing key '{key}'")
+    try:
+        matrix = np.asarray(frame["transform_matrix"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UserError(f"{where}: transform_matrix must be a 4x4 array of numbers") from None
+    if matrix.shape != (4, 4):
+        raise UserError(f"{where}: transform_matrix must be 4x4, got shape {matrix.shape}")
+    if not np.all(np.isfinite(matrix)):
+        raise UserError(f"{where}: transform_matrix has non-finite values")
+    error = rigidity_error(matrix)
+    if error > RIGIDITY_TOLERANCE:
+        raise UserError(f"{where}: transform_matrix is not a rigid transform (rotation error {error:.3g}); "
+                        "cameras must be rotation + translation only")
+    return matrix
+
+
+def _image_path(root: Path, file_path: str) -> Path:
+    path = root / file_path
+    return path if path.suffix else path.with_name(path.name + ".png")
+
+
+def load_split(root: str | Path, split: str, with_depth: bool = True) -> Split:
+    """Load one split: images, cameras, intrinsics, and ground-truth depth when present.
+
+    Depth is required for mi_nerf datasets (``dataset.json`` names a depth convention) and
+    read for others when the first frame's ``<image stem>_depth.exr`` exists; when read,
+    every frame must have one, with channels Z and A of the image's size.
+    """
+    root = Path(root)
+    path, selection = _transforms_file(root, split)
+    transforms = files.read_json(path)
+    frames = transforms.get("frames")
+    if not isinstance(frames, list):
+        raise UserError(f"{path}: missing key 'frames' (a list)")
+    frames = _select_frames(frames, selection)
+    if not frames:
+        raise UserError(f"{path}: split '{split}' has no frames")
+    matrices = [_frame_matrix(frame, path, index) for index, frame in enumerate(frames)]
+    image_paths = [_image_path(root, str(frame["file_path"])) for frame in frames]
+    images = []
+    for index, image_path in enumerate(image_paths):
+        image = files.read_png(image_path)
+        if images and image.shape != images[0].shape:
+            raise UserError(f"{path}: frame {index} ({image_path.name}) is {image.shape[1]}x{image.shape[0]} "
+                            f"but frame 0 is {images[0].shape[1]}x{images[0].shape[0]}; "
+                            "all images of a split must have one size")
+        images.append(image)
+    height, width = images[0].shape[:2]
+    split_data = Split(split, np.stack(images), np.stack(matrices), _intrinsics(transforms, path, width, height),
+                       [str(frame["file_path"]) for frame in frames])
+    if with_depth:
+        info = read_info(root)
+        if (info is not None and "depth_convention" in info) or depth_path(image_paths[0]).exists():
+            _attach_depth(split_data, image_paths)
+    return split_data
+
+
+def depth_path(image_path: Path) -> Path:
+    """``train/r_3.png`` -> ``train/r_3_depth.exr``."""
+    return image_path.with_name(image_path.stem + DEPTH_SUFFIX)
+
+
+def _attach_depth(split: Split, image_paths: list[Path]) -> None:
+    depths, masks = [], []
+    height, width = split.images.shape[1:3]
+    for image_path in image_paths:
+        exr_path = depth_path(image_path)
+        channels = files.read_exr(exr_path, required=("Z", "A"))
+        if channels["Z"].shape != (height, width):
+            raise UserError(f"{exr_path}: depth is {channels['Z'].shape[1]}x{channels['Z'].shape[0]} "
+                            f"but the image is {width}x{height}")
+        depths.append(channels["Z"])
+        masks.append(channels["A"])
+    split.depth, split.depth_mask = np.stack(depths), np.stack(masks)

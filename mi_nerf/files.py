@@ -1,0 +1,168 @@
+"""Image and depth file I/O, all writes atomic (temporary file in the same folder + rename).
+
+- PNG: 8-bit RGBA (or RGB), through imageio.
+- EXR: float32 channels through the OpenEXR 3.x API. (imageio has no EXR backend here and
+  silently writes a TIFF under an .exr name, so it is never used for EXR.)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mi_nerf.errors import UserError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path next to ``path``; rename it onto ``path`` only on success."""
+    path = Path(path)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+                                         dir=path.parent)
+    os.close(handle)
+    try:
+        yield Path(temporary)
+        os.chmod(temporary, 0o666 & ~_umask())  # mkstemp makes 0600 files
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(temporary)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def first_line(error: BaseException) -> str:
+    """The first non-empty line of an exception's message (library messages can be long)."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write a text file atomically."""
+    with atomic_path(path) as temporary:
+        temporary.write_text(text)
+
+
+def write_json(path: str | os.PathLike, value) -> None:
+    """Write ``value`` as indented JSON, atomically."""
+    write_text(path, json.dumps(value, indent=2) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> dict:
+    """Read a JSON object, with a one-line error naming the file when it is missing or corrupt."""
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise UserError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(value, dict):
+        raise UserError(f"{path}: expected a JSON object at the top level")
+    return value
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write an (H, W, 3|4) uint8 image, or a float image in [0, 1] (rounded), as PNG."""
+    import imageio.v3 as iio
+
+    if image.dtype != np.uint8:
+        image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+    with atomic_path(path) as temporary:
+        iio.imwrite(temporary, image, extension=".png")
+
+
+def read_png(path: str | os.PathLike) -> np.ndarray:
+    """Read a PNG (or any 8-bit image imageio knows) as float32 (H, W, 4) in [0, 1].
+
+    RGB images get alpha 1; grey images are repeated into RGB.
+    """
+    import imageio.v3 as iio
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: image file not found")
+    try:
+        image = np.asarray(iio.imread(path, plugin="pillow"))
+    except Exception as error:  # Pillow raises several types for corrupt files
+        raise UserError(f"{path}: cannot read image ({first_line(error)})") from None
+    if image.dtype == np.uint16:
+        image = image.astype(np.float32) / 65535.0
+    else:
+        image = image.astype(np.float32) / 255.0
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.shape[-1] in (1, 2):
+        image = np.concatenate([np.repeat(image[..., :1], 3, -1), image[..., 1:]], axis=-1)
+    if image.shape[-1] == 3:
+        image = np.concatenate([image, np.ones_like(image[..., :1])], axis=-1)
+    return image
+
+
+def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray]) -> None:
+    """Write float32 (H, W) channels, e.g. {"Z": depth, "A": mask}, to an EXR file."""
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    pixels = {name: np.ascontiguousarray(value, dtype=np.float32) for name, value in channels.items()}
+    with atomic_path(path) as temporary:
+        with OpenEXR.File(header, pixels) as exr:
+            exr.write(str(temporary))
+
+
+def read_exr(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Read an EXR file's channels as float32 (H, W) arrays, checking ``required`` exist."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: EXR file not found")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as exr:
+            channels = {name: np.array(channel.pixels, dtype=np.float32)
+                        for name, channel in exr.channels().items()}
+    except Exception as error:  # OpenEXR raises RuntimeError/OSError variants
+        raise UserError(f"{path}: cannot read EXR ({first_line(error)})") from None
+    missing = [name for name in required if name not in channels]
+    if missing:
+        raise UserError(f"{path}: EXR lacks channel(s) {', '.join(missing)} "
+                        f"(has {', '.join(sorted(channels)) or 'none'})")
+    return channels
+
+
+def srgb_from_linear(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1), element-wise on values in [0, 1]."""
+    linear = np.clip(linear, 0.0, 1.0)
+    return np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * np.power(linear, 1 / 2.4) - 0.055)
+
+
+def linear_from_srgb(encoded: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`srgb_from_linear`."""
+    encoded = np.clip(encoded, 0.0, 1.0)
+    return np.where(encoded <= 0.04045, encoded / 12.92, np.power((encoded + 0.055) / 1.055, 2.4))
+
+
+def replace_directory(source: Path, destination: Path) -> None:
+    """Move the finished folder ``source`` onto ``destination``, replacing what was there.
+
+    The old folder is first renamed aside, so at every moment ``destination`` is either the
+    complete old folder or the complete new one.
+    """
+    trash = None
+    if destination.exists():
+        trash = destination.with_name(f".{destination.name}.old-{os.getpid()}")
+        os.replace(destination, trash)
+    os.replace(source, destination)
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
