@@ -74,7 +74,7 @@ def _add_generate(commands, parent) -> None:
     command.add_argument("--up", choices=("z", "y"), default="z",
                          help="up axis of the camera hemisphere: z (built-in scenes, Blender; default) or y")
     command.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    command.set_defaults(run=_run_generate)
+    command.set_defaults(handler=_run_generate)
 
 
 def _run_generate(arguments) -> None:
@@ -95,7 +95,7 @@ def _add_inspect(commands, parent) -> None:
                                   description="Load every split of a dataset, checking every file, "
                                               "and print what it holds.")
     command.add_argument("data", help="dataset folder")
-    command.set_defaults(run=_run_inspect)
+    command.set_defaults(handler=_run_inspect)
 
 
 def _run_inspect(arguments) -> None:
@@ -113,6 +113,104 @@ def _run_inspect(arguments) -> None:
         print(f"{name}: {len(split)} views, {camera.width}x{camera.height}, fx {camera.fx:.2f}, {depth}{coverage}")
 
 
+def _add_train(commands, parent) -> None:
+    from mi_nerf.config import PRESET_DESCRIPTIONS
+
+    presets = "; ".join(f"{name}: {text}" for name, text in PRESET_DESCRIPTIONS.items())
+    command = commands.add_parser("train", parents=[parent], help="train a NeRF on a dataset",
+                                  description=f"Train a NeRF. Presets: {presets}.")
+    command.add_argument("data", help="dataset folder")
+    command.add_argument("--out", required=True, help="run folder (config, metrics.jsonl, checkpoint)")
+    command.add_argument("--preset", help="named configuration (default: cpu)")
+    command.add_argument("--config", help="TOML file of config keys (applied after the preset)")
+    command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                         help="override one config key (repeatable; applied last)")
+    command.add_argument("--iters", type=positive_int, help="shorthand for --set iterations=N")
+    command.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    command.set_defaults(handler=_run_train)
+
+
+def _run_train(arguments) -> None:
+    from pathlib import Path
+
+    from mi_nerf import config as configuration
+    from mi_nerf import train
+
+    out = Path(arguments.out)
+    overrides = list(arguments.set) + ([f"iterations={arguments.iters}"] if arguments.iters else [])
+    if arguments.resume:
+        stored, _ = train.open_run(out)
+        if arguments.preset or arguments.config:
+            raise UserError("--resume continues the stored configuration; drop --preset and --config")
+        config = configuration.resolve(None, None, [f"{k}={v}" for k, v in vars(stored).items()] + overrides)
+    else:
+        if (out / train.CHECKPOINT).exists():
+            raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
+        config = configuration.resolve(arguments.preset or "cpu", arguments.config, overrides)
+    trainer = train.Trainer(arguments.data, out, config)
+    if arguments.resume:
+        trainer.load_checkpoint(out / train.CHECKPOINT)
+    last = trainer.fit()
+    print(f"trained {out}: step {trainer.step}, loss {last.get('loss', float('nan')):.5f}, "
+          f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
+
+
+def _add_render(commands, parent) -> None:
+    command = commands.add_parser("render", parents=[parent], help="render a split with a trained model",
+                                  description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = expected "
+                                              "z-depth given a hit, A = accumulated opacity) for every view.")
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    command.add_argument("--split", default="test", choices=("train", "val", "test"))
+    command.add_argument("--out", help="output folder (default RUN/SPLIT)")
+    command.add_argument("--chunk", type=positive_int, help="rays per chunk (bounds memory)")
+    command.set_defaults(handler=_run_render)
+
+
+def _run_render(arguments) -> None:
+    from pathlib import Path
+
+    from mi_nerf import data, evaluate, train
+
+    model, config, dataset = train.load_trained_model(arguments.run)
+    split = data.load_split(dataset, arguments.split, with_depth=False)
+    out = Path(arguments.out or Path(arguments.run) / arguments.split)
+    for _ in evaluate.render_split(model, split, out, arguments.chunk or config.chunk):
+        pass
+    print(f"wrote {len(split)} views to {out}")
+
+
+def _add_eval(commands, parent) -> None:
+    command = commands.add_parser("eval", parents=[parent], help="score a trained model on a split",
+                                  description="Render a split and write metrics.json: per-view and mean PSNR, "
+                                              "SSIM and depth errors on the ground-truth hit mask.")
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    command.add_argument("--split", default="test", choices=("train", "val", "test"))
+    command.add_argument("--out", help="output folder for images and metrics.json (default RUN/SPLIT)")
+    command.add_argument("--chunk", type=positive_int, help="rays per chunk (bounds memory)")
+    command.add_argument("--views", type=positive_int, help="score only the first N views")
+    command.set_defaults(handler=_run_eval)
+
+
+def _run_eval(arguments) -> None:
+    from pathlib import Path
+
+    from mi_nerf import data, evaluate, files, train
+    from mi_nerf.rays import RayTable
+
+    model, config, dataset = train.load_trained_model(arguments.run)
+    split = data.load_split(dataset, arguments.split)
+    if arguments.views:
+        split = data.first_views(split, arguments.views)
+    out = Path(arguments.out or Path(arguments.run) / arguments.split)
+    table = RayTable(split)
+    views = [evaluate.score_view(image, split, table, index)
+             for index, image in evaluate.render_split(model, split, out, arguments.chunk or config.chunk)]
+    result = {"split": arguments.split, "mean": evaluate.summarise(views), "views": views}
+    files.write_json(out / "metrics.json", result)
+    print(evaluate.format_summary(result))
+    print(f"wrote {out / 'metrics.json'}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     parser = argparse.ArgumentParser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.")
@@ -120,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
     parent = _backend_options()
     _add_generate(commands, parent)
     _add_inspect(commands, parent)
+    _add_train(commands, parent)
+    _add_render(commands, parent)
+    _add_eval(commands, parent)
     return parser
 
 
@@ -131,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         from mi_nerf import backend
 
         backend.use(arguments.backend)
-        arguments.run(arguments)
+        arguments.handler(arguments)
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

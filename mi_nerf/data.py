@@ -194,3 +194,11 @@ def _attach_depth(split: Split, image_paths: list[Path]) -> None:
         depths.append(channels["Z"])
         masks.append(channels["A"])
     split.depth, split.depth_mask = np.stack(depths), np.stack(masks)
+
+
+def first_views(split: Split, count: int) -> Split:
+    """The first ``count`` views of a split (all of them when it has fewer)."""
+    keep = slice(0, min(count, len(split)))
+    return Split(split.name, split.images[keep], split.camera_to_world[keep], split.intrinsics,
+                 split.file_paths[keep], None if split.depth is None else split.depth[keep],
+                 None if split.depth_mask is None else split.depth_mask[keep])

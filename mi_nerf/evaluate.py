@@ -1,0 +1,92 @@
+"""Render whole images from a trained model, write them, and score them against the dataset.
+
+Images are rendered in chunks of ``chunk`` rays (bounded memory); the last chunk is padded
+to the full size so every chunk reuses the same compiled kernels. Outputs per view:
+``r_{i}.png`` (RGB composited on white, 8-bit sRGB like the dataset) and
+``r_{i}_depth.exr`` with ``Z`` = expected z-depth given a hit (sum w z / sum w; 0 where the
+accumulated opacity is ~0) and ``A`` = accumulated opacity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf import cameras, data, files, metrics
+from mi_nerf.model import NeRFModel
+from mi_nerf.rays import RayTable
+
+
+@dataclass
+class RenderedImage:
+    """colour (H, W, 3) on white in [0, 1]; opacity, z_depth, distance (H, W) float32."""
+
+    colour: np.ndarray
+    opacity: np.ndarray
+    z_depth: np.ndarray
+    distance: np.ndarray
+
+
+def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: cameras.Intrinsics,
+                chunk: int) -> RenderedImage:
+    """Render image ``view_index`` of ``table`` deterministically (no jitter)."""
+    pixels = intrinsics.width * intrinsics.height
+    first = view_index * pixels
+    parts = {"colour": [], "opacity": [], "z_depth": [], "distance": []}
+    for start in range(0, pixels, chunk):
+        count = min(chunk, pixels - start)
+        indices = np.arange(first + start, first + start + chunk, dtype=np.uint32)
+        indices[count:] = first + start + count - 1  # pad: same kernel for every chunk
+        with dr.suspend_grad():
+            output = model(table.gather(indices), rng=None).final
+            colour = output.colour.numpy()
+            parts["colour"].append(colour[:, :count].T)
+            parts["opacity"].append(output.opacity.numpy()[:count])
+            parts["z_depth"].append(output.z_depth.numpy()[:count])
+            parts["distance"].append(output.distance.numpy()[:count])
+    shape = (intrinsics.height, intrinsics.width)
+    return RenderedImage(np.clip(np.concatenate(parts["colour"]), 0.0, 1.0).reshape(*shape, 3),
+                         *(np.concatenate(parts[key]).reshape(shape).astype(np.float32)
+                           for key in ("opacity", "z_depth", "distance")))
+
+
+def render_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: int, progress: bool = True):
+    """Render every view of ``split`` into folder ``out``; yields (index, RenderedImage)."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table = RayTable(split)
+    for index in tqdm(range(len(split)), desc=f"render {split.name}", unit="view", disable=not progress):
+        image = render_view(model, table, index, split.intrinsics, chunk)
+        files.write_png(out / f"r_{index}.png", image.colour)
+        files.write_exr(out / f"r_{index}_depth.exr", {"Z": image.z_depth, "A": image.opacity})
+        yield index, image
+
+
+def score_view(image: RenderedImage, split: data.Split, table: RayTable, index: int) -> dict:
+    """PSNR and SSIM of one rendered view, and depth errors when the split has depth."""
+    target = table.target_image(index, split.intrinsics)
+    scores = {"view": f"r_{index}", "psnr": metrics.psnr(image.colour, target), "ssim": metrics.ssim(image.colour, target)}
+    if split.depth is not None:
+        scores.update(metrics.depth_errors(image.z_depth, split.depth[index], split.depth_mask[index]))
+    return scores
+
+
+def summarise(views: list[dict]) -> dict:
+    """Mean of every numeric metric over views (NaN entries are left out of the mean)."""
+    keys = [key for key, value in views[0].items() if isinstance(value, float)]
+    return {key: float(np.nanmean([view[key] for view in views])) for key in keys}
+
+
+def format_summary(result: dict) -> str:
+    """A short table of the mean metrics of an evaluation result."""
+    mean = result["mean"]
+    rows = [("PSNR (dB)", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.4f}"), ("depth AbsRel", "abs_rel", "{:.4f}"),
+            ("depth RMSE", "rmse", "{:.4f}"), ("depth MAE", "mae", "{:.4f}")]
+    lines = [f"{result['split']}: {len(result['views'])} views"]
+    lines += [f"  {label:<13} {template.format(mean[key])}" for label, key, template in rows if key in mean]
+    return "\n".join(lines)

@@ -1,0 +1,121 @@
+"""Training throughput of one preset: network samples per second, step time, MLP share.
+
+    .venv/bin/python scripts/bench_step.py --preset cpu [--set key=value ...] [--steps 20] [--data DIR]
+
+Runs ``--steps`` timed training steps (after 3 untimed warm-up steps that compile the
+kernels) on a dataset (default: a small generated `blocks` dataset in a temporary folder)
+and reports the median step time and samples per second, where samples = rays x
+(Nc + (Nc + Nf) if there is a fine field). ``mlp_fraction`` is the median time of the
+field's forward + backward pass on the same number of samples, alone, divided by the
+median step time. The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+
+def timed(function, repeats: int) -> float:
+    """Median wall time in milliseconds of ``function()`` (which must evaluate its work)."""
+    durations = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        durations.append(1000.0 * (time.perf_counter() - start))
+    return statistics.median(durations)
+
+
+def mlp_time(trainer, samples: int, repeats: int) -> float:
+    """Median ms of forward + backward of the coarse (and fine) field on their sample counts."""
+    import drjit as dr
+    import numpy as np
+
+    from mi_nerf import backend
+
+    _, _, TensorXf, _ = backend.array_types()
+    config = trainer.config
+    rays = config.rays_per_step
+    counts = [rays * config.samples_coarse] + ([rays * (config.samples_coarse + config.samples_fine)]
+                                                 if config.samples_fine else [])
+    generator = np.random.default_rng(0)
+    inputs = []
+    for field, count in zip(trainer.model.fields().values(), counts):
+        positions = TensorXf(generator.uniform(-1, 1, (field.config.position_channels, count)).astype(np.float32))
+        directions = TensorXf(generator.uniform(-1, 1, (field.config.direction_channels, count)).astype(np.float32))
+        inputs.append((field, positions, directions))
+
+    def step():
+        trainer.model.load_parameters(trainer.optimizer)
+        total = 0
+        for field, positions, directions in inputs:
+            sigma, colour = field(positions, directions)
+            total = total + dr.sum(sigma, axis=None) + dr.sum(colour, axis=None)
+        dr.backward(total)
+        gradients = [value.grad for value in trainer.optimizer.values()]
+        dr.eval(gradients)
+        for value in trainer.optimizer.values():
+            dr.clear_grad(value)
+
+    step()
+    return timed(step, repeats)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--data", help="dataset folder (default: a generated 64 px blocks dataset)")
+    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    arguments = parser.parse_args()
+
+    from mi_nerf import backend
+
+    backend.use(arguments.backend)
+    import drjit as dr
+
+    from mi_nerf import config as configuration
+    from mi_nerf import generate, train
+
+    config = configuration.resolve(arguments.preset, None, arguments.set)
+    with tempfile.TemporaryDirectory() as folder:
+        dataset = arguments.data
+        if dataset is None:
+            dataset = Path(folder) / "blocks"
+            generate.generate(generate.GenerateOptions("blocks", 64, 64, (10, 1, 1), spp=4, progress=False), dataset)
+        trainer = train.Trainer(dataset, Path(folder) / "run", config, progress=False)
+
+        def step():
+            loss, _ = trainer.train_step()
+            dr.eval(loss)
+            dr.sync_thread()
+
+        for _ in range(3):
+            step()
+        step_ms = timed(step, arguments.steps)
+        samples = config.rays_per_step * (config.samples_coarse + (config.samples_coarse + config.samples_fine
+                                                                   if config.samples_fine else 0))
+        network_ms = mlp_time(trainer, samples, max(3, arguments.steps // 2))
+    result = {
+        "preset": arguments.preset,
+        "overrides": arguments.set,
+        "backend": arguments.backend,
+        "rays_per_step": config.rays_per_step,
+        "samples_per_step": samples,
+        "step_ms": round(step_ms, 2),
+        "samples_per_s": round(samples / (step_ms / 1000.0)),
+        "mlp_ms": round(network_ms, 2),
+        "mlp_fraction": round(network_ms / step_ms, 3),
+    }
+    print(f"{arguments.preset}: {step_ms:.1f} ms per step, {result['samples_per_s']:,} samples/s, "
+          f"MLP {100 * result['mlp_fraction']:.0f}% of the step")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

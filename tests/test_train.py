@@ -1,0 +1,125 @@
+"""Training end to end at tiny scale: the loss falls, PSNR rises, resume continues exactly."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mi_nerf import cli, config, train
+from mi_nerf.errors import UserError
+
+
+@pytest.fixture(scope="module")
+def training_dataset(tmp_path_factory):
+    """32x32 `sphere` views: 24 train, 2 val, 2 test."""
+    from mi_nerf import generate
+
+    out = tmp_path_factory.mktemp("train") / "sphere32"
+    generate.generate(generate.GenerateOptions("sphere", 32, 32, (24, 2, 2), spp=16, progress=False), out)
+    return out
+
+
+def read_metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def trained_run(training_dataset, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "tiny"
+    arguments = ["train", str(training_dataset), "--out", str(run), "--preset", "tiny", "--iters", "150",
+                 "--set", "validate_every=50", "--set", "samples_fine=16"]
+    assert cli.main(arguments) == 0
+    return run
+
+
+def test_loss_falls_and_validation_psnr_rises(trained_run):
+    records = read_metrics(trained_run)
+    losses = [record["loss"] for record in records if "loss" in record]
+    validation = [record["val_psnr"] for record in records if "val_psnr" in record]
+    assert np.mean(losses[-3:]) < 0.5 * np.mean(losses[:2])
+    assert validation[-1] > validation[0] and validation[-1] > 24.0
+
+
+def test_eval_scores_the_test_split_above_a_bound(trained_run, capsys):
+    assert cli.main(["eval", str(trained_run), "--split", "test"]) == 0
+    result = json.loads((trained_run / "test" / "metrics.json").read_text())
+    assert len(result["views"]) == 2
+    assert result["mean"]["psnr"] > 24.0 and result["mean"]["ssim"] > 0.8
+    assert result["mean"]["abs_rel"] < 0.2
+    from mi_nerf import files
+
+    depth = files.read_exr(trained_run / "test" / "r_0_depth.exr", required=("Z", "A"))
+    assert depth["Z"].shape == (32, 32) and np.all(np.isfinite(depth["Z"]))
+    assert np.all((depth["A"] >= 0) & (depth["A"] <= 1 + 1e-6))
+    assert "PSNR" in capsys.readouterr().out
+
+
+def test_render_writes_every_view(trained_run, tmp_path):
+    out = tmp_path / "val"
+    assert cli.main(["render", str(trained_run), "--split", "val", "--out", str(out), "--chunk", "300"]) == 0
+    assert sorted(path.name for path in out.iterdir()) == ["r_0.png", "r_0_depth.exr", "r_1.png", "r_1_depth.exr"]
+
+
+def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
+    settings = ["--preset", "tiny", "--set", "log_every=5", "--set", "checkpoint_every=20",
+                "--set", "validate_every=0", "--set", "samples_fine=8"]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert cli.main(["train", str(training_dataset), "--out", str(whole), "--iters", "40", *settings]) == 0
+    assert cli.main(["train", str(training_dataset), "--out", str(parts), "--iters", "20", *settings]) == 0
+    assert cli.main(["train", str(training_dataset), "--out", str(parts), "--resume", "--iters", "40"]) == 0
+    uninterrupted, resumed = read_metrics(whole), read_metrics(parts)
+    assert [r["step"] for r in resumed] == [r["step"] for r in uninterrupted] == list(range(5, 45, 5))
+    # Multi-threaded float reductions on the LLVM backend vary in the last bits.
+    np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
+    with np.load(whole / train.CHECKPOINT) as first, np.load(parts / train.CHECKPOINT) as second:
+        assert int(first["step"]) == int(second["step"]) == 40
+        for key in first.files:
+            if key.startswith("parameter/"):
+                np.testing.assert_allclose(first[key], second[key], rtol=1e-3, atol=1e-6)
+
+
+def test_training_refuses_to_overwrite_a_run(trained_run, training_dataset, capsys):
+    assert cli.main(["train", str(training_dataset), "--out", str(trained_run), "--preset", "tiny"]) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["colour=red"], "unknown config key 'colour'"),
+    (["iterations=-3"], "iterations must be positive"),
+    (["samples_coarse=0"], "samples_coarse must be positive"),
+    (["learning_rate=fast"], "learning_rate must be float"),
+    (["schedule=cosine"], "schedule must be"),
+    (["iterations"], "expected key=value"),
+])
+def test_bad_config_values_are_refused(overrides, message):
+    with pytest.raises(UserError, match=message):
+        config.resolve("tiny", None, overrides)
+
+
+def test_config_file_and_precedence(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text("rays_per_step = 128\nlearning_rate = 1\n")
+    resolved = config.resolve("tiny", str(path), ["rays_per_step=64"])
+    assert resolved.rays_per_step == 64 and resolved.learning_rate == 1.0 and resolved.width == 32
+    path.write_text("widht = 3\n")
+    with pytest.raises(UserError, match="unknown config key 'widht'"):
+        config.resolve(None, str(path), [])
+    with pytest.raises(UserError, match="unknown preset 'huge'"):
+        config.resolve("huge", None, [])
+
+
+def test_reference_presets_match_the_report():
+    single, double = config.resolve("seed-single"), config.resolve("seed-double")
+    for preset in (single, double):
+        assert (preset.depth, preset.width, preset.skip_layer, preset.direction_width) == (8, 256, 4, 128)
+        assert (preset.position_frequencies, preset.direction_frequencies) == (10, 4)
+        assert (preset.rays_per_step, preset.learning_rate, preset.gamma, preset.step_size) == (4096, 5e-4, 0.9, 1000)
+    assert (single.samples_coarse, single.samples_fine) == (256, 0)
+    assert (double.samples_coarse, double.samples_fine) == (96, 128)
+
+
+def test_step_schedule_values():
+    settings = config.resolve("seed-single")
+    assert config.learning_rate_at(settings, 999) == pytest.approx(5e-4)
+    assert config.learning_rate_at(settings, 1000) == pytest.approx(4.5e-4)
+    assert config.learning_rate_at(settings, 2500) == pytest.approx(5e-4 * 0.81)
