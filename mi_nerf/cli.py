@@ -49,6 +49,29 @@ def positive_int(text: str) -> int:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad argument is reported like every other mistake: one line starting
+    with ``error:`` and exit status 2 (instead of the usage text and ``prog: error:``)."""
+
+    def error(self, message):
+        print(f"error: {self.prog}: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def output_folder(path) -> None:
+    """Create the output folder ``path`` (and its parents), or fail with a one-line UserError."""
+    import os
+
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path}: exists and is not a folder; choose another --out")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"{path}: cannot create the output folder ({error.strerror or error})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UserError(f"{path}: the output folder is not writable")
+
+
 def _backend_options() -> argparse.ArgumentParser:
     parent = argparse.ArgumentParser(add_help=False)
     parent.add_argument("--backend", choices=("llvm", "cuda"), default="llvm",
@@ -150,6 +173,7 @@ def _run_train(arguments) -> None:
     trainer = train.Trainer(arguments.data, out, config)
     if arguments.resume:
         trainer.load_checkpoint(out / train.CHECKPOINT)
+    output_folder(out)
     last = trainer.fit()
     print(f"trained {out}: step {trainer.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
@@ -174,6 +198,7 @@ def _run_render(arguments) -> None:
     model, config, dataset = train.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False)
     out = Path(arguments.out or Path(arguments.run) / arguments.split)
+    output_folder(out)
     for _ in evaluate.render_split(model, split, out, arguments.chunk or config.chunk):
         pass
     print(f"wrote {len(split)} views to {out}")
@@ -202,6 +227,7 @@ def _run_eval(arguments) -> None:
     if arguments.views:
         split = data.first_views(split, arguments.views)
     out = Path(arguments.out or Path(arguments.run) / arguments.split)
+    output_folder(out)
     table = RayTable(split)
     views = [evaluate.score_view(image, split, table, index)
              for index, image in evaluate.render_split(model, split, out, arguments.chunk or config.chunk)]
@@ -211,9 +237,59 @@ def _run_eval(arguments) -> None:
     print(f"wrote {out / 'metrics.json'}")
 
 
+def _positive_float(text: str) -> float:
+    """A finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _add_depth_eval(commands, parent) -> None:
+    command = commands.add_parser(
+        "depth-eval", parents=[parent], help="score predicted depth EXRs against ground truth",
+        description="Depth metrics (AbsRel, SqRel, RMSE, RMSE-log, MAE, delta < 1.01/1.05/1.25, mask IoU) "
+                    "of predicted r_{i}_depth.exr files against ground-truth ones, per view and mean. "
+                    "NaN, inf and <= 0 depths in the mask are counted and excluded.")
+    command.add_argument("prediction", metavar="PRED", help="predicted depth EXR, or a folder of r_{i}_depth.exr")
+    command.add_argument("ground_truth", metavar="GT", help="ground-truth depth EXR, or a folder (e.g. DATA/test)")
+    command.add_argument("--mask", choices=("gt", "both"), default="gt",
+                         help="pixels scored: gt = ground-truth A > 0.5 (default); both = also predicted A > 0.5")
+    command.add_argument("--json", metavar="OUT", help="write the per-view and mean metrics to this JSON file")
+    command.add_argument("--plots", metavar="DIR",
+                         help="write r_{i}_abs_rel.png heat maps and error_histogram.png here "
+                              "(default: the folder of --json, if given)")
+    command.add_argument("--no-plots", action="store_true", help="write no plots, even with --json")
+    command.add_argument("--plot-max", type=_positive_float, default=0.1, metavar="X",
+                         help="relative error at the top of the heat maps' colour scale (default 0.1 = 10%%)")
+    command.set_defaults(handler=_run_depth_eval)
+
+
+def _run_depth_eval(arguments) -> None:
+    from pathlib import Path
+
+    from mi_nerf import depth_eval
+
+    plots = arguments.plots
+    if plots is None and arguments.json is not None:
+        plots = Path(arguments.json).parent
+    if arguments.no_plots:
+        plots = None
+    evaluation = depth_eval.run(arguments.prediction, arguments.ground_truth, arguments.mask,
+                                json_path=arguments.json, plots=plots, scale=arguments.plot_max)
+    print(depth_eval.format_table(evaluation.report))
+    if plots is not None:
+        print(f"wrote {len(evaluation.pairs)} heat map(s) and error_histogram.png to {plots}")
+    if arguments.json is not None:
+        print(f"wrote {arguments.json}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
-    parser = argparse.ArgumentParser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.")
+    parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     parent = _backend_options()
     _add_generate(commands, parent)
@@ -221,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(commands, parent)
     _add_render(commands, parent)
     _add_eval(commands, parent)
+    _add_depth_eval(commands, parent)
     return parser
 
 

@@ -20,6 +20,17 @@ class TrainConfig:
 
     iterations: int = 2000
     """Optimisation steps."""
+    field: str = "nerf"
+    """'nerf' (the classic MLP on positional encoding) or 'hash' (hash grid + small MLPs,
+    mi_nerf.hash_field; it uses width, direction_frequencies and the hash_* keys)."""
+    hash_levels: int = 16
+    """Hash grid: resolution levels."""
+    hash_table_log2: int = 15
+    """Hash grid: log2 of the table entries per level."""
+    hash_base_resolution: int = 16
+    """Hash grid: cells per side of the coarsest level."""
+    hash_finest_resolution: int = 256
+    """Hash grid: cells per side of the finest level."""
     rays_per_step: int = 1024
     """Rays (pixels) in each step's batch, drawn at random across all training images."""
     samples_coarse: int = 64
@@ -53,6 +64,21 @@ class TrainConfig:
     foreground_weight: float = 1.0
     """How much likelier a non-background pixel (alpha > 0) is to be drawn; 1 = uniform,
     2 = the reference's data augmentation."""
+    grid_resolution: int = 0
+    """Cells per side of the occupancy grid over the scene box (0 = no grid, every sample
+    is evaluated)."""
+    grid_update_every: int = 16
+    """Steps between occupancy-grid refreshes."""
+    grid_warmup: int = 256
+    """Steps before the first refresh; until then every cell counts as occupied."""
+    grid_threshold: float = 0.01
+    """Opacity that an interval of the coarse sample spacing (box diagonal / samples_coarse)
+    must exceed in a cell for the cell to count as occupied."""
+    grid_decay: float = 0.95
+    """Decay of each cell's running maximum density at every refresh."""
+    termination_threshold: float = 0.0
+    """Transmittance below which a ray counts as opaque: fine samples behind the point where
+    the coarse pass reaches it are not evaluated (0 = off)."""
     seed: int = 0
     """Seeds the initialisation, the pixel draws and the sample jitter."""
     log_every: int = 50
@@ -72,10 +98,14 @@ PRESETS: dict[str, dict] = {
                         learning_rate=5e-4, schedule="step", gamma=0.9, step_size=1000),
     "seed-double": dict(iterations=50000, rays_per_step=4096, samples_coarse=96, samples_fine=128,
                         learning_rate=5e-4, schedule="step", gamma=0.9, step_size=1000),
-    "cpu": dict(iterations=3000, rays_per_step=1024, samples_coarse=48, samples_fine=48, depth=4, width=128,
+    "cpu": dict(iterations=900, rays_per_step=512, samples_coarse=32, samples_fine=64, depth=4, width=128,
                 skip_layer=2, direction_width=64, position_frequencies=8, direction_frequencies=4,
-                learning_rate=2e-3, schedule="exponential", gamma=0.1, step_size=3000,
-                validate_every=500, checkpoint_every=500),
+                learning_rate=2e-3, schedule="exponential", gamma=0.1, step_size=900,
+                validate_every=300, validation_views=1, checkpoint_every=300),
+    "fast": dict(iterations=3000, field="hash", width=64, direction_frequencies=4, rays_per_step=1024,
+                 samples_coarse=128, samples_fine=0, grid_resolution=64, grid_warmup=100, grid_update_every=16,
+                 learning_rate=1e-2, schedule="exponential", gamma=0.1, step_size=3000,
+                 validate_every=500, validation_views=1, checkpoint_every=500),
     "tiny": dict(iterations=60, rays_per_step=256, samples_coarse=16, samples_fine=0, depth=2, width=32,
                  skip_layer=0, direction_width=16, position_frequencies=4, direction_frequencies=2,
                  learning_rate=5e-3, schedule="constant", log_every=10, validate_every=30,
@@ -85,6 +115,7 @@ PRESET_DESCRIPTIONS = {
     "seed-single": "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (GPU)",
     "seed-double": "the reference DoubleNeRF: 8x256, (Nc, Nf) = (96, 128), 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (GPU)",
     "cpu": "a DoubleNeRF sized for 2 CPU cores: 4x128, (48, 48) samples, 1024 rays, about ten minutes at 100 px",
+    "fast": "hash grid (16 levels, 2^15 entries) + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid",
     "tiny": "a seconds-long SingleNeRF for tests",
 }
 
@@ -158,11 +189,18 @@ def validate(config: TrainConfig) -> None:
     for key in positive:
         if getattr(config, key) <= 0:
             raise UserError(f"config: {key} must be positive, got {getattr(config, key)}")
-    for key in ("samples_fine", "position_frequencies", "direction_frequencies", "validate_every"):
+    for key in ("samples_fine", "position_frequencies", "direction_frequencies", "validate_every",
+                "grid_resolution", "grid_warmup"):
         if getattr(config, key) < 0:
             raise UserError(f"config: {key} must be zero or positive, got {getattr(config, key)}")
     if not -1 <= config.skip_layer < config.depth - 1:
         raise UserError(f"config: skip_layer must be -1 (none) or in [0, depth - 2], got {config.skip_layer}")
+    if config.grid_update_every <= 0:
+        raise UserError(f"config: grid_update_every must be positive, got {config.grid_update_every}")
+    if not 0 <= config.grid_threshold < 1 or not 0 < config.grid_decay <= 1:
+        raise UserError("config: grid_threshold must be in [0, 1) and grid_decay in (0, 1]")
+    if not 0 <= config.termination_threshold < 1:
+        raise UserError(f"config: termination_threshold must be in [0, 1), got {config.termination_threshold}")
     if not config.learning_rate > 0:
         raise UserError(f"config: learning_rate must be positive, got {config.learning_rate}")
     if not 0 < config.gamma <= 1:
@@ -171,6 +209,12 @@ def validate(config: TrainConfig) -> None:
         raise UserError(f"config: foreground_weight must be >= 1, got {config.foreground_weight}")
     if config.schedule not in ("step", "exponential", "constant"):
         raise UserError(f"config: schedule must be step, exponential or constant, got {config.schedule!r}")
+    if config.field not in ("nerf", "hash"):
+        raise UserError(f"config: field must be nerf or hash, got {config.field!r}")
+    if config.field == "hash" and not (1 <= config.hash_levels and 10 <= config.hash_table_log2 <= 24
+                                       and 2 <= config.hash_base_resolution <= config.hash_finest_resolution):
+        raise UserError("config: need hash_levels >= 1, 10 <= hash_table_log2 <= 24 and "
+                        "2 <= hash_base_resolution <= hash_finest_resolution")
     if config.density_activation not in ("relu", "softplus"):
         raise UserError(f"config: density_activation must be relu or softplus, got {config.density_activation!r}")
 

@@ -14,6 +14,10 @@ import drjit as dr
 
 from mi_nerf import backend
 
+# |2^k v| from which the phase is reduced modulo 2 before sincos; below it the float32
+# argument 2^k pi v is used as is (its rounding costs at most ~1.2e-4).
+LARGE_PHASE = 2.0**10
+
 
 def encoded_width(frequencies: int) -> int:
     """Number of channels that :func:`positional_encoding` makes from 3 coordinates."""
@@ -48,7 +52,13 @@ def positional_encoding(values, frequencies: int):
         raise ValueError(f"expected a (3, N) tensor, got shape {values.shape}")
     parts = [values]
     for octave in range(frequencies):
-        sines, cosines = dr.sincos(values * ((2.0**octave) * math.pi))
+        # Dr.Jit's float32 sincos loses accuracy beyond |x| ~ 1e5 and leaves [-1, 1] beyond
+        # ~4e7, so large phases 2^k v are first reduced modulo 2 (exact in float32: the
+        # scaling by 2^k, the halving, the rounding and the difference are all exact).
+        phase = values * (2.0**octave)
+        large = dr.abs(dr.detach(phase)) >= LARGE_PHASE
+        phase = dr.select(large, phase - 2.0 * dr.round(0.5 * dr.detach(phase)), phase)
+        sines, cosines = dr.sincos(phase * math.pi)
         parts += [sines, cosines]
     return dr.concat(parts, axis=0)
 

@@ -68,25 +68,35 @@ def render_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: in
 
 
 def score_view(image: RenderedImage, split: data.Split, table: RayTable, index: int) -> dict:
-    """PSNR and SSIM of one rendered view, and depth errors when the split has depth."""
+    """PSNR and SSIM of one rendered view, and the depth metrics of :mod:`mi_nerf.depth_eval`
+    (AbsRel, SqRel, RMSE, RMSE-log, MAE, deltas, mask IoU and the invalid-pixel counts) on the
+    ground-truth mask when the split has depth."""
+    from mi_nerf import depth_eval
+
     target = table.target_image(index, split.intrinsics)
     scores = {"view": f"r_{index}", "psnr": metrics.psnr(image.colour, target), "ssim": metrics.ssim(image.colour, target)}
     if split.depth is not None:
-        scores.update(metrics.depth_errors(image.z_depth, split.depth[index], split.depth_mask[index]))
+        scores.update(depth_eval.view_metrics(image.z_depth, image.opacity, split.depth[index],
+                                              split.depth_mask[index]))
     return scores
 
 
 def summarise(views: list[dict]) -> dict:
-    """Mean of every numeric metric over views (NaN entries are left out of the mean)."""
+    """Mean of every float metric over views (NaN entries are left out of the mean); integer
+    counts (valid_pixels, invalid_prediction, ...) are summed."""
     keys = [key for key, value in views[0].items() if isinstance(value, float)]
-    return {key: float(np.nanmean([view[key] for view in views])) for key in keys}
+    mean = {key: float(np.nanmean([view[key] for view in views])) for key in keys}
+    counts = [key for key, value in views[0].items() if isinstance(value, int) and not isinstance(value, bool)]
+    mean.update({key: int(sum(view[key] for view in views)) for key in counts})
+    return mean
 
 
 def format_summary(result: dict) -> str:
     """A short table of the mean metrics of an evaluation result."""
     mean = result["mean"]
     rows = [("PSNR (dB)", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.4f}"), ("depth AbsRel", "abs_rel", "{:.4f}"),
-            ("depth RMSE", "rmse", "{:.4f}"), ("depth MAE", "mae", "{:.4f}")]
+            ("depth RMSE", "rmse", "{:.4f}"), ("depth MAE", "mae", "{:.4f}"), ("depth d<1.25", "delta_1.25", "{:.4f}"),
+            ("mask IoU", "mask_iou", "{:.4f}"), ("invalid depth", "invalid_prediction", "{} px")]
     lines = [f"{result['split']}: {len(result['views'])} views"]
     lines += [f"  {label:<13} {template.format(mean[key])}" for label, key, template in rows if key in mean]
     return "\n".join(lines)

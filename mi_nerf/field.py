@@ -31,7 +31,7 @@ import drjit as dr
 import numpy as np
 
 from mi_nerf import backend
-from mi_nerf.encoding import encoded_width
+from mi_nerf.encoding import encoded_width, positional_encoding
 
 DENSITY_ACTIVATIONS = ("relu", "softplus")
 
@@ -122,34 +122,63 @@ def initial_parameters(config: FieldConfig, seed: int = 0) -> dict[str, np.ndarr
             parameters[name] = np.full(shape, value, dtype=np.float32)
             continue
         gain = 2.0 if name.startswith(("trunk.", "direction.")) else 1.0
-        bound = np.sqrt(3.0 * gain / shape[1])
-        parameters[name] = generator.uniform(-bound, bound, size=shape).astype(np.float32)
+        parameters[name] = uniform_weights(shape, gain, generator)
     return parameters
 
 
-def _relu(values):
+def relu(values):
+    """max(x, 0), element-wise."""
     return dr.maximum(values, 0.0)
 
 
-def _softplus(values):
-    # log(1 + e^x) = max(x, 0) + log(1 + e^-|x|): no overflow for large |x|.
+def softplus(values):
+    """log(1 + e^x), written max(x, 0) + log(1 + e^-|x|) so it never overflows."""
     return dr.maximum(values, 0.0) + dr.log(1.0 + dr.exp(-dr.abs(values)))
 
 
-def _sigmoid(values):
-    # 1 / (1 + e^-x) written with tanh: its derivative has no inf / inf for x << 0.
+def sigmoid(values):
+    """1 / (1 + e^-x), written 0.5 tanh(x / 2) + 0.5: its derivative has no inf / inf for x << 0."""
     return dr.fma(dr.tanh(0.5 * values), 0.5, 0.5)
 
 
-class SingleNeRF:
-    """One NeRF MLP (coarse and fine are two instances). See the module docstring."""
+def affine(parameters: Mapping, name: str, inputs, extra_inputs=None):
+    """W @ inputs + b with W = parameters[name + '.weight'] (out, in), b = ...'.bias' (out,).
 
-    def __init__(self, config: FieldConfig = FieldConfig(), seed: int = 0):
-        self.config = config
-        self._parameters: dict = {}
-        self.from_numpy(initial_parameters(config, seed))
+    With ``extra_inputs`` it computes W @ concat(inputs, extra_inputs) + b with W split by
+    columns, which is the same affine map without materialising the (in, N) concatenation.
+    """
+    weight = parameters[f"{name}.weight"]
+    bias = parameters[f"{name}.bias"]
+    if extra_inputs is None:
+        product = weight @ inputs
+    else:
+        split = inputs.shape[0]
+        product = weight[:, :split] @ inputs + weight[:, split:] @ extra_inputs
+    return product + dr.reshape(bias, (bias.shape[0], 1))
 
-    # ----------------------------------------------------------------- parameters
+
+def uniform_weights(shape: tuple[int, ...], gain: float, generator: np.random.Generator) -> np.ndarray:
+    """U(-sqrt(3 gain / fan_in), +sqrt(3 gain / fan_in)) of ``shape`` (out, in), float32.
+
+    gain = 2 (He/Kaiming) keeps the mean square of ReLU activations constant with depth;
+    gain = 1 gives unit-variance linear outputs.
+    """
+    bound = np.sqrt(3.0 * gain / shape[1])
+    return generator.uniform(-bound, bound, size=shape).astype(np.float32)
+
+
+class ParameterSet:
+    """A flat name -> TensorXf dict of parameters that an optimizer owns.
+
+    Subclasses set ``self._parameters`` and implement ``parameter_shapes()``.
+    """
+
+    _parameters: dict
+
+    def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Name -> shape of every parameter."""
+        raise NotImplementedError
+
 
     def parameters(self, prefix: str = "") -> dict:
         """Name -> TensorXf of every parameter, names prefixed with ``prefix``.
@@ -166,7 +195,7 @@ class SingleNeRF:
         receive the gradients of the next forward pass.
         """
         loaded = {}
-        for name, shape in parameter_shapes(self.config).items():
+        for name, shape in self.parameter_shapes().items():
             value = values[prefix + name]
             if tuple(value.shape) != shape:
                 raise ValueError(f"parameter {prefix + name}: shape {tuple(value.shape)}, expected {shape}")
@@ -182,18 +211,32 @@ class SingleNeRF:
         _, _, TensorXf, _ = backend.array_types()
         self.load_parameters({name: TensorXf(np.ascontiguousarray(array, dtype=np.float32)) for name, array in arrays.items()})
 
-    # ----------------------------------------------------------------- evaluation
+
+
+class SingleNeRF(ParameterSet):
+    """One NeRF MLP (coarse and fine are two instances). See the module docstring."""
+
+    def __init__(self, config: FieldConfig = FieldConfig(), seed: int = 0):
+        self.config = config
+        self._parameters: dict = {}
+        self.from_numpy(initial_parameters(config, seed))
+
+    def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
+        """See :func:`parameter_shapes`."""
+        return parameter_shapes(self.config)
 
     def _affine(self, name: str, inputs, extra_inputs=None):
-        """W @ inputs + b, or W @ concat(inputs, extra_inputs) + b with W split by columns."""
-        weight = self._parameters[f"{name}.weight"]
-        bias = self._parameters[f"{name}.bias"]
-        if extra_inputs is None:
-            product = weight @ inputs
-        else:
-            split = inputs.shape[0]
-            product = weight[:, :split] @ inputs + weight[:, split:] @ extra_inputs
-        return product + dr.reshape(bias, (bias.shape[0], 1))
+        return affine(self._parameters, name, inputs, extra_inputs)
+
+    def evaluate(self, points, directions):
+        """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points (in [-1, 1] inside the
+        scene box) seen along (3, N) unit directions: encodes both, then :meth:`__call__`."""
+        return self(positional_encoding(points, self.config.position_frequencies),
+                    positional_encoding(directions, self.config.direction_frequencies))
+
+    def density_at(self, points):
+        """sigma (N,) at (3, N) box-normalised points (the colour head is skipped)."""
+        return self.density(positional_encoding(points, self.config.position_frequencies))
 
     def trunk(self, positions_encoded):
         """Last hidden layer of the position trunk.
@@ -205,15 +248,15 @@ class SingleNeRF:
             TensorXf (width, N), after the ReLU of trunk layer depth-1.
         """
         self._check_rows(positions_encoded, self.config.position_channels, "positions_encoded")
-        hidden = _relu(self._affine("trunk.0", positions_encoded))
+        hidden = relu(self._affine("trunk.0", positions_encoded))
         for layer in range(1, self.config.depth):
             skip = positions_encoded if layer - 1 == self.config.skip_layer else None
-            hidden = _relu(self._affine(f"trunk.{layer}", hidden, skip))
+            hidden = relu(self._affine(f"trunk.{layer}", hidden, skip))
         return hidden
 
     def _density_from_hidden(self, hidden):
         raw = self._affine("density", hidden)
-        activation = _relu if self.config.density_activation == "relu" else _softplus
+        activation = relu if self.config.density_activation == "relu" else softplus
         return dr.reshape(activation(raw), (raw.shape[1],))
 
     def density(self, positions_encoded):
@@ -240,8 +283,8 @@ class SingleNeRF:
         hidden = self.trunk(positions_encoded)
         sigma = self._density_from_hidden(hidden)
         feature = self._affine("feature", hidden)
-        view_hidden = _relu(self._affine("direction", feature, directions_encoded))
-        rgb = _sigmoid(self._affine("rgb", view_hidden))
+        view_hidden = relu(self._affine("direction", feature, directions_encoded))
+        rgb = sigmoid(self._affine("rgb", view_hidden))
         return sigma, rgb
 
     @staticmethod

@@ -3,8 +3,9 @@
 - PSNR = -10 log10(MSE) for images in [0, 1].
 - SSIM: scikit-image's ``structural_similarity`` (7x7 window, data range 1), averaged over
   colour channels; images smaller than the window use the largest odd window that fits.
-- Depth, on the ground-truth hit mask only (A = 1) and only where the prediction is finite
-  and positive: AbsRel = mean |p - g| / g, RMSE = sqrt(mean (p - g)^2), MAE = mean |p - g|.
+- Depth: :func:`depth_errors` forwards to :func:`mi_nerf.depth_eval.view_metrics` (AbsRel,
+  SqRel, RMSE, RMSE-log, MAE, delta accuracies, mask IoU on the ground-truth hit mask, with
+  NaN/inf/<= 0 depths counted and excluded); the formulas are in that module.
 """
 
 from __future__ import annotations
@@ -34,25 +35,18 @@ def ssim(prediction: np.ndarray, target: np.ndarray) -> float:
     return float(structural_similarity(prediction, target, channel_axis=-1, data_range=1.0, win_size=window))
 
 
-def depth_errors(prediction: np.ndarray, target: np.ndarray, target_mask: np.ndarray) -> dict:
-    """Basic depth errors of a predicted (H, W) depth against ground truth on its hit mask.
+def depth_errors(prediction: np.ndarray, target: np.ndarray, target_mask: np.ndarray,
+                 prediction_opacity: np.ndarray | None = None) -> dict:
+    """Depth metrics of a predicted (H, W) z-depth against ground truth on its hit mask.
 
-    Returns {'abs_rel', 'rmse', 'mae', 'valid_pixels', 'invalid_pixels'}, where invalid
-    pixels are mask pixels whose prediction is NaN, infinite or <= 0 (excluded, counted).
+    The full set of :func:`mi_nerf.depth_eval.view_metrics` (abs_rel, sq_rel, rmse, rmse_log,
+    mae, delta_1.01/1.05/1.25, mask_iou, and the counts valid_pixels, invalid_prediction,
+    invalid_ground_truth, ...). Without ``prediction_opacity`` mask_iou is NaN.
     """
-    mask = np.asarray(target_mask) > 0.5
-    prediction = np.asarray(prediction, np.float64)[mask]
-    target = np.asarray(target, np.float64)[mask]
-    valid = np.isfinite(prediction) & (prediction > 0)
-    prediction, target = prediction[valid], target[valid]
-    if prediction.size == 0:
-        return {"abs_rel": math.nan, "rmse": math.nan, "mae": math.nan, "valid_pixels": 0,
-                "invalid_pixels": int((~valid).sum())}
-    error = prediction - target
-    return {
-        "abs_rel": float(np.mean(np.abs(error) / target)),
-        "rmse": float(np.sqrt(np.mean(error**2))),
-        "mae": float(np.mean(np.abs(error))),
-        "valid_pixels": int(valid.sum()),
-        "invalid_pixels": int((~valid).sum()),
-    }
+    from mi_nerf import depth_eval
+
+    opacity = np.ones(np.shape(prediction), np.float32) if prediction_opacity is None else prediction_opacity
+    result = depth_eval.view_metrics(prediction, opacity, target, target_mask)
+    if prediction_opacity is None:
+        result["mask_iou"] = math.nan
+    return result

@@ -15,10 +15,12 @@ from typing import NamedTuple
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, render, sampling
+from mi_nerf import backend, culling, render, sampling
 from mi_nerf.config import TrainConfig
-from mi_nerf.encoding import encode_directions, encode_positions
-from mi_nerf.field import FieldConfig, SingleNeRF
+from mi_nerf.encoding import normalize_to_box
+from mi_nerf.field import FieldConfig, ParameterSet, SingleNeRF
+from mi_nerf.hash_field import HashFieldConfig, HashNeRF
+from mi_nerf.occupancy import OccupancyGrid
 from mi_nerf.rays import RayBatch
 
 
@@ -27,11 +29,26 @@ class ModelOutput(NamedTuple):
 
     coarse: render.RenderedRays
     fine: render.RenderedRays | None
+    coarse_samples: int = 0
+    """Samples the coarse field was evaluated at (after culling)."""
+    fine_samples: int = 0
+    """Samples the fine field was evaluated at (after culling)."""
 
     @property
     def final(self) -> render.RenderedRays:
         """The best estimate: the fine field's when there is one."""
         return self.fine if self.fine is not None else self.coarse
+
+
+def make_field(config: TrainConfig, seed: int):
+    """The field a TrainConfig asks for: a SingleNeRF MLP or a hash-grid field."""
+    if config.field == "hash":
+        return HashNeRF(HashFieldConfig(levels=config.hash_levels, table_size_log2=config.hash_table_log2,
+                                        base_resolution=config.hash_base_resolution,
+                                        finest_resolution=config.hash_finest_resolution,
+                                        hidden_width=config.width, colour_width=config.width,
+                                        direction_frequencies=config.direction_frequencies), seed)
+    return SingleNeRF(field_config(config), seed)
 
 
 def field_config(config: TrainConfig) -> FieldConfig:
@@ -54,11 +71,15 @@ class NeRFModel:
         self.box_min = [float(value) for value in box_min]
         self.box_max = [float(value) for value in box_max]
         self.near, self.far = float(near), float(far)
-        shape = field_config(config)
-        self.coarse = SingleNeRF(shape, seed=config.seed)
-        self.fine = SingleNeRF(shape, seed=config.seed + 1) if config.samples_fine > 0 else None
+        self.coarse = make_field(config, config.seed)
+        self.fine = make_field(config, config.seed + 1) if config.samples_fine > 0 else None
+        self.grid: OccupancyGrid | None = None
+        if config.grid_resolution > 0:
+            spacing = float(np.linalg.norm(np.subtract(self.box_max, self.box_min))) / config.samples_coarse
+            self.grid = OccupancyGrid(self.box_min, self.box_max, config.grid_resolution, spacing,
+                                      config.grid_threshold, config.grid_decay)
 
-    def fields(self) -> dict[str, SingleNeRF]:
+    def fields(self) -> dict[str, ParameterSet]:
         """Prefix -> field, e.g. {'coarse.': ..., 'fine.': ...}."""
         fields = {"coarse.": self.coarse}
         if self.fine is not None:
@@ -83,26 +104,56 @@ class NeRFModel:
         for prefix, field in self.fields().items():
             field.from_numpy({name[len(prefix):]: value for name, value in arrays.items() if name.startswith(prefix)})
 
-    def _evaluate(self, field: SingleNeRF, rays: RayBatch, edges) -> render.RenderedRays:
+    def density(self, points):
+        """Coarse-field density at (3, N) points in scene units: TensorXf (N,) (grid updates)."""
+        return self.coarse.density_at(normalize_to_box(points, self.box_min, self.box_max))
+
+    def _field_at(self, field, points, directions):
+        return field.evaluate(normalize_to_box(points, self.box_min, self.box_max), directions)
+
+    def _evaluate(self, field: ParameterSet, rays: RayBatch, edges, stop=None) -> tuple[render.RenderedRays, int]:
+        """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
+
+        Without a grid and without ``stop`` every sample is evaluated; otherwise only the
+        samples :meth:`_keep_mask` keeps, the others counting as empty space.
+        """
+        _, _, TensorXf, _ = backend.array_types()
         samples = edges.shape[1] - 1
-        points = sampling.sample_positions(rays.origins, rays.directions, sampling.interval_midpoints(edges))
-        positions = encode_positions(points, self.box_min, self.box_max, field.config.position_frequencies)
-        directions = encode_directions(sampling.sample_directions(rays.directions, samples),
-                                       field.config.direction_frequencies)
-        sigma, colour = field(positions, directions)
-        return render.composite_rays(sigma, colour, edges, rays.z_scale)
+        midpoints = sampling.interval_midpoints(edges)
+        points = sampling.sample_positions(rays.origins, rays.directions, midpoints)
+        directions = sampling.sample_directions(rays.directions, samples)
+        if self.grid is None and stop is None:
+            sigma, colour = self._field_at(field, points, directions)
+            return render.composite_rays(sigma, colour, edges, rays.z_scale), dr.width(midpoints.array)
+        keep = dr.detach(sampling.interval_lengths(edges).array) > 0
+        if self.grid is not None:
+            keep &= self.grid.query(points)
+        if stop is not None:
+            keep &= midpoints.array <= dr.repeat(stop, samples)
+        index, inverse, kept = culling.compact(keep)
+        if kept == 0:
+            sigma, colour = dr.zeros(TensorXf, (dr.width(keep),)), dr.zeros(TensorXf, (3, dr.width(keep)))
+        else:
+            sigma, colour = self._field_at(field, culling.select_columns(points, index),
+                                           culling.select_columns(directions, index))
+            sigma = culling.expand_columns(dr.reshape(TensorXf, sigma, (1, dr.width(index))), inverse, keep)
+            colour = culling.expand_columns(colour, inverse, keep)
+        return render.composite_rays(sigma, colour, edges, rays.z_scale), kept
 
     def __call__(self, rays: RayBatch, rng=None) -> ModelOutput:
         """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None."""
         t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
                                                  self.near, self.far)
         edges = sampling.stratified_edges(t_start, t_end, self.config.samples_coarse, rng)
-        coarse = self._evaluate(self.coarse, rays, edges)
+        coarse, coarse_count = self._evaluate(self.coarse, rays, edges)
         if self.fine is None:
-            return ModelOutput(coarse, None)
+            return ModelOutput(coarse, None, coarse_count, 0)
         fine_t = sampling.importance_samples(edges, coarse.weights, self.config.samples_fine, rng)
-        fine = self._evaluate(self.fine, rays, sampling.merge_sorted(edges, fine_t))
-        return ModelOutput(coarse, fine)
+        stop = None
+        if self.config.termination_threshold > 0:
+            stop = culling.stop_distance(edges, coarse.weights, self.config.termination_threshold)
+        fine, fine_count = self._evaluate(self.fine, rays, sampling.merge_sorted(edges, fine_t), stop)
+        return ModelOutput(coarse, fine, coarse_count, fine_count)
 
 
 def colour_mse(rendered: render.RenderedRays, target):

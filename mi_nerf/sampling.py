@@ -141,6 +141,8 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     Args:
         edges: TensorXf (R, S + 1), the intervals the weights belong to.
         weights: TensorXf (R, S), e.g. the coarse compositing weights (detached here).
+            Negative weights count as 0; a ray with a NaN or inf weight (or whose sum
+            overflows) is sampled as if all its weights were 0.
         sample_count: K >= 1.
         rng: ``drjit.rng(seed)`` generator or None (deterministic).
         padding: total mass of the added uniform density, >= 0.
@@ -164,6 +166,11 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     ray_length = dr.gather(Float, edge_values, ray * edge_count + interval_count) - first_edge
     uniform_share = dr.select(ray_length > 0, (upper_edge - lower_edge) / ray_length, 1.0 / interval_count)
     weight_sum = dr.repeat(dr.block_sum(weight_values, interval_count), interval_count)
+    # A NaN or inf weight (a diverged field) carries no information: such a ray is sampled
+    # like an empty one, uniformly in t (its sum is non-finite, also when it overflows).
+    finite = dr.isfinite(weight_sum)
+    weight_values = dr.select(finite, weight_values, 0.0)
+    weight_sum = dr.select(finite, weight_sum, 0.0)
     uniform_mass = padding + dr.maximum(EMPTY_RAY_WEIGHT - weight_sum, 0.0)
     mass = dr.fma(uniform_mass, uniform_share, weight_values)
     cumulative = dr.block_prefix_sum(mass, interval_count, exclusive=False)

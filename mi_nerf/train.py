@@ -76,6 +76,7 @@ class Trainer:
         self.optimizer.update(self.model.parameters())
         self.generator = np.random.default_rng(config.seed)
         self.step = 0
+        self.samples_per_ray = 0.0
 
     def _validation_split(self):
         if self.config.validate_every == 0:
@@ -96,9 +97,16 @@ class Trainer:
             arrays[f"adam_first/{name}"] = first.numpy()
             arrays[f"adam_second/{name}"] = second.numpy()
             arrays[f"adam_count/{name}"] = np.array(count.numpy(), dtype=np.uint32)
+        if self.model.grid is not None:
+            arrays["grid_density"] = self.model.grid.state()
         arrays["step"] = np.array(self.step)
         arrays["generator"] = np.array(json.dumps(self.generator.bit_generator.state))
         arrays["config"] = np.array(json.dumps(dataclasses.asdict(self.config)))
+        broken = [key for key, value in arrays.items()
+                  if key.startswith(("parameter/", "adam_")) and not np.all(np.isfinite(value))]
+        if broken:  # a NaN gradient can leave the parameters NaN while the loss still looked finite
+            raise UserError(f"training diverged: {broken[0]} is not finite at step {self.step}; the last good "
+                            f"checkpoint ({self.run / CHECKPOINT}) is kept. Try a lower learning_rate.")
         with files.atomic_path(self.run / CHECKPOINT) as temporary:
             with open(temporary, "wb") as handle:
                 np.savez(handle, **arrays)
@@ -106,14 +114,13 @@ class Trainer:
     def load_checkpoint(self, path: str | Path) -> None:
         """Restore the state written by :meth:`save_checkpoint`."""
         Float, UInt32, _, _ = backend.array_types()
-        try:
-            with np.load(path) as stored:
-                arrays = {key: stored[key] for key in stored.files}
-        except (OSError, ValueError) as error:
-            raise UserError(f"{path}: cannot read checkpoint ({files.first_line(error)})") from None
-        parameters = {key.split("/", 1)[1]: value for key, value in arrays.items() if key.startswith("parameter/")}
-        if set(parameters) != set(self.model.parameters()):
-            raise UserError(f"{path}: checkpoint parameters do not match this configuration")
+        arrays = read_checkpoint(path)
+        parameters = checkpoint_parameters(arrays, self.model, path)
+        needed = ["step", "generator"] + [f"adam_{kind}/{name}" for name in parameters
+                                          for kind in ("count", "first", "second")]
+        missing = [key for key in needed if key not in arrays]
+        if missing:
+            raise UserError(f"{path}: checkpoint is incomplete (no {missing[0]!r})")
         self.model.from_numpy(parameters)
         self.optimizer = dr.opt.Adam(lr=self.config.learning_rate)
         self.optimizer.update(self.model.parameters())
@@ -121,6 +128,8 @@ class Trainer:
             moments = (UInt32(arrays[f"adam_count/{name}"]), Float(arrays[f"adam_first/{name}"]),
                        Float(arrays[f"adam_second/{name}"]), None)
             self.optimizer.state[name] = (value, promoted, rate, moments)
+        if self.model.grid is not None and "grid_density" in arrays:
+            self.model.grid.load_state(arrays["grid_density"])
         self.step = int(arrays["step"])
         self.generator.bit_generator.state = json.loads(str(arrays["generator"]))
         self._truncate_metrics()
@@ -150,12 +159,24 @@ class Trainer:
         output = self.model(batch, rng=dr.rng(seed=config.seed * 1_000_003 + self.step))
         coarse_loss = colour_mse(output.coarse, batch.target)
         loss = coarse_loss if output.fine is None else coarse_loss + colour_mse(output.fine, batch.target)
-        dr.backward(loss)
+        # A batch whose samples were all culled (empty space) has a loss without gradient.
+        dr.backward(loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
         self.optimizer.set_learning_rate(learning_rate_at(config, self.step))
         self.optimizer.step()
         self.step += 1
         final_loss = coarse_loss if output.fine is None else colour_mse(output.fine, batch.target)
+        self.samples_per_ray = (output.coarse_samples + output.fine_samples) / config.rays_per_step
+        self._update_grid()
         return dr.detach(loss), dr.detach(final_loss)
+
+    def _update_grid(self) -> None:
+        """Refresh the occupancy grid every grid_update_every steps after the warm-up, with
+        jitter seeded by (seed, step) so a resumed run refreshes identically."""
+        config, grid = self.config, self.model.grid
+        if grid is None or self.step < config.grid_warmup or self.step % config.grid_update_every != 0:
+            return
+        self.model.load_parameters(self.optimizer)
+        grid.update(self.model.density, np.random.default_rng([config.seed, self.step]))
 
     def validate(self) -> dict:
         """Mean PSNR of the model on the kept val views (images composited on white)."""
@@ -180,6 +201,9 @@ class Trainer:
 
         config = self.config
         self.run.mkdir(parents=True, exist_ok=True)
+        for name in (CHECKPOINT, CONFIG, METRICS):  # temporaries of a writer that was killed mid-write
+            for stale in self.run.glob(f".{name}.*.tmp{Path(name).suffix}"):
+                stale.unlink(missing_ok=True)
         files.write_json(self.run / CONFIG, {"dataset": str(self.dataset.resolve()), **dataclasses.asdict(config)})
         log = open(self.run / METRICS, "a")
         last: dict = {}
@@ -188,18 +212,21 @@ class Trainer:
                        disable=not self.progress, dynamic_ncols=True) as progress:
             while self.step < config.iterations:
                 loss, final_loss = self.train_step()
+                dr.sync_thread()  # LLVM kernels run asynchronously: keep the progress bar honest
                 progress.update()
                 if self.step % config.log_every == 0 or self.step == config.iterations:
                     loss_value = float(loss.array[0])
                     self._check_finite(loss_value)
                     last = {"step": self.step, "loss": loss_value, "psnr": metrics.psnr_from_mse(float(final_loss.array[0])),
-                            "lr": learning_rate_at(config, self.step - 1),
+                            "lr": learning_rate_at(config, self.step - 1), "samples_per_ray": self.samples_per_ray,
                             "seconds": time.perf_counter() - start}
                     log.write(json.dumps(last) + "\n")
+                    log.flush()
                     progress.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{last['psnr']:.2f}")
                 if self.validation is not None and self.step % config.validate_every == 0:
                     result = self.validate()
                     log.write(json.dumps(result) + "\n")
+                    log.flush()
                     progress.set_postfix(loss=f"{last.get('loss', math.nan):.4f}", val_psnr=f"{result['val_psnr']:.2f}")
                 if self.step % config.checkpoint_every == 0 or self.step == config.iterations:
                     log.flush()
@@ -213,7 +240,9 @@ def open_run(run: str | Path):
     stored = files.read_json(run / CONFIG) if (run / CONFIG).exists() else None
     if stored is None or not (run / CHECKPOINT).exists():
         raise UserError(f"{run}: not a training run (needs {CONFIG} and {CHECKPOINT}); train one with mi-nerf train")
-    dataset = stored.pop("dataset")
+    dataset = stored.pop("dataset", None)
+    if not isinstance(dataset, str):
+        raise UserError(f"{run / CONFIG}: no 'dataset' path; is this a run folder written by mi-nerf train?")
     fields = {field.name for field in dataclasses.fields(TrainConfig)}
     return TrainConfig(**{key: value for key, value in stored.items() if key in fields}), Path(dataset)
 
@@ -223,6 +252,27 @@ def load_trained_model(run: str | Path) -> tuple[NeRFModel, TrainConfig, Path]:
     config, dataset = open_run(run)
     split = data.load_split(dataset, "train", with_depth=False)
     model = build_model(config, scene_bounds(dataset, split))
-    with np.load(Path(run) / CHECKPOINT) as stored:
-        model.from_numpy({key.split("/", 1)[1]: stored[key] for key in stored.files if key.startswith("parameter/")})
+    path = Path(run) / CHECKPOINT
+    stored = read_checkpoint(path)
+    model.from_numpy(checkpoint_parameters(stored, model, path))
+    if model.grid is not None and "grid_density" in stored:
+        model.grid.load_state(stored["grid_density"])
     return model, config, dataset
+
+
+def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of a checkpoint file, or a one-line UserError when it cannot be read."""
+    try:
+        with np.load(path) as stored:
+            return {key: stored[key] for key in stored.files}
+    except Exception as error:  # truncated or corrupt: EOFError, BadZipFile, ValueError, OSError, ...
+        raise UserError(f"{path}: cannot read checkpoint ({files.first_line(error)})") from None
+
+
+def checkpoint_parameters(arrays: dict, model: NeRFModel, path: str | Path) -> dict[str, np.ndarray]:
+    """The model's parameters from checkpoint ``arrays``, checking the names and shapes."""
+    parameters = {key.split("/", 1)[1]: value for key, value in arrays.items() if key.startswith("parameter/")}
+    expected = {name: tuple(value.shape) for name, value in model.parameters().items()}
+    if {name: tuple(value.shape) for name, value in parameters.items()} != expected:
+        raise UserError(f"{path}: checkpoint parameters do not match this configuration")
+    return parameters

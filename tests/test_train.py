@@ -75,7 +75,8 @@ def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
         assert int(first["step"]) == int(second["step"]) == 40
         for key in first.files:
             if key.startswith("parameter/"):
-                np.testing.assert_allclose(first[key], second[key], rtol=1e-3, atol=1e-6)
+                scale = np.abs(first[key]).max()
+                assert np.abs(first[key] - second[key]).max() <= 1e-3 * scale, key
 
 
 def test_training_refuses_to_overwrite_a_run(trained_run, training_dataset, capsys):

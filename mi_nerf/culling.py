@@ -1,0 +1,100 @@
+"""Evaluate the field only at the samples that matter, and put the results back in place.
+
+A boolean mask over the N = R x S samples of a batch says which to keep (occupied cells,
+rays not yet opaque). :func:`compact` turns it into the M kept indices (``dr.compress``,
+which synchronises once to learn M) and the inverse map; the field runs on (C, P)
+tensors (M padded to a few bucket sizes so kernels are compiled once), and :func:`expand_columns` gathers its outputs back to (C, N) with zeros at the
+removed samples, so compositing keeps its fixed (R, S) layout and a removed sample simply
+has zero density. Gathers are used in both directions, so gradients flow back through
+their scatter-add adjoints.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+
+from mi_nerf import backend
+
+
+BUCKETS_PER_OCTAVE = 4
+
+
+def bucket_size(count: int) -> int:
+    """The smallest size 2^(k / 4) (rounded up, k integer) that holds ``count``.
+
+    Dr.Jit's tensor operations bake their shapes into the compiled kernels, so a kept
+    count that changes every step would recompile the field's kernels every step (over a
+    second each on the CPU). Padding to these sizes bounds the distinct shapes to four per
+    doubling of the count, at most 19% wasted work.
+    Example: 100 -> 108 (= ceil(2^6.75)), 128 -> 128.
+    """
+    if count <= 1:
+        return count
+    exponent = math.ceil(math.log2(count) * BUCKETS_PER_OCTAVE - 1e-9)
+    return max(count, math.ceil(2.0 ** (exponent / BUCKETS_PER_OCTAVE)))
+
+
+def compact(mask):
+    """(index UInt32 (P), inverse UInt32 (N), M) for a Bool (N) mask with M True entries.
+
+    ``index`` lists the kept positions in increasing order, padded to P = bucket_size(M)
+    entries by repeating the last one (the padding's results are never read back);
+    ``inverse[j]`` is the position of sample j among the kept ones (meaningful only where
+    ``mask[j]``).
+    Example: mask (F, T, T, F) -> index (1, 2), inverse (0, 0, 1, 2), M = 2.
+    """
+    _, UInt32, _, _ = backend.array_types()
+    index = dr.compress(mask)
+    kept = dr.width(index)
+    inverse = dr.prefix_sum(UInt32(mask))  # exclusive scan
+    padded = bucket_size(kept)
+    if padded > kept:
+        last = dr.opaque(UInt32, kept - 1)
+        index = dr.gather(UInt32, index, dr.minimum(dr.arange(UInt32, padded), last))
+    return index, inverse, kept
+
+
+def select_columns(tensor, index):
+    """Columns ``index`` (UInt32 of width M) of a (C, N) tensor: TensorXf (C, M)."""
+    _, UInt32, TensorXf, _ = backend.array_types()
+    rows, columns = tensor.shape
+    kept = dr.width(index)
+    flat = dr.arange(UInt32, rows * kept)
+    # The kept count changes every step: an opaque value keeps it out of the kernel's code,
+    # so the kernel compiles once instead of at every step.
+    kept_opaque = dr.opaque(UInt32, kept)
+    row = flat // kept_opaque
+    source = row * columns + dr.gather(UInt32, index, flat - row * kept_opaque)
+    return TensorXf(dr.gather(type(tensor.array), tensor.array, source), (rows, kept))
+
+
+def expand_columns(values, inverse, mask):
+    """Put (C, M) ``values`` back at their N positions: TensorXf (C, N), 0 where not ``mask``."""
+    _, UInt32, TensorXf, _ = backend.array_types()
+    rows, kept = values.shape  # kept may include padding columns, which are never read
+    count = dr.width(mask)
+    flat = dr.arange(UInt32, rows * count)
+    row = flat // count
+    column = flat - row * count
+    active = dr.gather(type(mask), mask, column)
+    source = row * dr.opaque(UInt32, kept) + dr.gather(UInt32, inverse, column, active)
+    return TensorXf(dr.gather(type(values.array), values.array, source, active), (rows, count))
+
+
+def stop_distance(edges, weights, threshold: float):
+    """Per ray, the far edge of the first interval after which transmittance is below
+    ``threshold``: Float (R), +inf for rays that never get that opaque.
+
+    Transmittance after interval i is T_(i+1) = 1 - sum_(j <= i) w_j.
+    Example: edges (0, 1, 2, 3), weights (0, 0.99999, 0) and threshold 1e-4 give 2.
+    """
+    Float, UInt32, _, _ = backend.array_types()
+    ray_count, interval_count = weights.shape
+    flat = dr.arange(UInt32, ray_count * interval_count)
+    ray = flat // interval_count
+    far_edge = dr.gather(Float, dr.detach(edges.array), flat + ray + 1)
+    remaining = 1.0 - dr.block_prefix_sum(dr.detach(weights.array), interval_count, exclusive=False)
+    candidate = dr.select(remaining < threshold, far_edge, float("inf"))
+    return dr.block_reduce(dr.ReduceOp.Min, candidate, interval_count)

@@ -1,0 +1,113 @@
+"""An occupancy grid over the scene box (as in instant-ngp and nerfacc): skip empty space.
+
+The grid keeps, per cell of a G x G x G lattice over the box, a decayed running maximum of
+the field's density, refreshed every few training steps:
+
+    density_cell <- max(decay * density_cell, sigma(random point in the cell))
+
+and a cell is *occupied* when its density exceeds the threshold
+
+    sigma_threshold = -ln(1 - alpha_threshold) / delta,
+
+i.e. when an interval of the typical sample spacing ``delta`` there would be more than
+``alpha_threshold`` opaque. Samples in unoccupied cells are removed before the MLP runs
+(their density counts as 0). Until ``warmup`` steps have passed every cell counts as
+occupied, so the grid first sees a field that has learnt something.
+
+A grid with ``alpha_threshold = 0`` and every cell occupied culls nothing, which the tests
+use as the reference.
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf import backend
+
+
+class OccupancyGrid:
+    """Occupancy of a G^3 lattice of cells over the box [box_min, box_max] (scene units).
+
+    Cell (i, j, k) covers box_min + ((i, j, k) + [0, 1)) * cell_size; its flat index is
+    (i * G + j) * G + k.
+    """
+
+    def __init__(self, box_min, box_max, resolution: int, delta: float, alpha_threshold: float = 0.01,
+                 decay: float = 0.95):
+        Float, _, _, _ = backend.array_types()
+        self.box_min = np.asarray(box_min, dtype=np.float64)
+        self.box_max = np.asarray(box_max, dtype=np.float64)
+        self.resolution = int(resolution)
+        self.decay = float(decay)
+        self.threshold = -math.log(1.0 - alpha_threshold) / delta
+        cells = self.resolution**3
+        self.density = dr.full(Float, math.inf, cells)  # unknown: occupied until measured
+        self.occupied = dr.full(dr.mask_t(Float), True, cells)
+
+    @property
+    def cell_count(self) -> int:
+        """G^3."""
+        return self.resolution**3
+
+    def occupied_fraction(self) -> float:
+        """Share of occupied cells (synchronises with the device)."""
+        return float(dr.count(self.occupied)[0]) / self.cell_count
+
+    def cell_points(self, generator: np.random.Generator | None):
+        """One point per cell, TensorXf (3, G^3) in scene units: uniform in the cell with a
+        generator, else the cell centre."""
+        _, _, TensorXf, _ = backend.array_types()
+        resolution = self.resolution
+        index = np.arange(self.cell_count)
+        lattice = np.stack([index // (resolution * resolution), (index // resolution) % resolution,
+                            index % resolution]).astype(np.float64)
+        offset = 0.5 if generator is None else generator.random(lattice.shape)
+        size = (self.box_max - self.box_min) / resolution
+        points = self.box_min[:, None] + (lattice + offset) * size[:, None]
+        return TensorXf(points.astype(np.float32))
+
+    def update(self, density_function, generator: np.random.Generator | None) -> None:
+        """Refresh every cell from ``density_function(points (3, N)) -> TensorXf (N,)``."""
+        Float, _, _, _ = backend.array_types()
+        with dr.suspend_grad():
+            sigma = Float(density_function(self.cell_points(generator)).array)
+        measured = dr.select(dr.isinf(self.density), sigma, dr.maximum(self.decay * self.density, sigma))
+        self.density = dr.select(dr.isfinite(measured), measured, 0.0)
+        self.occupied = self.density > self.threshold
+        dr.eval(self.density, self.occupied)
+
+    def cell_index(self, points):
+        """Flat cell index (UInt32 (N)) of (3, N) points in scene units, and whether each is in the box."""
+        Float, UInt32, _, Bool = backend.array_types()
+        resolution = self.resolution
+        count = points.shape[1]
+        inside = dr.full(Bool, True, count)
+        coordinates = []
+        for axis in range(3):
+            scale = resolution / float(self.box_max[axis] - self.box_min[axis])
+            row = dr.gather(Float, dr.detach(points.array), dr.arange(UInt32, count) + axis * count)
+            value = (row - float(self.box_min[axis])) * scale
+            inside &= (value >= 0) & (value < resolution)
+            coordinates.append(UInt32(dr.clip(value, 0, resolution - 1)))
+        return (coordinates[0] * resolution + coordinates[1]) * resolution + coordinates[2], inside
+
+    def query(self, points):
+        """Bool (N): the cells of (3, N) ``points`` are occupied (False outside the box)."""
+        index, inside = self.cell_index(points)
+        return dr.gather(type(inside), self.occupied, index, inside) & inside
+
+    def state(self) -> np.ndarray:
+        """The cell densities as float32 numpy (inf = not yet measured), for checkpoints."""
+        return np.asarray(self.density.numpy(), dtype=np.float32)
+
+    def load_state(self, density: np.ndarray) -> None:
+        """Restore :meth:`state`."""
+        Float, _, _, _ = backend.array_types()
+        if density.shape != (self.cell_count,):
+            raise ValueError(f"occupancy grid of {density.shape} cells, expected {self.cell_count}")
+        self.density = Float(density)
+        self.occupied = self.density > self.threshold
+        dr.eval(self.density, self.occupied)

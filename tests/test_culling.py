@@ -1,0 +1,172 @@
+"""Empty-space skipping: box clipping, the occupancy grid, culled evaluation, early stop."""
+
+import math
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from mi_nerf import backend, config, culling, render, sampling, train
+from mi_nerf.occupancy import OccupancyGrid
+from mi_nerf.rays import RayTable
+
+Float, UInt32, TensorXf, Bool = backend.array_types()
+Array3f = dr.llvm.ad.Array3f
+
+
+def test_compact_and_expand_round_trip():
+    mask = Bool([False, True, True, False, True])
+    index, inverse, kept = culling.compact(mask)
+    assert index.numpy().tolist() == [1, 2, 4, 4] and kept == 3  # padded to bucket_size(3) = 4
+    values = TensorXf(np.arange(10, dtype=np.float32).reshape(2, 5))
+    columns = culling.select_columns(values, index)
+    np.testing.assert_array_equal(columns.numpy(), [[1, 2, 4, 4], [6, 7, 9, 9]])
+    np.testing.assert_array_equal(culling.expand_columns(columns, inverse, mask).numpy(),
+                                  [[0, 1, 2, 0, 4], [0, 6, 7, 0, 9]])
+
+
+@pytest.mark.parametrize("count, size", [(0, 0), (1, 1), (2, 2), (3, 4), (100, 108), (128, 128), (129, 153)])
+def test_bucket_sizes_hold_the_count_with_bounded_padding(count, size):
+    assert culling.bucket_size(count) == size
+    assert size <= max(count, 1) * 2 ** 0.25 + 1
+
+
+def test_expand_columns_passes_gradients_to_kept_values_only():
+    mask = Bool([True, False, True])
+    _, inverse, _ = culling.compact(mask)
+    kept = TensorXf(np.array([[2.0, 3.0]], dtype=np.float32))
+    dr.enable_grad(kept)
+    full = culling.expand_columns(kept, inverse, mask)
+    dr.backward(dr.sum(full * TensorXf(np.array([[10.0, 20.0, 30.0]], dtype=np.float32)), axis=None))
+    np.testing.assert_array_equal(kept.grad.numpy(), [[10.0, 30.0]])
+
+
+def test_stop_distance_is_the_far_edge_where_the_ray_turns_opaque():
+    edges = TensorXf(np.array([[0, 1, 2, 3], [0, 1, 2, 3]], dtype=np.float32))
+    weights = TensorXf(np.array([[0.0, 0.99999, 0.0], [0.2, 0.2, 0.2]], dtype=np.float32))
+    stop = culling.stop_distance(edges, weights, 1e-4).numpy()
+    assert stop[0] == 2.0 and math.isinf(stop[1])
+
+
+def analytic_box_rays(count, seed):
+    """Rays from a sphere of radius 5 towards points inside the unit box [-1, 1]^3."""
+    generator = np.random.default_rng(seed)
+    targets = generator.uniform(-0.9, 0.9, (count, 3))
+    origins = generator.normal(size=(count, 3))
+    origins = 5.0 * origins / np.linalg.norm(origins, axis=1, keepdims=True)
+    directions = targets - origins
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    as_array = lambda values: Array3f(*(Float(column.astype(np.float32)) for column in values.T))
+    return as_array(origins), as_array(directions), origins, directions
+
+
+def box_density(edges, origins, directions, inside_density):
+    """Density inside_density in [-1, 1]^3, else 0, at the interval midpoints."""
+    points = sampling.sample_positions(origins, directions, sampling.interval_midpoints(edges)).numpy()
+    inside = np.all(np.abs(points) <= 1.0, axis=0)
+    return TensorXf(np.where(inside, inside_density, 0.0).astype(np.float32))
+
+
+def test_clipping_matches_unclipped_sampling_on_rays_that_hit_the_box():
+    origins, directions, origins_np, directions_np = analytic_box_rays(64, seed=1)
+    box = ([-1.0] * 3, [1.0] * 3)
+    start, end, hits = sampling.clip_to_box(origins, directions, *box, 0.0, 20.0)
+    assert np.all(hits.numpy())
+    chord = (end - start).numpy()
+    expected = 1.0 - np.exp(-0.7 * chord)
+    clipped = sampling.stratified_edges(start, end, 8)
+    unclipped = sampling.stratified_edges(Float(np.zeros(64, np.float32)), Float(np.full(64, 20.0, np.float32)), 4000)
+    for edges, tolerance in ((clipped, 1e-5), (unclipped, 5e-3)):
+        samples = edges.shape[1] - 1
+        colours = TensorXf(np.ones((3, 64 * samples), np.float32))
+        result = render.composite_rays(box_density(edges, origins, directions, 0.7), colours, edges)
+        np.testing.assert_allclose(result.opacity.numpy(), expected, atol=tolerance)
+
+
+def test_rays_that_miss_the_box_get_empty_segments_and_cost_nothing():
+    origins = Array3f(Float([0.0, 0.0]), Float([0.0, 0.0]), Float([5.0, 5.0]))
+    directions = Array3f(Float([0.0, 1.0]), Float([0.0, 0.0]), Float([-1.0, 0.0]))  # hit, miss
+    start, end, hits = sampling.clip_to_box(origins, directions, [-1] * 3, [1] * 3, 0.0, 20.0)
+    assert hits.numpy().tolist() == [True, False]
+    assert (end - start).numpy().tolist() == [2.0, 0.0]
+    lengths = sampling.interval_lengths(sampling.stratified_edges(start, end, 4)).numpy()
+    assert np.all(lengths[1] == 0.0) and index_count(lengths) == 4
+
+
+def index_count(lengths):
+    return culling.compact(Bool(lengths.ravel() > 0))[2]
+
+
+def test_grid_marks_cells_with_density_and_queries_them():
+    grid = OccupancyGrid([-1] * 3, [1] * 3, resolution=4, delta=0.1)
+    assert grid.occupied_fraction() == 1.0  # nothing measured yet: every cell counts
+    grid.update(lambda points: TensorXf(np.where(points.numpy()[0] > 0.5, 50.0, 0.0).astype(np.float32)), None)
+    assert grid.occupied_fraction() == pytest.approx(0.25)  # the cells with x in [0.5, 1]
+    points = TensorXf(np.array([[0.75, -0.75, 0.75, 3.0], [0, 0, 0.9, 0], [0, 0, -0.9, 0]], dtype=np.float32))
+    assert grid.query(points).numpy().tolist() == [True, False, True, False]
+    grid.update(lambda points: dr.zeros(TensorXf, (points.shape[1],)), None)
+    assert grid.occupied_fraction() == pytest.approx(0.25), "decayed maximum: 50 * 0.95 is still occupied"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny SingleNeRF trained briefly on a 24 px sphere dataset."""
+    from mi_nerf import generate
+
+    folder = tmp_path_factory.mktemp("culling")
+    generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, progress=False), folder / "data")
+    settings = config.resolve("tiny", None, ["iterations=120", "validate_every=0", "samples_coarse=32"])
+    trainer = train.Trainer(folder / "data", folder / "run", settings, progress=False)
+    trainer.fit()
+    trainer.model.load_parameters(trainer.optimizer)
+    return trainer
+
+
+def render_test_view(model, trainer):
+    table = RayTable(trainer.train_split)
+    indices = np.arange(24 * 24, dtype=np.uint32)
+    with dr.suspend_grad():
+        output = model(table.gather(indices))
+    return output.final.colour.numpy(), output.coarse_samples
+
+
+def test_conservative_grid_leaves_the_image_unchanged_and_skips_samples(trained):
+    model = trained.model
+    reference, all_samples = render_test_view(model, trained)
+    grid = OccupancyGrid(model.box_min, model.box_max, 32, delta=0.1, alpha_threshold=1e-4)
+    generator = np.random.default_rng(0)
+    for _ in range(4):
+        grid.update(model.density, generator)
+    model.grid = grid
+    try:
+        culled, kept = render_test_view(model, trained)
+    finally:
+        model.grid = None
+    assert kept < 0.5 * all_samples, f"the grid should skip most samples, kept {kept} of {all_samples}"
+    assert np.abs(culled - reference).max() < 0.02
+    assert np.abs(culled - reference).mean() < 1e-3
+
+
+def test_a_batch_with_every_sample_culled_is_finite_with_finite_gradients(trained):
+    model = trained.model
+    grid = OccupancyGrid(model.box_min, model.box_max, 4, delta=0.1)
+    grid.update(lambda points: dr.zeros(TensorXf, (points.shape[1],)), None)
+    assert grid.occupied_fraction() == 0.0
+    model.grid = grid
+    try:
+        table = RayTable(trained.train_split)
+        batch = table.gather(np.arange(64, dtype=np.uint32))
+        model.load_parameters(trained.optimizer)
+        output = model(batch, rng=dr.rng(seed=3))
+        loss = dr.mean(dr.square(output.final.colour - 0.5), axis=None)
+        dr.backward(loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)  # as train_step does
+    finally:
+        model.grid = None
+    assert output.coarse_samples == 0
+    np.testing.assert_array_equal(output.final.colour.numpy(), 1.0)
+    np.testing.assert_array_equal(output.final.opacity.numpy(), 0.0)
+    np.testing.assert_array_equal(output.final.z_depth.numpy(), 0.0)
+    for value in trained.optimizer.values():
+        gradient = value.grad.numpy()
+        assert np.all(np.isfinite(gradient)) and np.all(gradient == 0.0)
+        dr.clear_grad(value)
