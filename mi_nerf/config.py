@@ -79,6 +79,10 @@ class TrainConfig:
     termination_threshold: float = 0.0
     """Transmittance below which a ray counts as opaque: fine samples behind the point where
     the coarse pass reaches it are not evaluated (0 = off)."""
+    size_to_scene: bool = False
+    """Replace position_frequencies, samples_coarse, samples_fine (when > 0) and
+    hash_finest_resolution by the values mi_nerf.sizing derives from the scene box and the
+    pixel footprint (the finest detail the images can resolve)."""
     seed: int = 0
     """Seeds the initialisation, the pixel draws and the sample jitter."""
     log_every: int = 50
@@ -135,6 +139,10 @@ def _coerce(key: str, value, source: str):
 
 def _parse_text(key: str, text: str):
     expected = _field_types()[key]
+    if expected is bool:
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise UserError(f"--set {key}={text}: {key} must be true or false")
+        return text.lower() in ("true", "1", "yes")
     try:
         if expected is int:
             return int(text)

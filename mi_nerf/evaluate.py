@@ -34,6 +34,7 @@ def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: 
                 chunk: int) -> RenderedImage:
     """Render image ``view_index`` of ``table`` deterministically (no jitter)."""
     pixels = intrinsics.width * intrinsics.height
+    chunk = min(chunk, pixels)
     first = view_index * pixels
     parts = {"colour": [], "opacity": [], "z_depth": [], "distance": []}
     for start in range(0, pixels, chunk):
