@@ -179,14 +179,19 @@ def _run_train(arguments) -> None:
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
 
+def _add_run_arguments(command, out_help: str) -> None:
+    """The arguments of the commands that use a trained run: RUN, --split, --out, --chunk."""
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    command.add_argument("--split", default="test", choices=("train", "val", "test"))
+    command.add_argument("--out", help=out_help)
+    command.add_argument("--chunk", type=positive_int, help="rays per chunk (bounds memory)")
+
+
 def _add_render(commands, parent) -> None:
     command = commands.add_parser("render", parents=[parent], help="render a split with a trained model",
                                   description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = expected "
                                               "z-depth given a hit, A = accumulated opacity) for every view.")
-    command.add_argument("run", help="run folder written by mi-nerf train")
-    command.add_argument("--split", default="test", choices=("train", "val", "test"))
-    command.add_argument("--out", help="output folder (default RUN/SPLIT)")
-    command.add_argument("--chunk", type=positive_int, help="rays per chunk (bounds memory)")
+    _add_run_arguments(command, "output folder (default RUN/SPLIT)")
     command.set_defaults(handler=_run_render)
 
 
@@ -208,10 +213,7 @@ def _add_eval(commands, parent) -> None:
     command = commands.add_parser("eval", parents=[parent], help="score a trained model on a split",
                                   description="Render a split and write metrics.json: per-view and mean PSNR, "
                                               "SSIM and depth errors on the ground-truth hit mask.")
-    command.add_argument("run", help="run folder written by mi-nerf train")
-    command.add_argument("--split", default="test", choices=("train", "val", "test"))
-    command.add_argument("--out", help="output folder for images and metrics.json (default RUN/SPLIT)")
-    command.add_argument("--chunk", type=positive_int, help="rays per chunk (bounds memory)")
+    _add_run_arguments(command, "output folder for images and metrics.json (default RUN/SPLIT)")
     command.add_argument("--views", type=positive_int, help="score only the first N views")
     command.set_defaults(handler=_run_eval)
 

@@ -174,6 +174,8 @@ def resolve(preset: str | None = None, config_file: str | None = None, overrides
             table = tomllib.loads(path.read_text())
         except FileNotFoundError:
             raise UserError(f"{path}: config file not found") from None
+        except (OSError, UnicodeDecodeError) as error:
+            raise UserError(f"{path}: cannot read config file ({error.__class__.__name__})") from None
         except tomllib.TOMLDecodeError as error:
             raise UserError(f"{path}: not valid TOML ({error})") from None
         _apply(values, table, str(path))

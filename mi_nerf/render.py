@@ -107,9 +107,13 @@ def composite_colour(weights, colours, background=1.0):
     """
     _, _, TensorXf, _ = backend.array_types()
     ray_count, sample_count = weights.shape
-    weighted = _flat_colours(colours, weights.shape) * dr.tile(weights.array, 3)
+    # dr.concat, not dr.tile: the adjoint of dr.tile is a scatter-add whose order of atomic
+    # adds between threads varies, which made the density gradients, and so whole trainings,
+    # differ from run to run (by up to 6e-4 in the loss after 40 tiny steps); concat's
+    # adjoint is three slices.
+    weighted = _flat_colours(colours, weights.shape) * dr.concat([weights.array] * 3)
     summed = TensorXf(dr.block_sum(weighted, sample_count), (3, ray_count))
-    uncovered = TensorXf(dr.tile(1.0 - accumulated_opacity(weights), 3), (3, ray_count))
+    uncovered = TensorXf(dr.concat([1.0 - accumulated_opacity(weights)] * 3), (3, ray_count))
     return dr.fma(uncovered, background, summed)
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, data, files, metrics
+from mi_nerf import backend, data, files, metrics, sizing
 from mi_nerf.config import TrainConfig, learning_rate_at
 from mi_nerf.errors import UserError
 from mi_nerf.model import NeRFModel, colour_mse
@@ -69,6 +69,10 @@ class Trainer:
         self.progress = progress
         self.train_split = data.load_split(self.dataset, "train", with_depth=False)
         self.bounds = scene_bounds(self.dataset, self.train_split)
+        if config.size_to_scene:
+            config = dataclasses.replace(config, **sizing.scene_sized_settings(
+                self.bounds.box, self.train_split.camera_to_world, self.train_split.intrinsics, config.samples_fine > 0))
+            self.config = config
         self.table = RayTable(self.train_split)
         self.validation = self._validation_split()
         self.model = build_model(config, self.bounds)
@@ -77,6 +81,7 @@ class Trainer:
         self.generator = np.random.default_rng(config.seed)
         self.step = 0
         self.samples_per_ray = 0.0
+        self.evaluated_samples = (0, 0)  # samples the coarse and fine fields ran on in the last step
 
     def _validation_split(self):
         if self.config.validate_every == 0:
@@ -110,6 +115,20 @@ class Trainer:
         with files.atomic_path(self.run / CHECKPOINT) as temporary:
             with open(temporary, "wb") as handle:
                 np.savez(handle, **arrays)
+
+    def initialise_from(self, path: str | Path) -> None:
+        """Start from another run's parameters (step 0, fresh Adam and schedule).
+
+        A SingleNeRF checkpoint loaded into a DoubleNeRF is copied into both the coarse and
+        the fine field (the reference pipeline's third stage).
+        """
+        arrays = read_checkpoint(path)
+        if self.model.fine is not None and not any(key.startswith("parameter/fine.") for key in arrays):
+            arrays.update({key.replace("parameter/coarse.", "parameter/fine.", 1): value
+                           for key, value in list(arrays.items()) if key.startswith("parameter/coarse.")})
+        self.model.from_numpy(checkpoint_parameters(arrays, self.model, path))
+        self.optimizer = dr.opt.Adam(lr=self.config.learning_rate)
+        self.optimizer.update(self.model.parameters())
 
     def load_checkpoint(self, path: str | Path) -> None:
         """Restore the state written by :meth:`save_checkpoint`."""
@@ -165,7 +184,8 @@ class Trainer:
         self.optimizer.step()
         self.step += 1
         final_loss = coarse_loss if output.fine is None else colour_mse(output.fine, batch.target)
-        self.samples_per_ray = (output.coarse_samples + output.fine_samples) / config.rays_per_step
+        self.evaluated_samples = (output.coarse_samples, output.fine_samples)
+        self.samples_per_ray = sum(self.evaluated_samples) / config.rays_per_step
         self._update_grid()
         return dr.detach(loss), dr.detach(final_loss)
 

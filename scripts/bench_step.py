@@ -4,8 +4,9 @@
 
 Runs ``--steps`` timed training steps (after 3 untimed warm-up steps that compile the
 kernels) on a dataset (default: a small generated `blocks` dataset in a temporary folder)
-and reports the median step time and samples per second, where samples = rays x
-(Nc + (Nc + Nf) if there is a fine field). ``mlp_fraction`` is the median time of the
+and reports the median step time and network samples per second, where samples are those
+the fields were evaluated at in a step: rays x (Nc + (Nc + Nf)) for a coarse + fine model
+without culling, fewer where an occupancy grid or box clipping removed some. ``mlp_fraction`` is the median time of the
 field's forward + backward pass on the same number of samples, alone, divided by the
 median step time. The last line printed is one JSON object.
 """
@@ -30,34 +31,33 @@ def timed(function, repeats: int) -> float:
     return statistics.median(durations)
 
 
-def mlp_time(trainer, samples: int, repeats: int) -> float:
-    """Median ms of forward + backward of the coarse (and fine) field on their sample counts."""
+def mlp_time(trainer, repeats: int) -> float:
+    """Median ms of forward + backward of the coarse (and fine) field alone, on as many
+    random samples as the last step evaluated in each."""
     import drjit as dr
     import numpy as np
 
     from mi_nerf import backend
 
     _, _, TensorXf, _ = backend.array_types()
-    config = trainer.config
-    rays = config.rays_per_step
-    counts = [rays * config.samples_coarse] + ([rays * (config.samples_coarse + config.samples_fine)]
-                                                 if config.samples_fine else [])
+    counts = [count for count in trainer.evaluated_samples if count > 0]
     generator = np.random.default_rng(0)
     inputs = []
     for field, count in zip(trainer.model.fields().values(), counts):
-        positions = TensorXf(generator.uniform(-1, 1, (field.config.position_channels, count)).astype(np.float32))
-        directions = TensorXf(generator.uniform(-1, 1, (field.config.direction_channels, count)).astype(np.float32))
-        inputs.append((field, positions, directions))
+        points = TensorXf(generator.uniform(-1, 1, (3, count)).astype(np.float32))
+        directions = generator.normal(size=(3, count))
+        directions = TensorXf((directions / np.linalg.norm(directions, axis=0)).astype(np.float32))
+        inputs.append((field, points, directions))
 
     def step():
         trainer.model.load_parameters(trainer.optimizer)
         total = 0
-        for field, positions, directions in inputs:
-            sigma, colour = field(positions, directions)
+        for field, points, directions in inputs:
+            sigma, colour = field.evaluate(points, directions)
             total = total + dr.sum(sigma, axis=None) + dr.sum(colour, axis=None)
         dr.backward(total)
-        gradients = [value.grad for value in trainer.optimizer.values()]
-        dr.eval(gradients)
+        dr.eval([value.grad for value in trainer.optimizer.values()])
+        dr.sync_thread()
         for value in trainer.optimizer.values():
             dr.clear_grad(value)
 
@@ -98,9 +98,8 @@ def main() -> None:
         for _ in range(3):
             step()
         step_ms = timed(step, arguments.steps)
-        samples = config.rays_per_step * (config.samples_coarse + (config.samples_coarse + config.samples_fine
-                                                                   if config.samples_fine else 0))
-        network_ms = mlp_time(trainer, samples, max(3, arguments.steps // 2))
+        samples = sum(trainer.evaluated_samples)
+        network_ms = mlp_time(trainer, max(3, arguments.steps // 2))
     result = {
         "preset": arguments.preset,
         "overrides": arguments.set,

@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # The main job end to end on the built-in default: set up, generate the `blocks` dataset
-# (100 px), train the `cpu` preset (about ten minutes on 2 cores), render and score the
-# test views (images and depth against the exact ground truth), print a summary.
+# (200 px, 100/100/200 views), train the `fast` preset (hash grid + occupancy grid, about
+# five minutes on 2 cores), render and score all test views (images, and depth against the
+# exact ground truth), print a summary. PRESET=cpu trains the classic coarse + fine NeRF.
 # Re-running reuses the dataset and resumes (or skips) the finished training.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/scripts/setup.sh"
 cd "$root"
 scene="${SCENE:-blocks}"
-res="${RES:-100}"
-preset="${PRESET:-cpu}"
+res="${RES:-200}"
+preset="${PRESET:-fast}"
 data="data/${scene}${res}"
 run="runs/${scene}${res}-${preset}"
 cli=.venv/bin/mi-nerf
@@ -24,5 +25,5 @@ if [ -f "$run/checkpoint.npz" ]; then
 else
     "$cli" train "$data" --out "$run" --preset "$preset"
 fi
-"$cli" eval "$run" --split test --views "${TEST_VIEWS:-20}"
+"$cli" eval "$run" --split test ${TEST_VIEWS:+--views "$TEST_VIEWS"}
 echo "demo: dataset in $data, run in $run, test renders and metrics.json in $run/test"

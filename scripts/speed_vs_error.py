@@ -12,7 +12,9 @@ render time per image. Written to REPORT_DIR: ``results.json`` (every evaluation
 Pareto plots ``error_vs_training_time.png`` and ``error_vs_render_time.png``.
 
 Variants are named presets with overrides (VARIANTS below); ``--variants`` picks some, and
-``--set`` applies to all. All variants run in one process, one after another, on the same
+``--set`` applies to all. Each variant's exponential learning-rate schedule is stretched
+over the steps its time budget allows (re-estimated every 50 steps), so a faster variant
+does not decay its learning rate early. All variants run in one process, one after another, on the same
 machine, so their times compare.
 """
 
@@ -56,6 +58,22 @@ def evaluate_views(trainer, split, table, chunk: int) -> dict:
             "render_seconds": float(np.median(seconds))}
 
 
+def fit_schedule(trainer, remaining_seconds: float, recent_durations: list[float]) -> None:
+    """Stretch the learning-rate schedule over the steps the remaining time allows.
+
+    A preset's schedule is written for its own step count; under a time budget a faster
+    variant takes more steps and would otherwise decay its learning rate too early. The
+    expected total is the steps so far plus the remaining time over the median recent step
+    time; 'step_size' (exponential) or 'iterations' scale with it.
+    """
+    import dataclasses
+    import statistics
+
+    expected = trainer.step + int(remaining_seconds / statistics.median(recent_durations))
+    changes = {"step_size": max(expected, 1)} if trainer.config.schedule == "exponential" else {}
+    trainer.config = dataclasses.replace(trainer.config, **changes)
+
+
 def run_variant(name: str, preset: str, overrides: list[str], arguments, out: Path) -> dict:
     """Train one variant for the time budget, evaluating at the requested times."""
     import drjit as dr
@@ -71,14 +89,17 @@ def run_variant(name: str, preset: str, overrides: list[str], arguments, out: Pa
     table = RayTable(split)
     budget = 60.0 * arguments.minutes
     eval_at = sorted(60.0 * float(value) for value in arguments.eval_at.split(","))
-    trained, points, samples = 0.0, [], []
+    trained, points, samples, durations = 0.0, [], [], []
     while eval_at:
         start = time.perf_counter()
         loss, _ = trainer.train_step()
         dr.eval(loss)
         dr.sync_thread()
-        trained += time.perf_counter() - start
+        durations.append(time.perf_counter() - start)
+        trained += durations[-1]
         samples.append(trainer.samples_per_ray)
+        if trainer.step % 50 == 0:
+            fit_schedule(trainer, budget - trained, durations[-50:])
         if trained >= eval_at[0] or trained >= budget:
             eval_at.pop(0)
             point = {"variant": name, "step": trainer.step, "train_seconds": trained,
