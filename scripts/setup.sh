@@ -35,6 +35,6 @@ fi
 stamp=.venv/.mi_nerf-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     echo "setup: installing mi_nerf and its dependencies into .venv"
-    .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+    .venv/bin/python -m pip install -qq --disable-pip-version-check -e ".[test]"
     touch "$stamp"
 fi
