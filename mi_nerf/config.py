@@ -79,6 +79,11 @@ class TrainConfig:
     termination_threshold: float = 0.0
     """Transmittance below which a ray counts as opaque: fine samples behind the point where
     the coarse pass reaches it are not evaluated (0 = off)."""
+    deterministic: bool = False
+    """Bitwise-reproducible training of the 'nerf' field with the same seed on one backend
+    (MLP biases added by a matrix product, mi_nerf.field.affine; a few percent slower).
+    The 'hash' field's table gradient is an atomic scatter-add and stays reproducible only
+    to rounding."""
     size_to_scene: bool = False
     """Replace position_frequencies, samples_coarse, samples_fine (when > 0) and
     hash_finest_resolution by the values mi_nerf.sizing derives from the scene box and the

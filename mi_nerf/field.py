@@ -55,6 +55,8 @@ class FieldConfig:
     """Octaves L of the encoding of view directions (0: the raw unit vector)."""
     density_activation: str = "relu"
     """'relu' (NeRF) or 'softplus' (smooth, never has a dead zero-gradient region)."""
+    deterministic: bool = False
+    """Add biases as a matrix product so gradients are bitwise reproducible (see :func:`affine`)."""
     density_bias: float = 0.1
     """Initial bias of the density output before its activation, in 1 / scene unit; a
     small positive value keeps the ReLU of most samples alive at the start."""
@@ -141,20 +143,26 @@ def sigmoid(values):
     return dr.fma(dr.tanh(0.5 * values), 0.5, 0.5)
 
 
-def affine(parameters: Mapping, name: str, inputs, extra_inputs=None):
+def affine(parameters: Mapping, name: str, inputs, extra_inputs=None, deterministic: bool = False):
     """W @ inputs + b with W = parameters[name + '.weight'] (out, in), b = ...'.bias' (out,).
 
     With ``extra_inputs`` it computes W @ concat(inputs, extra_inputs) + b with W split by
     columns, which is the same affine map without materialising the (in, N) concatenation.
+    The bias is broadcast over the N columns; its gradient then sums N contributions per
+    entry with atomic adds, whose order varies between threads. ``deterministic`` adds it as
+    the product b @ ones(1, N) instead, whose gradient is a matrix product: bitwise
+    reproducible, a few percent slower.
     """
     weight = parameters[f"{name}.weight"]
-    bias = parameters[f"{name}.bias"]
+    bias = dr.reshape(parameters[f"{name}.bias"], (weight.shape[0], 1))
     if extra_inputs is None:
         product = weight @ inputs
     else:
         split = inputs.shape[0]
         product = weight[:, :split] @ inputs + weight[:, split:] @ extra_inputs
-    return product + dr.reshape(bias, (bias.shape[0], 1))
+    if deterministic:
+        return product + bias @ dr.ones(type(product), (1, product.shape[1]))
+    return product + bias
 
 
 def uniform_weights(shape: tuple[int, ...], gain: float, generator: np.random.Generator) -> np.ndarray:
@@ -226,7 +234,7 @@ class SingleNeRF(ParameterSet):
         return parameter_shapes(self.config)
 
     def _affine(self, name: str, inputs, extra_inputs=None):
-        return affine(self._parameters, name, inputs, extra_inputs)
+        return affine(self._parameters, name, inputs, extra_inputs, self.config.deterministic)
 
     def evaluate(self, points, directions):
         """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points (in [-1, 1] inside the

@@ -57,7 +57,7 @@ def field_config(config: TrainConfig) -> FieldConfig:
                        direction_width=config.direction_width,
                        position_frequencies=config.position_frequencies,
                        direction_frequencies=config.direction_frequencies,
-                       density_activation=config.density_activation)
+                       density_activation=config.density_activation, deterministic=config.deterministic)
 
 
 class NeRFModel:

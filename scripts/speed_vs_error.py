@@ -29,7 +29,10 @@ from pathlib import Path
 VARIANTS = {
     "classic": ("cpu", []),
     "classic+grid": ("cpu", ["grid_resolution=64", "grid_warmup=200", "termination_threshold=1e-4"]),
+    "classic+grid+sized": ("cpu", ["grid_resolution=64", "grid_warmup=200", "termination_threshold=1e-4",
+                                   "size_to_scene=true"]),
     "fast": ("fast", []),
+    "fast+sized": ("fast", ["size_to_scene=true"]),
     "classic-single": ("cpu", ["samples_fine=0", "samples_coarse=96"]),
     "classic-no-encoding": ("cpu", ["position_frequencies=0", "direction_frequencies=0"]),
     "classic-narrow": ("cpu", ["width=64", "direction_width=32"]),

@@ -407,6 +407,17 @@ def test_the_same_seed_gives_the_same_losses(small_dataset, tmp_path):
     assert not np.allclose(other_seed, first, rtol=1e-3), "the seed must matter"
 
 
+def test_deterministic_training_gives_bitwise_identical_losses(small_dataset, tmp_path):
+    settings = ["samples_fine=8", "deterministic=true"]
+    first = _train_losses(small_dataset, tmp_path / "a", settings)
+    second = _train_losses(small_dataset, tmp_path / "b", settings)
+    assert second == first
+    with np.load(tmp_path / "a" / train.CHECKPOINT) as one, np.load(tmp_path / "b" / train.CHECKPOINT) as two:
+        for key in one.files:
+            if key.startswith("parameter/"):
+                np.testing.assert_array_equal(one[key], two[key], err_msg=key)
+
+
 def test_compositing_gradients_are_bitwise_reproducible():
     # 4096 rays x 96 samples: large enough to be split between threads. The colour is
     # composited without dr.tile, whose scatter-add adjoint summed in a varying order.
