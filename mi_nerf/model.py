@@ -4,6 +4,11 @@
          -> (if Nf > 0) Nf importance samples from the coarse weights, merged with the
             coarse edges into Nc + Nf intervals -> fine field -> composite
 
+With an occupancy grid (``grid_resolution > 0``) samples in empty cells are removed
+before a field runs, and with ``termination_threshold > 0`` the fine field skips samples
+behind the point where the coarse pass's transmittance fell below the threshold.
+The fields are SingleNeRF MLPs (``field = 'nerf'``) or hash-grid fields (``'hash'``).
+
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0``
 its DoubleNeRF, trained with loss = MSE(coarse) + MSE(fine).
 """
@@ -61,7 +66,7 @@ def field_config(config: TrainConfig) -> FieldConfig:
 
 
 class NeRFModel:
-    """Coarse (+ fine) SingleNeRF fields over a scene box, with near/far limits.
+    """Coarse (+ fine) fields over a scene box, with near/far limits and an optional grid.
 
     box_min, box_max: the scene's bounding box (scene units); near, far: the range of t.
     """
@@ -114,8 +119,10 @@ class NeRFModel:
     def _evaluate(self, field: ParameterSet, rays: RayBatch, edges, stop=None) -> tuple[render.RenderedRays, int]:
         """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
 
-        Without a grid and without ``stop`` every sample is evaluated; otherwise only the
-        samples :meth:`_keep_mask` keeps, the others counting as empty space.
+        Without a grid and without ``stop`` every sample is evaluated. Otherwise only the
+        samples of non-empty intervals in occupied grid cells (with a grid) whose midpoint
+        lies before the ray's ``stop`` distance (Float (R), early termination) are; the
+        others count as empty space (density 0).
         """
         _, _, TensorXf, _ = backend.array_types()
         samples = edges.shape[1] - 1
