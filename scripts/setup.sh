@@ -8,9 +8,15 @@ cd "$root"
 
 have_llvm() {
     if [ -n "${DRJIT_LIBLLVM_PATH:-}" ] && [ -f "$DRJIT_LIBLLVM_PATH" ]; then return 0; fi
-    ls /usr/lib/*-linux-gnu/libLLVM*.so.1[7-9]* /usr/lib/*-linux-gnu/libLLVM*.so.[2-9][0-9]* \
-       /usr/lib/*-linux-gnu/libLLVM-1[7-9]*.so* /usr/lib/*-linux-gnu/libLLVM-[2-9][0-9]*.so* \
-       >/dev/null 2>&1
+    local path
+    for path in /usr/lib/*-linux-gnu/libLLVM*.so* /usr/lib/libLLVM*.so* /usr/lib64/libLLVM*.so* \
+                /usr/local/lib/libLLVM*.so* /usr/lib/llvm-*/lib/libLLVM*.so*; do
+        # libLLVM-19.so, libLLVM.so.19.1, libLLVM-17.0.6.so ... : the first number is the major version
+        local major
+        major="$(basename "$path" | grep -oE '[0-9]+' | head -n 1)"
+        if [ -f "$path" ] && [ -n "$major" ] && [ "$major" -ge 17 ]; then return 0; fi
+    done
+    return 1
 }
 
 if ! have_llvm; then
