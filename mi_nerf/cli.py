@@ -221,8 +221,7 @@ def _add_eval(commands, parent) -> None:
 def _run_eval(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import data, evaluate, files, train
-    from mi_nerf.rays import RayTable
+    from mi_nerf import data, evaluate, train
 
     model, config, dataset = train.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split)
@@ -230,11 +229,7 @@ def _run_eval(arguments) -> None:
         split = data.first_views(split, arguments.views)
     out = Path(arguments.out or Path(arguments.run) / arguments.split)
     output_folder(out)
-    table = RayTable(split)
-    views = [evaluate.score_view(image, split, table, index)
-             for index, image in evaluate.render_split(model, split, out, arguments.chunk or config.chunk)]
-    result = {"split": arguments.split, "mean": evaluate.summarise(views), "views": views}
-    files.write_json(out / "metrics.json", result)
+    result = evaluate.score_split(model, split, out, arguments.chunk or config.chunk)
     print(evaluate.format_summary(result))
     print(f"wrote {out / 'metrics.json'}")
 

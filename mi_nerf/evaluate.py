@@ -43,8 +43,8 @@ def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: 
         indices[count:] = first + start + count - 1  # pad: same kernel for every chunk
         with dr.suspend_grad():
             output = model(table.gather(indices), rng=None).final
-            colour = output.colour.numpy()
-            parts["colour"].append(colour[:, :count].T)
+            dr.eval(output.colour, output.opacity, output.z_depth, output.distance)  # one launch, not four
+            parts["colour"].append(output.colour.numpy()[:, :count].T)
             parts["opacity"].append(output.opacity.numpy()[:count])
             parts["z_depth"].append(output.z_depth.numpy()[:count])
             parts["distance"].append(output.distance.numpy()[:count])
@@ -54,13 +54,17 @@ def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: 
                            for key in ("opacity", "z_depth", "distance")))
 
 
-def render_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: int, progress: bool = True):
-    """Render every view of ``split`` into folder ``out``; yields (index, RenderedImage)."""
+def render_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: int, progress: bool = True,
+                 table: RayTable | None = None):
+    """Render every view of ``split`` into folder ``out``; yields (index, RenderedImage).
+
+    ``table``: the split's rays, when the caller already built them.
+    """
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    table = RayTable(split)
+    table = RayTable(split) if table is None else table
     for index in tqdm(range(len(split)), desc=f"render {split.name}", unit="view", disable=not progress):
         image = render_view(model, table, index, split.intrinsics, chunk)
         files.write_png(out / f"r_{index}.png", image.colour)
@@ -80,6 +84,19 @@ def score_view(image: RenderedImage, split: data.Split, table: RayTable, index: 
         scores.update(depth_eval.view_metrics(image.z_depth, image.opacity, split.depth[index],
                                               split.depth_mask[index]))
     return scores
+
+
+def score_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: int, progress: bool = True) -> dict:
+    """Render every view of ``split`` into ``out``, score it, and write ``out/metrics.json``.
+
+    Returns {"split", "mean": :func:`summarise` of the views, "views": per-view scores}.
+    """
+    table = RayTable(split)
+    views = [score_view(image, split, table, index)
+             for index, image in render_split(model, split, out, chunk, progress, table)]
+    result = {"split": split.name, "mean": summarise(views), "views": views}
+    files.write_json(Path(out) / "metrics.json", result)
+    return result
 
 
 def summarise(views: list[dict]) -> dict:

@@ -3,9 +3,8 @@
 - PSNR = -10 log10(MSE) for images in [0, 1].
 - SSIM: scikit-image's ``structural_similarity`` (7x7 window, data range 1), averaged over
   colour channels; images smaller than the window use the largest odd window that fits.
-- Depth: :func:`depth_errors` forwards to :func:`mi_nerf.depth_eval.view_metrics` (AbsRel,
-  SqRel, RMSE, RMSE-log, MAE, delta accuracies, mask IoU on the ground-truth hit mask, with
-  NaN/inf/<= 0 depths counted and excluded); the formulas are in that module.
+- Depth metrics (AbsRel, SqRel, RMSE, ..., mask IoU, invalid-pixel counts) live in
+  :func:`mi_nerf.depth_eval.view_metrics`.
 """
 
 from __future__ import annotations
@@ -33,20 +32,3 @@ def ssim(prediction: np.ndarray, target: np.ndarray) -> float:
     window = min(7, *prediction.shape[:2])
     window -= 1 - window % 2  # must be odd
     return float(structural_similarity(prediction, target, channel_axis=-1, data_range=1.0, win_size=window))
-
-
-def depth_errors(prediction: np.ndarray, target: np.ndarray, target_mask: np.ndarray,
-                 prediction_opacity: np.ndarray | None = None) -> dict:
-    """Depth metrics of a predicted (H, W) z-depth against ground truth on its hit mask.
-
-    The full set of :func:`mi_nerf.depth_eval.view_metrics` (abs_rel, sq_rel, rmse, rmse_log,
-    mae, delta_1.01/1.05/1.25, mask_iou, and the counts valid_pixels, invalid_prediction,
-    invalid_ground_truth, ...). Without ``prediction_opacity`` mask_iou is NaN.
-    """
-    from mi_nerf import depth_eval
-
-    opacity = np.ones(np.shape(prediction), np.float32) if prediction_opacity is None else prediction_opacity
-    result = depth_eval.view_metrics(prediction, opacity, target, target_mask)
-    if prediction_opacity is None:
-        result["mask_iou"] = math.nan
-    return result

@@ -44,6 +44,10 @@ class OccupancyGrid:
         self.decay = float(decay)
         self.threshold = -math.log(1.0 - alpha_threshold) / delta
         cells = self.resolution**3
+        index = np.arange(cells)
+        resolution = self.resolution
+        self._lattice = np.stack([index // (resolution * resolution), (index // resolution) % resolution,
+                                  index % resolution]).astype(np.float64)  # (3, G^3) cell coordinates
         self.density = dr.full(Float, math.inf, cells)  # unknown: occupied until measured
         self.occupied = dr.full(dr.mask_t(Float), True, cells)
 
@@ -60,13 +64,9 @@ class OccupancyGrid:
         """One point per cell, TensorXf (3, G^3) in scene units: uniform in the cell with a
         generator, else the cell centre."""
         _, _, TensorXf, _ = backend.array_types()
-        resolution = self.resolution
-        index = np.arange(self.cell_count)
-        lattice = np.stack([index // (resolution * resolution), (index // resolution) % resolution,
-                            index % resolution]).astype(np.float64)
-        offset = 0.5 if generator is None else generator.random(lattice.shape)
-        size = (self.box_max - self.box_min) / resolution
-        points = self.box_min[:, None] + (lattice + offset) * size[:, None]
+        offset = 0.5 if generator is None else generator.random(self._lattice.shape)
+        size = (self.box_max - self.box_min) / self.resolution
+        points = self.box_min[:, None] + (self._lattice + offset) * size[:, None]
         return TensorXf(points.astype(np.float32))
 
     def update(self, density_function, generator: np.random.Generator | None) -> None:

@@ -18,7 +18,6 @@ from pathlib import Path
 
 from mi_nerf import config as configuration
 from mi_nerf import data, evaluate, files, train
-from mi_nerf.rays import RayTable
 
 
 @dataclass(frozen=True)
@@ -72,13 +71,7 @@ def score(run: Path, dataset: Path, split_name: str = "val", views: int | None =
     split = data.load_split(dataset, split_name)
     if views:
         split = data.first_views(split, views)
-    table = RayTable(split)
-    out = run / split_name
-    scores = [evaluate.score_view(image, split, table, index)
-              for index, image in evaluate.render_split(model, split, out, config.chunk, progress=False)]
-    result = {"split": split_name, "mean": evaluate.summarise(scores), "views": scores}
-    files.write_json(out / "metrics.json", result)
-    return result
+    return evaluate.score_split(model, split, run / split_name, config.chunk, progress=False)
 
 
 def run(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (), views: int | None = None,

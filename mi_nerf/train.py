@@ -75,6 +75,7 @@ class Trainer:
             self.config = config
         self.table = RayTable(self.train_split)
         self.validation = self._validation_split()
+        self.validation_table = None if self.validation is None else RayTable(self.validation)
         self.model = build_model(config, self.bounds)
         self.optimizer = dr.opt.Adam(lr=config.learning_rate)
         self.optimizer.update(self.model.parameters())
@@ -203,7 +204,7 @@ class Trainer:
         from mi_nerf.evaluate import render_view
 
         self.model.load_parameters(self.optimizer)
-        table = RayTable(self.validation)
+        table = self.validation_table
         values = []
         for index in range(len(self.validation)):
             image = render_view(self.model, table, index, self.validation.intrinsics, self.config.chunk)

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from mi_nerf import cli, depth_eval, files, metrics
+from mi_nerf import cli, depth_eval, files
 
 METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou"]
 COUNTS = ["mask_pixels", "valid_pixels", "invalid_prediction", "invalid_ground_truth", "invalid_alpha"]
@@ -103,8 +103,6 @@ def test_mask_iou_of_half_overlap():
     result = depth_eval.view_metrics(g, predicted_hit, g, true_hit)
     assert result["mask_iou"] == pytest.approx(4 / 12)
     assert depth_eval.view_metrics(g, np.zeros((4, 4)), g, np.zeros((4, 4)))["mask_iou"] == 1.0
-    assert metrics.depth_errors(g, g, true_hit, predicted_hit)["mask_iou"] == pytest.approx(1 / 3)
-    assert math.isnan(metrics.depth_errors(g, g, true_hit)["mask_iou"])
 
 
 def test_mask_both_differs_from_gt(tmp_path, capsys):
