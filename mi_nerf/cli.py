@@ -245,9 +245,9 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _add_depth_eval(commands, parent) -> None:
+def _add_depth_eval(commands) -> None:
     command = commands.add_parser(
-        "depth-eval", parents=[parent], help="score predicted depth EXRs against ground truth",
+        "depth-eval", help="score predicted depth EXRs against ground truth",
         description="Depth metrics (AbsRel, SqRel, RMSE, RMSE-log, MAE, delta < 1.01/1.05/1.25, mask IoU) "
                     "of predicted r_{i}_depth.exr files against ground-truth ones, per view and mean. "
                     "NaN, inf and <= 0 depths in the mask are counted and excluded.")
@@ -262,7 +262,7 @@ def _add_depth_eval(commands, parent) -> None:
     command.add_argument("--no-plots", action="store_true", help="write no plots, even with --json")
     command.add_argument("--plot-max", type=_positive_float, default=0.1, metavar="X",
                          help="relative error at the top of the heat maps' colour scale (default 0.1 = 10%%)")
-    command.set_defaults(handler=_run_depth_eval)
+    command.set_defaults(handler=_run_depth_eval, backend=None)  # files only: Dr.Jit is not loaded
 
 
 def _run_depth_eval(arguments) -> None:
@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(commands, parent)
     _add_render(commands, parent)
     _add_eval(commands, parent)
-    _add_depth_eval(commands, parent)
+    _add_depth_eval(commands)
     return parser
 
 
@@ -303,9 +303,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     arguments = parser.parse_args(argv)
     try:
-        from mi_nerf import backend
+        if arguments.backend is not None:
+            from mi_nerf import backend
 
-        backend.use(arguments.backend)
+            backend.use(arguments.backend)
         arguments.handler(arguments)
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -123,7 +123,7 @@ PRESETS: dict[str, dict] = {
 PRESET_DESCRIPTIONS = {
     "seed-single": "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (GPU)",
     "seed-double": "the reference DoubleNeRF: 8x256, (Nc, Nf) = (96, 128), 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (GPU)",
-    "cpu": "a DoubleNeRF sized for 2 CPU cores: 4x128, (48, 48) samples, 1024 rays, about ten minutes at 100 px",
+    "cpu": "a DoubleNeRF sized for 2 CPU cores: 4x128, (32, 64) samples, 512 rays, about ten minutes",
     "fast": "hash grid (16 levels, 2^15 entries) + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid",
     "tiny": "a seconds-long SingleNeRF for tests",
 }

@@ -281,17 +281,6 @@ def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt")
     return Evaluation(report, pairs, histogram, below, above)
 
 
-def json_ready(value):
-    """``value`` with non-finite floats replaced by None (strict JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {key: json_ready(item) for key, item in value.items()}
-    if isinstance(value, list):
-        return [json_ready(item) for item in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 # --- the table ---------------------------------------------------------------------------------
 
 _COLUMNS = (("AbsRel", "abs_rel", "{:.4f}"), ("SqRel", "sq_rel", "{:.4f}"), ("RMSE", "rmse", "{:.4f}"),
@@ -443,5 +432,5 @@ def run(prediction, ground_truth, mask: str = "gt", json_path=None, plots=None, 
         write_plots(evaluation, plots, scale)
     if json_path is not None:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        files.write_json(json_path, json_ready(evaluation.report))
+        files.write_json(json_path, evaluation.report)
     return evaluation

@@ -1,18 +1,27 @@
-"""The reference report's staged pipeline (its Table 2), at the reference scale or a CPU scale.
+"""The reference report's staged pipeline (its Table 2) and its two ablations (its Table 3),
+at the reference scale or a CPU scale.
 
+Pipeline stages:
 1. SingleNeRF with foreground-weighted pixel sampling (non-background pixels twice as likely);
 2. the same model without it;
 3. the single model copied into both coarse and fine, trained as a DoubleNeRF;
 4. fine-tuning with more samples and a lower learning rate.
 
-Each stage is an ordinary training run in ``OUT/<stage>`` (config.json, metrics.jsonl,
-checkpoint.npz) that starts from the previous stage's parameters with a fresh Adam and
-schedule, and is scored on the val split (PSNR, SSIM, depth metrics) into
-``OUT/<stage>/val/metrics.json``. A finished stage is skipped when the pipeline is rerun.
+Ablations, each trained from scratch: a SingleNeRF without positional encoding for as many
+iterations as stages 1 + 2, and a DoubleNeRF for 5/7 of the pipeline's total iterations
+(the reference's 50k against 70k).
+
+Each stage or ablation is an ordinary training run in ``OUT/<name>`` (config.json,
+metrics.jsonl, checkpoint.npz) that starts from the previous stage's parameters (or from
+scratch) with a fresh Adam and schedule, and is scored on the val split (PSNR, SSIM, depth
+metrics) into ``OUT/<name>/val/metrics.json``. A finished, scored run is skipped when the
+pipeline is rerun; an interrupted one resumes from its checkpoint.
 """
 
 from __future__ import annotations
 
+import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,11 +31,21 @@ from mi_nerf import data, evaluate, files, train
 
 @dataclass(frozen=True)
 class Stage:
-    """One training stage: a folder name, what it does, and its config overrides."""
+    """One training run: a folder name, what it does, and its config overrides."""
 
     name: str
     description: str
     overrides: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Scale:
+    """The pipeline and ablations at one scale, on the preset's network."""
+
+    preset: str
+    step_size: int
+    stages: list[Stage]
+    ablations: list[Stage]
 
 
 def _stages(iterations, single_samples, double_samples, finetune_samples, rates, gammas) -> list[Stage]:
@@ -46,23 +65,41 @@ def _stages(iterations, single_samples, double_samples, finetune_samples, rates,
     ]
 
 
+def _ablations(iterations, single_samples, double_samples, rate, gamma) -> list[Stage]:
+    return [
+        Stage("no-encoding", "SingleNeRF without positional encoding",
+              (f"iterations={iterations[0]}", f"samples_coarse={single_samples}", "samples_fine=0",
+               "position_frequencies=0", "direction_frequencies=0", f"learning_rate={rate}", f"gamma={gamma}")),
+        Stage("double-scratch", "DoubleNeRF from scratch",
+              (f"iterations={iterations[1]}", f"samples_coarse={double_samples[0]}",
+               f"samples_fine={double_samples[1]}", f"learning_rate={rate}", f"gamma={gamma}")),
+    ]
+
+
 SCALES = {
-    # The reference's Table 2: 8 x 256, 4096 rays, StepLR every 1000 steps.
-    "seed": ("seed-single", _stages((10000, 10000, 20000, 30000), 256, (96, 128), (256, 96),
-                                    (5e-4, 5e-4, 1e-4, 1e-5), (0.9, 0.9, 0.9, 0.99))),
-    # The same structure (iterations 1 : 1 : 2 : 3, the same sample ratios and rates) on the
-    # `cpu` preset's network, StepLR every 100 steps.
-    "cpu": ("cpu", _stages((200, 200, 400, 600), 64, (24, 32), (64, 24),
-                           (2e-3, 2e-3, 4e-4, 4e-5), (0.9, 0.9, 0.9, 0.99))),
+    # The reference's Tables 2 and 3: 8 x 256, 4096 rays, StepLR every 1000 steps.
+    "seed": Scale("seed-single", 1000,
+                  _stages((10000, 10000, 20000, 30000), 256, (96, 128), (256, 96),
+                          (5e-4, 5e-4, 1e-4, 1e-5), (0.9, 0.9, 0.9, 0.99)),
+                  _ablations((20000, 50000), 256, (96, 128), 5e-4, 0.9)),
+    # The same structure (iterations 1 : 1 : 2 : 3, ablations 2 and 5, the same sample ratios
+    # and rates relative to the preset's) on the `cpu` preset's network, StepLR every 100 steps.
+    "cpu": Scale("cpu", 100,
+                 _stages((200, 200, 400, 600), 64, (24, 32), (64, 24), (2e-3, 2e-3, 4e-4, 4e-5), (0.9, 0.9, 0.9, 0.99)),
+                 _ablations((400, 1000), 64, (24, 32), 2e-3, 0.9)),
+    # Seconds-long, on the `tiny` preset's network: for tests and smoke runs.
+    "tiny": Scale("tiny", 10,
+                  _stages((4, 4, 8, 12), 16, (8, 8), (16, 8), (5e-3, 5e-3, 1e-3, 1e-4), (0.9, 0.9, 0.9, 0.99)),
+                  _ablations((8, 20), 16, (8, 8), 5e-3, 0.9)),
 }
 COMMON = ("schedule=step", "validate_every=0")
 
 
 def stage_config(scale: str, stage: Stage, extra: list[str]) -> configuration.TrainConfig:
-    """The resolved config of one stage at ``scale``."""
-    preset, _ = SCALES[scale]
-    step_size = "step_size=1000" if scale == "seed" else "step_size=100"
-    return configuration.resolve(preset, None, [*COMMON, step_size, *stage.overrides, *extra])
+    """The resolved config of one stage or ablation at ``scale``; ``extra`` overrides come last."""
+    chosen = SCALES[scale]
+    return configuration.resolve(chosen.preset, None,
+                                 [*COMMON, f"step_size={chosen.step_size}", *stage.overrides, *extra])
 
 
 def score(run: Path, dataset: Path, split_name: str = "val", views: int | None = None) -> dict:
@@ -74,23 +111,77 @@ def score(run: Path, dataset: Path, split_name: str = "val", views: int | None =
     return evaluate.score_split(model, split, run / split_name, config.chunk, progress=False)
 
 
+def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, previous: Path | None = None,
+              views: int | None = None, progress: bool = True) -> dict:
+    """Train one stage (resuming its own checkpoint, or starting from ``previous``'s parameters,
+    or from scratch), score it on the val split, and return the mean metrics with
+    ``iterations`` and ``train_seconds``. A stage already scored is only read back."""
+    if not (folder / "val" / "metrics.json").exists():
+        trainer = train.Trainer(dataset, folder, config, progress=progress)
+        if (folder / train.CHECKPOINT).exists():
+            trainer.load_checkpoint(folder / train.CHECKPOINT)
+        elif previous is not None:
+            trainer.initialise_from(previous / train.CHECKPOINT)
+        trainer.fit()
+        score(folder, dataset, "val", views)
+    mean = files.read_json(folder / "val" / "metrics.json")["mean"]
+    return {"iterations": config.iterations, "train_seconds": training_seconds(folder), **mean}
+
+
+def training_seconds(run: Path) -> float:
+    """The training time a run logged last (validation excluded), from its metrics.jsonl."""
+    lines = (run / train.METRICS).read_text().splitlines()
+    logged = [record["seconds"] for record in map(json.loads, lines) if "seconds" in record]
+    return logged[-1] if logged else 0.0
+
+
 def run(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (), views: int | None = None,
         progress: bool = True) -> list[dict]:
-    """Run (or finish) every stage; returns one summary dict per stage."""
+    """Run (or finish) every pipeline stage, each from the previous one; one summary dict per stage."""
     dataset, out = Path(dataset), Path(out)
     summaries, previous = [], None
-    for stage in SCALES[scale][1]:
-        folder = out / stage.name
-        config = stage_config(scale, stage, list(extra))
-        if not (folder / "val" / "metrics.json").exists():
-            trainer = train.Trainer(dataset, folder, config, progress=progress)
-            if (folder / train.CHECKPOINT).exists():
-                trainer.load_checkpoint(folder / train.CHECKPOINT)
-            elif previous is not None:
-                trainer.initialise_from(previous / train.CHECKPOINT)
-            trainer.fit()
-            score(folder, dataset, "val", views)
-        result = files.read_json(folder / "val" / "metrics.json")
-        summaries.append({"stage": stage.name, "description": stage.description, **result["mean"]})
-        previous = folder
+    for stage in SCALES[scale].stages:
+        summary = run_stage(dataset, out / stage.name, stage_config(scale, stage, list(extra)), previous, views,
+                            progress)
+        summaries.append({"stage": stage.name, "description": stage.description, **summary})
+        previous = out / stage.name
     return summaries
+
+
+def run_ablations(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (),
+                  views: int | None = None, progress: bool = True) -> list[dict]:
+    """Run (or finish) both ablations from scratch; one summary dict each."""
+    dataset, out = Path(dataset), Path(out)
+    return [{"stage": stage.name, "description": stage.description,
+             **run_stage(dataset, out / stage.name, stage_config(scale, stage, list(extra)), None, views, progress)}
+            for stage in SCALES[scale].ablations]
+
+
+def metric(summary: dict, key: str) -> float:
+    """A metric of a summary; NaN where it is missing or null (a view set without valid depth)."""
+    value = summary.get(key)
+    return math.nan if value is None else float(value)
+
+
+def markdown_table(pipeline_summaries: list[dict], ablation_summaries: list[dict] = ()) -> str:
+    """The reference's Table 4 layout: ablations, then each stage with its PSNR gain over the
+    previous stage; plus SSIM, depth AbsRel, delta < 1.01 and training minutes (cumulative
+    for the stages)."""
+    lines = ["| | model | iterations | training min | val PSNR | gain | SSIM | depth AbsRel | delta < 1.01 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def row(group, summary, iterations, minutes, gain):
+        return (f"| {group} | {summary['description']} | {iterations} | {minutes:.1f} | {summary['psnr']:.2f} | "
+                f"{gain} | {metric(summary, 'ssim'):.3f} | {100 * metric(summary, 'abs_rel'):.2f}% | "
+                f"{100 * metric(summary, 'delta_1.01'):.1f}% |")
+
+    for summary in ablation_summaries:
+        lines.append(row("ablation", summary, summary["iterations"], summary["train_seconds"] / 60, ""))
+    iterations, seconds, previous = 0, 0.0, None
+    for summary in pipeline_summaries:
+        iterations += summary["iterations"]
+        seconds += summary["train_seconds"]
+        gain = "" if previous is None else f"{summary['psnr'] - previous:+.2f}"
+        lines.append(row("pipeline", summary, iterations, seconds / 60, gain))
+        previous = summary["psnr"]
+    return "\n".join(lines)

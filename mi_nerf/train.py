@@ -3,7 +3,8 @@
 A run folder holds:
 - ``config.json``: the resolved TrainConfig and the dataset it trains on;
 - ``metrics.jsonl``: one JSON object a line, ``{"step", "loss", "psnr", "lr", "seconds"}``
-  every ``log_every`` steps and ``{"step", "val_psnr", ...}`` at each validation;
+  every ``log_every`` steps (``seconds``: training time so far, validation and checkpoint
+  writes excluded, carried across a resume) and ``{"step", "val_psnr", ...}`` at each validation;
 - ``checkpoint.npz``: parameters, Adam moments, the step and the pixel generator's state,
   written atomically every ``checkpoint_every`` steps and at the end.
 
@@ -81,6 +82,7 @@ class Trainer:
         self.optimizer.update(self.model.parameters())
         self.generator = np.random.default_rng(config.seed)
         self.step = 0
+        self.trained_seconds = 0.0  # time spent in train_step, summed over every fit of this run
         self.samples_per_ray = 0.0
         self.evaluated_samples = (0, 0)  # samples the coarse and fine fields ran on in the last step
 
@@ -106,6 +108,7 @@ class Trainer:
         if self.model.grid is not None:
             arrays["grid_density"] = self.model.grid.state()
         arrays["step"] = np.array(self.step)
+        arrays["trained_seconds"] = np.array(self.trained_seconds)
         arrays["generator"] = np.array(json.dumps(self.generator.bit_generator.state))
         arrays["config"] = np.array(json.dumps(dataclasses.asdict(self.config)))
         broken = [key for key, value in arrays.items()
@@ -151,6 +154,7 @@ class Trainer:
         if self.model.grid is not None and "grid_density" in arrays:
             self.model.grid.load_state(arrays["grid_density"])
         self.step = int(arrays["step"])
+        self.trained_seconds = float(arrays.get("trained_seconds", 0.0))
         self.generator.bit_generator.state = json.loads(str(arrays["generator"]))
         self._truncate_metrics()
 
@@ -228,19 +232,20 @@ class Trainer:
         files.write_json(self.run / CONFIG, {"dataset": str(self.dataset.resolve()), **dataclasses.asdict(config)})
         log = open(self.run / METRICS, "a")
         last: dict = {}
-        start = time.perf_counter()
         with log, tqdm(total=config.iterations, initial=self.step, desc="train", unit="step",
                        disable=not self.progress, dynamic_ncols=True) as progress:
             while self.step < config.iterations:
+                start = time.perf_counter()
                 loss, final_loss = self.train_step()
                 dr.sync_thread()  # LLVM kernels run asynchronously: keep the progress bar honest
+                self.trained_seconds += time.perf_counter() - start
                 progress.update()
                 if self.step % config.log_every == 0 or self.step == config.iterations:
                     loss_value = float(loss.array[0])
                     self._check_finite(loss_value)
                     last = {"step": self.step, "loss": loss_value, "psnr": metrics.psnr_from_mse(float(final_loss.array[0])),
                             "lr": learning_rate_at(config, self.step - 1), "samples_per_ray": self.samples_per_ray,
-                            "seconds": time.perf_counter() - start}
+                            "seconds": self.trained_seconds}
                     log.write(json.dumps(last) + "\n")
                     log.flush()
                     progress.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{last['psnr']:.2f}")

@@ -36,8 +36,10 @@ VARIANTS = {
     "classic-single": ("cpu", ["samples_fine=0", "samples_coarse=96"]),
     "classic-no-encoding": ("cpu", ["position_frequencies=0", "direction_frequencies=0"]),
     "classic-narrow": ("cpu", ["width=64", "direction_width=32"]),
+    "classic-wide": ("cpu", ["width=256", "direction_width=128"]),
     "classic-deep": ("cpu", ["depth=8", "skip_layer=4"]),
     "classic-few-samples": ("cpu", ["samples_coarse=16", "samples_fine=32"]),
+    "classic-many-samples": ("cpu", ["samples_coarse=64", "samples_fine=128"]),
     "fast-large-table": ("fast", ["hash_table_log2=17"]),
 }
 THRESHOLDS = (25.0, 28.0, 30.0)

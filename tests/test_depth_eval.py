@@ -228,3 +228,17 @@ def test_refusals_name_the_file_and_write_nothing(tmp_path, capsys):
     assert_refused(capsys, [tmp_path / "empty_a", gt], [tmp_path / "empty_a"], tmp_path)
     (tmp_path / "empty_b").mkdir()
     assert_refused(capsys, [tmp_path / "empty_b", gt], [tmp_path / "empty_b"], tmp_path)
+
+
+def test_depth_eval_does_not_load_drjit(tmp_path):
+    # Scoring depth files needs neither Dr.Jit nor libLLVM: it starts fast and runs anywhere.
+    import subprocess
+    import sys
+
+    write_depth(tmp_path / "p.exr", np.full((2, 2), 2.1), np.ones((2, 2)))
+    write_depth(tmp_path / "g.exr", np.full((2, 2), 2.0), np.ones((2, 2)))
+    script = ("import sys; from mi_nerf import cli; "
+              f"status = cli.main(['depth-eval', {str(tmp_path / 'p.exr')!r}, {str(tmp_path / 'g.exr')!r}]); "
+              "print('loaded drjit:', 'drjit' in sys.modules, 'status:', status)")
+    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert "loaded drjit: False status: 0" in completed.stdout, completed.stdout + completed.stderr

@@ -1,19 +1,40 @@
-"""The staged pipeline: stages chain, the single model is copied into coarse and fine."""
+"""The staged pipeline and its ablations: the reference's tables, stages chain, the single
+model is copied into coarse and fine."""
 
 import numpy as np
+import pytest
 
 from mi_nerf import config, pipeline, train
 
 
-def test_seed_scale_matches_the_reference_table():
-    stages = pipeline.SCALES["seed"][1]
-    resolved = [pipeline.stage_config("seed", stage, []) for stage in stages]
+def test_seed_scale_matches_the_reference_table_2():
+    resolved = [pipeline.stage_config("seed", stage, []) for stage in pipeline.SCALES["seed"].stages]
     assert [c.iterations for c in resolved] == [10000, 10000, 20000, 30000]
     assert [(c.samples_coarse, c.samples_fine) for c in resolved] == [(256, 0), (256, 0), (96, 128), (256, 96)]
     assert [c.learning_rate for c in resolved] == [5e-4, 5e-4, 1e-4, 1e-5]
     assert [c.gamma for c in resolved] == [0.9, 0.9, 0.9, 0.99]
     assert [c.foreground_weight for c in resolved] == [2.0, 1.0, 1.0, 1.0]
     assert all((c.depth, c.width, c.rays_per_step, c.step_size) == (8, 256, 4096, 1000) for c in resolved)
+    assert all((c.position_frequencies, c.direction_frequencies) == (10, 4) for c in resolved)
+
+
+def test_seed_scale_ablations_match_the_reference_table_3():
+    no_encoding, double = (pipeline.stage_config("seed", stage, []) for stage in pipeline.SCALES["seed"].ablations)
+    assert (no_encoding.iterations, no_encoding.samples_coarse, no_encoding.samples_fine) == (20000, 256, 0)
+    assert (no_encoding.position_frequencies, no_encoding.direction_frequencies) == (0, 0)
+    assert (double.iterations, double.samples_coarse, double.samples_fine) == (50000, 96, 128)
+    assert (double.position_frequencies, double.direction_frequencies) == (10, 4)
+    assert no_encoding.learning_rate == double.learning_rate == 5e-4
+
+
+def test_every_scale_keeps_the_reference_proportions():
+    for scale in pipeline.SCALES.values():
+        stages = [config.resolve(scale.preset, None, list(stage.overrides)) for stage in scale.stages]
+        ablations = [config.resolve(scale.preset, None, list(stage.overrides)) for stage in scale.ablations]
+        first = stages[0].iterations
+        assert [c.iterations / first for c in stages] == [1, 1, 2, 3]
+        assert [c.iterations / first for c in ablations] == [2, 5]
+        assert [c.learning_rate / stages[0].learning_rate for c in stages] == pytest.approx([1, 1, 0.2, 0.02])
 
 
 def test_single_model_is_copied_into_coarse_and_fine(sphere_dataset, tmp_path):
@@ -31,17 +52,23 @@ def test_single_model_is_copied_into_coarse_and_fine(sphere_dataset, tmp_path):
     assert copied.step == 0
 
 
-def test_cpu_pipeline_runs_every_stage_at_tiny_scale(sphere_dataset, tmp_path):
-    extra = ["depth=2", "width=16", "skip_layer=0", "direction_width=8", "rays_per_step=64", "position_frequencies=2"]
-    scale_stages = pipeline.SCALES["cpu"][1]
-    shortened = [pipeline.Stage(s.name, s.description, s.overrides + ("iterations=3",)) for s in scale_stages]
-    original = pipeline.SCALES["cpu"]
-    pipeline.SCALES["cpu"] = (original[0], shortened)
-    try:
-        summaries = pipeline.run(sphere_dataset, tmp_path / "pipeline", "cpu", extra, views=1, progress=False)
-    finally:
-        pipeline.SCALES["cpu"] = original
-    assert [s["stage"] for s in summaries] == [s.name for s in scale_stages]
-    assert all(np.isfinite(s["psnr"]) and "abs_rel" in s for s in summaries)
-    for stage in scale_stages:
-        assert (tmp_path / "pipeline" / stage.name / "val" / "metrics.json").exists()
+def test_tiny_pipeline_and_ablations_run_and_chain(sphere_dataset, tmp_path):
+    out = tmp_path / "pipeline"
+    summaries = pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False)
+    ablations = pipeline.run_ablations(sphere_dataset, out, "tiny", views=1, progress=False)
+    scale = pipeline.SCALES["tiny"]
+    assert [s["stage"] for s in summaries + ablations] == [s.name for s in scale.stages + scale.ablations]
+    assert all(np.isfinite(s["psnr"]) and "abs_rel" in s and s["train_seconds"] > 0 for s in summaries + ablations)
+    assert [s["iterations"] for s in summaries] == [4, 4, 8, 12]
+    # Stage 2 starts from stage 1's final parameters, not from a fresh initialisation.
+    first, second = np.load(out / "1-single-augmented" / train.CHECKPOINT), np.load(out / "2-single" / train.CHECKPOINT)
+    name = "parameter/coarse.trunk.0.weight"
+    change_within_stage = np.abs(second[name] - first[name]).max()
+    assert 0 < change_within_stage < 0.5 * np.abs(first[name]).max()
+    # The no-encoding ablation's first layer sees the raw 3-vector.
+    no_encoding = np.load(out / "no-encoding" / train.CHECKPOINT)
+    assert no_encoding[name].shape[1] == 3
+    # A rerun reads the scored stages back without training again.
+    before = (out / "4-finetune" / train.METRICS).read_text()
+    assert pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False) == summaries
+    assert (out / "4-finetune" / train.METRICS).read_text() == before

@@ -12,6 +12,7 @@ the step and keeps the last good checkpoint.
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -293,6 +294,20 @@ def small_dataset(tmp_path_factory):
 FAULT_SETTINGS = [*TINY, "--iters", "60", "--set", "checkpoint_every=10", "--set", "log_every=5"]
 
 
+def test_json_files_are_strict_json(tmp_path):
+    # A view set without valid depth pixels has NaN metrics; the files must still parse as
+    # strict JSON (no bare NaN), with null in their place.
+    from mi_nerf import files
+
+    files.write_json(tmp_path / "metrics.json", {"abs_rel": float("nan"), "values": [float("inf"), 1.5, (2.0, -math.inf)]})
+
+    def refuse(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+
+    parsed = json.loads((tmp_path / "metrics.json").read_text(), parse_constant=refuse)
+    assert parsed == {"abs_rel": None, "values": [None, 1.5, [2.0, None]]}
+
+
 def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_dataset, tmp_path, capsys):
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     process = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "train", str(small_dataset), "--out", str(killed),
@@ -416,6 +431,20 @@ def test_deterministic_training_gives_bitwise_identical_losses(small_dataset, tm
         for key in one.files:
             if key.startswith("parameter/"):
                 np.testing.assert_array_equal(one[key], two[key], err_msg=key)
+    # ... and so are the images rendered from the two runs (the forward pass is reproducible).
+    rendered = [_render_first_view(small_dataset, tmp_path / run) for run in ("a", "b")]
+    for key in ("colour", "opacity", "z_depth"):
+        assert np.any(getattr(rendered[0], key) != 0), key
+        np.testing.assert_array_equal(getattr(rendered[0], key), getattr(rendered[1], key), err_msg=key)
+
+
+def _render_first_view(dataset, run):
+    from mi_nerf import data, evaluate
+    from mi_nerf.rays import RayTable
+
+    model, settings, _ = train.load_trained_model(run)
+    split = data.load_split(dataset, "test")
+    return evaluate.render_view(model, RayTable(split), 0, split.intrinsics, settings.chunk)
 
 
 def test_compositing_gradients_are_bitwise_reproducible():

@@ -69,6 +69,8 @@ def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
     assert cli.main(["train", str(training_dataset), "--out", str(parts), "--resume", "--iters", "40"]) == 0
     uninterrupted, resumed = read_metrics(whole), read_metrics(parts)
     assert [r["step"] for r in resumed] == [r["step"] for r in uninterrupted] == list(range(5, 45, 5))
+    seconds = [r["seconds"] for r in resumed]  # training time carries on across the resume
+    assert all(later > earlier for earlier, later in zip(seconds, seconds[1:])), seconds
     # Multi-threaded float reductions on the LLVM backend vary in the last bits.
     np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
     with np.load(whole / train.CHECKPOINT) as first, np.load(parts / train.CHECKPOINT) as second:
