@@ -44,12 +44,15 @@ class SceneBounds:
     far: float
 
 
-def scene_bounds(root: str | Path, split: data.Split) -> SceneBounds:
+def scene_bounds(root: str | Path, split: data.Split | None = None) -> SceneBounds:
     """The dataset's box and near/far, or, without dataset.json, a box around the origin
-    of the size the cameras frame (radius = 0.6 x the smallest camera distance)."""
+    of the size the cameras frame (radius = 0.6 x the smallest camera distance) of
+    ``split`` (loaded from the train split when not given)."""
     info = data.read_info(root)
     if info is not None and "bounding_box" in info:
         return SceneBounds(np.asarray(info["bounding_box"], dtype=np.float64), float(info["near"]), float(info["far"]))
+    if split is None:
+        split = data.load_split(root, "train", with_depth=False)
     distances = np.linalg.norm(split.camera_to_world[:, :3, 3], axis=-1)
     half = 0.6 * float(distances.min()) / math.sqrt(3.0)
     return SceneBounds(np.array([[-half] * 3, [half] * 3]), 0.0, float(distances.max()) + 2.0 * half)
@@ -276,8 +279,7 @@ def open_run(run: str | Path):
 def load_trained_model(run: str | Path) -> tuple[NeRFModel, TrainConfig, Path]:
     """The trained model of a run folder (for rendering and evaluation)."""
     config, dataset = open_run(run)
-    split = data.load_split(dataset, "train", with_depth=False)
-    model = build_model(config, scene_bounds(dataset, split))
+    model = build_model(config, scene_bounds(dataset))  # the train images only without dataset.json
     path = Path(run) / CHECKPOINT
     stored = read_checkpoint(path)
     model.from_numpy(checkpoint_parameters(stored, model, path))

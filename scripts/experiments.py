@@ -9,8 +9,8 @@ four pipeline stages of :mod:`mi_nerf.pipeline`, each scored on the first ``--vi
 views. Runs live in ``REPORT_DIR/runs/<scene>/<stage>`` and a rerun skips what is finished.
 Written to REPORT_DIR:
 
-- ``report.md``: per scene, the results table (val PSNR with the gain of each stage, SSIM,
-  depth AbsRel, delta < 1.01, training minutes) and the figures; then the mean over scenes;
+- ``report.md``: the mean over scenes, then per scene the results table (val PSNR with the
+  gain of each stage, SSIM, depth AbsRel, delta < 1.01, training minutes) and the figures;
 - ``psnr_<scene>.png``: validation PSNR against cumulative iteration for the four stages
   (on the first val view, every ``--validate-every`` steps), the ablations dashed;
 - ``grid_<scene>.png``: for val view 0, one row per model: ground truth, prediction and
@@ -113,15 +113,16 @@ def plot_grid(scene: str, split, runs: Path, summaries: list[dict], path: Path, 
             axis.set_yticks([])
             if row is axes[0]:
                 axis.set_title(titles[column], fontsize=8)
-        row[0].set_ylabel(f"{summary['description']}\n{summary['psnr']:.2f} dB", fontsize=7)
+        row[0].set_ylabel(f"{summary['stage']}\n{summary['psnr']:.2f} dB", fontsize=8)
     figure.suptitle(f"{scene}, val view {index}", fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
 
-def plot_encoding(scene: str, split, runs: Path, without: dict, with_encoding: dict, path: Path) -> None:
-    """Two val views: ground truth, the SingleNeRF without encoding, and with it."""
+def plot_encoding(scene: str, split, runs: Path, without: dict, stages: list[dict], path: Path) -> None:
+    """Two val views: ground truth, the SingleNeRF without encoding, and with it after as many
+    iterations (the end of pipeline stage 2)."""
     import matplotlib.pyplot as plt
 
     from mi_nerf.rays import composite_on_white
@@ -130,14 +131,15 @@ def plot_encoding(scene: str, split, runs: Path, without: dict, with_encoding: d
     figure, axes = plt.subplots(len(views), 3, figsize=(7.5, 2.5 * len(views)), squeeze=False)
     for row, index in zip(axes, views):
         images = (composite_on_white(split.images[index]), load_prediction(runs / without["stage"], index)[0],
-                  load_prediction(runs / with_encoding["stage"], index)[0])
-        labels = ("ground truth", f"without encoding ({without['iterations']} it.)",
-                  f"with encoding ({with_encoding['iterations']} it.)")
+                  load_prediction(runs / stages[1]["stage"], index)[0])
+        labels = ("ground truth", f"without encoding ({without['iterations']} it.): {without['psnr']:.2f} dB",
+                  f"with, stages 1-2 ({stages[0]['iterations'] + stages[1]['iterations']} it.): "
+                  f"{stages[1]['psnr']:.2f} dB")
         for axis, image, label in zip(row, images, labels):
             axis.imshow(image)
             axis.set_xticks([])
             axis.set_yticks([])
-            axis.set_title(label, fontsize=8)
+            axis.set_title(label, fontsize=7)
     figure.suptitle(f"{scene}: positional encoding", fontsize=9)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
@@ -192,7 +194,7 @@ def main() -> None:
         split = data.first_views(data.load_split(dataset, "val"), 2)
         plot_curves(scene, runs, stages, ablations, out / f"psnr_{scene}.png")
         plot_grid(scene, split, runs, ablations + stages, out / f"grid_{scene}.png")
-        plot_encoding(scene, split, runs, ablations[0], stages[1], out / f"encoding_{scene}.png")
+        plot_encoding(scene, split, runs, ablations[0], stages, out / f"encoding_{scene}.png")
         results[scene] = {"dataset": str(dataset), "ablations": ablations, "stages": stages, "all": ablations + stages}
         sections.append(f"## {scene}\n\n{pipeline.markdown_table(stages, ablations)}\n\n"
                         f"![PSNR against iteration](psnr_{scene}.png)\n\n![images](grid_{scene}.png)\n\n"

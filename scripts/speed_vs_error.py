@@ -1,7 +1,7 @@
 """Speed against error: train several variants on one dataset, side by side, and score them.
 
     .venv/bin/python scripts/speed_vs_error.py DATA --out REPORT_DIR [--minutes 10] [--variants a,b,...]
-        [--eval-views 2] [--eval-at 1,2,4,6,8,10] [--set key=value ...]
+        [--eval-views 2] [--eval-at 1,2,4,6,8,10] [--set key=value ...] [--plot-only]
 
 Every variant trains for the same budget of training time (evaluation excluded) on DATA;
 at each time in ``--eval-at`` (minutes of training) it renders the first ``--eval-views``
@@ -10,6 +10,7 @@ render time per image. Written to REPORT_DIR: ``results.json`` (every evaluation
 ``results.md`` (the table: samples per ray evaluated, training minutes to reach 25 / 28 /
 30 dB, final PSNR, SSIM, AbsRel, render seconds per image), ``psnr_vs_time.png`` and the
 Pareto plots ``error_vs_training_time.png`` and ``error_vs_render_time.png``.
+``--plot-only`` rewrites the table and plots from an existing ``results.json``.
 
 Variants are named presets with overrides (VARIANTS below); ``--variants`` picks some, and
 ``--set`` applies to all. Each variant's exponential learning-rate schedule is stretched
@@ -144,8 +145,22 @@ def markdown_table(results: list[dict], arguments) -> str:
     return "\n".join(lines)
 
 
+def pareto_front(points: list[tuple[float, float]], lower_is_better: bool) -> list[tuple[float, float]]:
+    """The (cost, error) points that no other point beats on both: sorted by cost, each
+    strictly better in error than every cheaper one."""
+    sign = 1.0 if lower_is_better else -1.0
+    front, best = [], math.inf
+    for cost, value in sorted(points, key=lambda point: (point[0], sign * point[1])):  # the best of equal costs first
+        if sign * value < best:
+            front.append((cost, value))
+            best = sign * value
+    return front
+
+
 def plot(results: list[dict], out: Path) -> None:
-    """PSNR against training time, and the two Pareto plots of depth error."""
+    """PSNR against training time, and the Pareto plots of PSNR and depth error against
+    training time (every evaluation point of every variant, connected per variant) and
+    against render time (each variant's final model); the dashed black line is the front."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -164,21 +179,38 @@ def plot(results: list[dict], out: Path) -> None:
     plt.close(figure)
     for key, label, name in (("train_seconds", "training time (min)", "error_vs_training_time.png"),
                              ("render_seconds", "render time per image (s)", "error_vs_render_time.png")):
-        figure, axes = plt.subplots(1, 2, figsize=(9, 3.8))
-        for result in results:
-            last = result["points"][-1]
-            x = last[key] / (60 if key == "train_seconds" else 1)
-            axes[0].scatter(x, last["psnr"], label=result["variant"])
-            axes[1].scatter(x, 100 * last["abs_rel"], label=result["variant"])
-        axes[0].set_ylabel("test PSNR (dB, higher is better)")
-        axes[1].set_ylabel("depth AbsRel (%, lower is better)")
-        for axis in axes:
+        figure, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for axis, metric, scale, lower in ((axes[0], "psnr", 1, False), (axes[1], "abs_rel", 100, True)):
+            everything = []
+            for result in results:
+                points = result["points"] if key == "train_seconds" else result["points"][-1:]
+                xs = [p[key] / (60 if key == "train_seconds" else 1) for p in points]
+                ys = [scale * p[metric] for p in points]
+                axis.plot(xs, ys, marker="o", markersize=4, label=result["variant"])
+                everything += zip(xs, ys)
+            front = pareto_front(everything, lower)
+            axis.step([x for x, _ in front], [y for _, y in front], where="post", color="black", linestyle="--",
+                      linewidth=1, label="Pareto front")
             axis.set_xlabel(label)
             axis.grid(alpha=0.3)
+            if key == "render_seconds":
+                axis.set_xscale("log")
+        axes[0].set_ylabel("test PSNR (dB, higher is better)")
+        axes[1].set_ylabel("depth AbsRel (%, lower is better)")
         axes[1].legend(fontsize=7)
         figure.tight_layout()
         figure.savefig(out / name, dpi=110)
         plt.close(figure)
+
+
+def write_report(results: list[dict], arguments) -> None:
+    """results.md (the table) and the plots in the report folder."""
+    from mi_nerf import files
+
+    table = markdown_table(results, arguments)
+    files.write_text(Path(arguments.out) / "results.md", table + "\n")
+    plot(results, Path(arguments.out))
+    print(table)
 
 
 def main() -> None:
@@ -191,7 +223,14 @@ def main() -> None:
     parser.add_argument("--eval-at", default="1,2,4,6,8,10")
     parser.add_argument("--set", action="append", default=[])
     parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--plot-only", action="store_true",
+                        help="train nothing: rewrite the table and plots from REPORT_DIR/results.json")
     arguments = parser.parse_args()
+    if arguments.plot_only:
+        stored = json.loads((Path(arguments.out) / "results.json").read_text())
+        for key in ("minutes", "eval_views", "eval_at"):  # what the stored run used, where it says
+            setattr(arguments, key, stored.get(key, getattr(arguments, key)))
+        return write_report(stored["results"], arguments)
 
     from mi_nerf import backend, files
 
@@ -207,11 +246,9 @@ def main() -> None:
         preset, overrides = VARIANTS[name]
         results.append(run_variant(name, preset, overrides, arguments, out))
         files.write_json(out / "results.json", {"data": str(arguments.data), "minutes": arguments.minutes,
+                                                "eval_views": arguments.eval_views, "eval_at": arguments.eval_at,
                                                 "results": results})
-    table = markdown_table(results, arguments)
-    files.write_text(out / "results.md", table + "\n")
-    plot(results, out)
-    print(table)
+    write_report(results, arguments)
     if any(math.isnan(r["points"][-1]["psnr"]) for r in results):
         raise SystemExit("a variant produced NaN")
 

@@ -86,6 +86,26 @@ def test_nerf_synthetic_layout_without_depth_loads(dataset_copy):
     assert split.depth is None and data.read_info(dataset_copy) is None and len(split) == 3
 
 
+def test_a_run_on_a_dataset_without_dataset_json_reloads_with_the_same_bounds(dataset_copy, tmp_path):
+    from mi_nerf import config, train
+
+    (dataset_copy / "dataset.json").unlink()
+    trainer = train.Trainer(dataset_copy, tmp_path / "run", config.resolve("tiny", None, ["iterations=2"]),
+                            progress=False)
+    trainer.fit()
+    model, _, _ = train.load_trained_model(tmp_path / "run")
+    reloaded = train.scene_bounds(dataset_copy)  # derived from the train cameras, as in training
+    np.testing.assert_array_equal(reloaded.box, trainer.bounds.box)
+    assert (reloaded.near, reloaded.far) == (trainer.bounds.near, trainer.bounds.far)
+    from mi_nerf.evaluate import render_view
+    from mi_nerf.rays import RayTable
+
+    split = data.load_split(dataset_copy, "test")
+    trainer.model.load_parameters(trainer.optimizer)
+    images = [render_view(m, RayTable(split), 0, split.intrinsics, 1024) for m in (trainer.model, model)]
+    np.testing.assert_allclose(images[1].z_depth, images[0].z_depth, atol=1e-6)
+
+
 def test_transforms_json_with_explicit_intrinsics(dataset_copy):
     frames = []
     for name in data.SPLITS:

@@ -1,0 +1,52 @@
+"""scripts/speed_vs_error.py: the Pareto front by hand, and a seconds-long sweep end to end."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "speed_vs_error.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("speed_vs_error", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pareto_front_keeps_only_undominated_points():
+    module = load_script()
+    points = [(3.0, 0.5), (1.0, 2.0), (2.0, 1.0), (2.5, 1.5), (4.0, 0.5), (0.5, 3.0)]
+    assert module.pareto_front(points, lower_is_better=True) == [(0.5, 3.0), (1.0, 2.0), (2.0, 1.0), (3.0, 0.5)]
+    psnr = [(1.0, 20.0), (2.0, 19.0), (3.0, 25.0), (3.0, 24.0)]
+    assert module.pareto_front(psnr, lower_is_better=False) == [(1.0, 20.0), (3.0, 25.0)]
+    assert module.pareto_front([], lower_is_better=True) == []
+
+
+def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
+    out = tmp_path / "sweep"
+    command = [sys.executable, str(SCRIPT), str(sphere_dataset), "--out", str(out), "--variants", "classic,fast",
+               "--minutes", "0.05", "--eval-at", "0.02,0.05", "--eval-views", "1",
+               "--set", "rays_per_step=64", "--set", "width=16", "--set", "direction_width=8"]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    results = json.loads((out / "results.json").read_text())
+    assert [r["variant"] for r in results["results"]] == ["classic", "fast"]
+    for result in results["results"]:
+        times = [point["train_seconds"] for point in result["points"]]
+        assert len(times) == 2 and times[0] >= 0.02 * 60 and times[1] >= 0.05 * 60 and times == sorted(times)
+        assert all(np.isfinite(point["psnr"]) and point["render_seconds"] > 0 for point in result["points"])
+    table = (out / "results.md").read_text()
+    assert "| classic |" in table and "| fast |" in table
+    names = ("psnr_vs_time.png", "error_vs_training_time.png", "error_vs_render_time.png")
+    stamps = {name: (out / name).stat().st_mtime_ns for name in names}
+    # --plot-only rewrites the report from results.json without training.
+    replot = subprocess.run([sys.executable, str(SCRIPT), str(sphere_dataset), "--out", str(out), "--plot-only"],
+                            capture_output=True, text=True, timeout=120)
+    assert replot.returncode == 0, replot.stderr[-2000:]
+    assert (out / "results.md").read_text() == table
+    assert all((out / name).stat().st_mtime_ns >= stamps[name] for name in names)
