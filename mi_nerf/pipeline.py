@@ -137,24 +137,31 @@ def training_seconds(run: Path) -> float:
 
 def run(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (), views: int | None = None,
         progress: bool = True) -> list[dict]:
-    """Run (or finish) every pipeline stage, each from the previous one; one summary dict per stage."""
+    """Run (or finish) every pipeline stage, each from the previous one; one summary dict per
+    stage, with ``cumulative_iterations`` and ``cumulative_seconds`` up to its end."""
     dataset, out = Path(dataset), Path(out)
-    summaries, previous = [], None
+    summaries, previous, iterations, seconds = [], None, 0, 0.0
     for stage in SCALES[scale].stages:
         summary = run_stage(dataset, out / stage.name, stage_config(scale, stage, list(extra)), previous, views,
                             progress)
-        summaries.append({"stage": stage.name, "description": stage.description, **summary})
+        iterations, seconds = iterations + summary["iterations"], seconds + summary["train_seconds"]
+        summaries.append({"stage": stage.name, "description": stage.description, **summary,
+                          "cumulative_iterations": iterations, "cumulative_seconds": seconds})
         previous = out / stage.name
     return summaries
 
 
 def run_ablations(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (),
                   views: int | None = None, progress: bool = True) -> list[dict]:
-    """Run (or finish) both ablations from scratch; one summary dict each."""
+    """Run (or finish) both ablations from scratch; one summary dict each (their cumulative
+    iterations and seconds are their own)."""
     dataset, out = Path(dataset), Path(out)
-    return [{"stage": stage.name, "description": stage.description,
-             **run_stage(dataset, out / stage.name, stage_config(scale, stage, list(extra)), None, views, progress)}
-            for stage in SCALES[scale].ablations]
+    summaries = []
+    for stage in SCALES[scale].ablations:
+        summary = run_stage(dataset, out / stage.name, stage_config(scale, stage, list(extra)), None, views, progress)
+        summaries.append({"stage": stage.name, "description": stage.description, **summary,
+                          "cumulative_iterations": summary["iterations"], "cumulative_seconds": summary["train_seconds"]})
+    return summaries
 
 
 def metric(summary: dict, key: str) -> float:
@@ -170,18 +177,16 @@ def markdown_table(pipeline_summaries: list[dict], ablation_summaries: list[dict
     lines = ["| | model | iterations | training min | val PSNR | gain | SSIM | depth AbsRel | delta < 1.01 |",
              "|---|---|---|---|---|---|---|---|---|"]
 
-    def row(group, summary, iterations, minutes, gain):
-        return (f"| {group} | {summary['description']} | {iterations} | {minutes:.1f} | {summary['psnr']:.2f} | "
+    def row(group, summary, gain):
+        return (f"| {group} | {summary['description']} | {summary['cumulative_iterations']} | "
+                f"{summary['cumulative_seconds'] / 60:.1f} | {summary['psnr']:.2f} | "
                 f"{gain} | {metric(summary, 'ssim'):.3f} | {100 * metric(summary, 'abs_rel'):.2f}% | "
                 f"{100 * metric(summary, 'delta_1.01'):.1f}% |")
 
     for summary in ablation_summaries:
-        lines.append(row("ablation", summary, summary["iterations"], summary["train_seconds"] / 60, ""))
-    iterations, seconds, previous = 0, 0.0, None
+        lines.append(row("ablation", summary, ""))
+    previous = None
     for summary in pipeline_summaries:
-        iterations += summary["iterations"]
-        seconds += summary["train_seconds"]
-        gain = "" if previous is None else f"{summary['psnr'] - previous:+.2f}"
-        lines.append(row("pipeline", summary, iterations, seconds / 60, gain))
+        lines.append(row("pipeline", summary, "" if previous is None else f"{summary['psnr'] - previous:+.2f}"))
         previous = summary["psnr"]
     return "\n".join(lines)

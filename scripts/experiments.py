@@ -147,17 +147,20 @@ def plot_encoding(scene: str, split, runs: Path, without: dict, stages: list[dic
 
 
 def mean_table(results: dict) -> str:
-    """Mean over scenes of every model's val PSNR, SSIM, depth AbsRel, delta < 1.01 and minutes."""
+    """Mean over scenes of every model's val PSNR, SSIM, depth AbsRel, delta < 1.01 and
+    training minutes (cumulative for the pipeline's stages)."""
     from mi_nerf import pipeline
 
     names = [summary["description"] for summary in next(iter(results.values()))["all"]]
-    lines = ["| model | val PSNR | SSIM | depth AbsRel | delta < 1.01 | training min |", "|---|---|---|---|---|---|"]
+    lines = ["| model | iterations | training min | val PSNR | SSIM | depth AbsRel | delta < 1.01 |",
+             "|---|---|---|---|---|---|---|"]
     for position, name in enumerate(names):
         rows = [result["all"][position] for result in results.values()]
         mean = {key: float(np.nanmean([pipeline.metric(row, key) for row in rows]))
-                for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "train_seconds")}
-        lines.append(f"| {name} | {mean['psnr']:.2f} | {mean['ssim']:.3f} | {100 * mean['abs_rel']:.2f}% | "
-                     f"{100 * mean['delta_1.01']:.1f}% | {mean['train_seconds'] / 60:.1f} |")
+                for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "cumulative_seconds")}
+        lines.append(f"| {name} | {rows[0]['cumulative_iterations']} | {mean['cumulative_seconds'] / 60:.1f} | "
+                     f"{mean['psnr']:.2f} | {mean['ssim']:.3f} | {100 * mean['abs_rel']:.2f}% | "
+                     f"{100 * mean['delta_1.01']:.1f}% |")
     return "\n".join(lines)
 
 

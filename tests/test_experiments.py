@@ -29,6 +29,7 @@ def test_experiments_write_the_report(sphere_dataset, tmp_path):
     assert all(np.isfinite(entry["psnr"]) and entry["train_seconds"] > 0 for entry in results["all"])
     report = (out / "report.md").read_text()
     assert report.count("| pipeline |") == 4 and report.count("| ablation |") == 2
+    assert "| pipeline | + fine-tuned with more samples and a lower rate | 28 |" in report  # cumulative iterations
     assert "DoubleNeRF from scratch" in report and "![images](grid_sphere.png)" in report
     # Each stage logged its validation curve at the requested interval.
     records = [json.loads(line) for line in (out / "runs" / "sphere" / "3-double" / "metrics.jsonl").open()]

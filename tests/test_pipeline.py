@@ -60,6 +60,9 @@ def test_tiny_pipeline_and_ablations_run_and_chain(sphere_dataset, tmp_path):
     assert [s["stage"] for s in summaries + ablations] == [s.name for s in scale.stages + scale.ablations]
     assert all(np.isfinite(s["psnr"]) and "abs_rel" in s and s["train_seconds"] > 0 for s in summaries + ablations)
     assert [s["iterations"] for s in summaries] == [4, 4, 8, 12]
+    assert [s["cumulative_iterations"] for s in summaries] == [4, 8, 16, 28]
+    assert summaries[-1]["cumulative_seconds"] == pytest.approx(sum(s["train_seconds"] for s in summaries))
+    assert [s["cumulative_iterations"] for s in ablations] == [8, 20]
     # Stage 2 starts from stage 1's final parameters, not from a fresh initialisation.
     first, second = np.load(out / "1-single-augmented" / train.CHECKPOINT), np.load(out / "2-single" / train.CHECKPOINT)
     name = "parameter/coarse.trunk.0.weight"
