@@ -20,7 +20,6 @@ pipeline is rerun; an interrupted one resumes from its checkpoint.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -130,8 +129,7 @@ def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, pr
 
 def training_seconds(run: Path) -> float:
     """The training time a run logged last (validation excluded), from its metrics.jsonl."""
-    lines = (run / train.METRICS).read_text().splitlines()
-    logged = [record["seconds"] for record in map(json.loads, lines) if "seconds" in record]
+    logged = [record["seconds"] for record in train.read_metrics(run) if "seconds" in record]
     return logged[-1] if logged else 0.0
 
 

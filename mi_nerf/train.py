@@ -164,17 +164,9 @@ class Trainer:
     def _truncate_metrics(self) -> None:
         """Drop metrics.jsonl lines logged after the checkpoint (an interrupted run's tail),
         so the resumed run's lines follow on without duplicates."""
-        path = self.run / METRICS
-        if not path.exists():
-            return
-        kept = []
-        for line in path.read_text().splitlines():
-            try:
-                if json.loads(line).get("step", 0) <= self.step:
-                    kept.append(line + "\n")
-            except json.JSONDecodeError:  # a line cut short by the interruption
-                continue
-        files.write_text(path, "".join(kept))
+        if (self.run / METRICS).exists():
+            kept = [record for record in read_metrics(self.run) if record.get("step", 0) <= self.step]
+            files.write_text(self.run / METRICS, "".join(json.dumps(record) + "\n" for record in kept))
 
     # ------------------------------------------------------------------ steps
 
@@ -261,6 +253,18 @@ class Trainer:
                     log.flush()
                     self.save_checkpoint()
         return last
+
+
+def read_metrics(run: str | Path) -> list[dict]:
+    """The records of a run's metrics.jsonl, in order; a line cut short by an interruption
+    is skipped."""
+    records = []
+    for line in (Path(run) / METRICS).read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
 
 
 def open_run(run: str | Path):

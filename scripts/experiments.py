@@ -24,7 +24,6 @@ Written to REPORT_DIR:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -45,7 +44,9 @@ def ensure_dataset(scene: str, resolution: int, root: Path) -> Path:
 
 def validation_curve(run: Path) -> tuple[list[int], list[float]]:
     """(steps, val PSNR) logged by a run."""
-    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    from mi_nerf import train
+
+    records = train.read_metrics(run)
     points = [(record["step"], record["val_psnr"]) for record in records if "val_psnr" in record]
     return [step for step, _ in points], [value for _, value in points]
 
@@ -55,12 +56,11 @@ def plot_curves(scene: str, runs: Path, stages, ablations, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     figure, axis = plt.subplots(figsize=(7, 4))
-    offset = 0
     for stage in stages:
         steps, values = validation_curve(runs / stage["stage"])
-        axis.plot([offset + step for step in steps], values, marker=".", label=stage["description"])
-        offset += stage["iterations"]
-        axis.axvline(offset, color="grey", linewidth=0.5)
+        start = stage["cumulative_iterations"] - stage["iterations"]
+        axis.plot([start + step for step in steps], values, marker=".", label=stage["description"])
+        axis.axvline(stage["cumulative_iterations"], color="grey", linewidth=0.5)
     for ablation in ablations:
         steps, values = validation_curve(runs / ablation["stage"])
         axis.plot(steps, values, linestyle="--", label=ablation["description"])
@@ -133,7 +133,7 @@ def plot_encoding(scene: str, split, runs: Path, without: dict, stages: list[dic
         images = (composite_on_white(split.images[index]), load_prediction(runs / without["stage"], index)[0],
                   load_prediction(runs / stages[1]["stage"], index)[0])
         labels = ("ground truth", f"without encoding ({without['iterations']} it.): {without['psnr']:.2f} dB",
-                  f"with, stages 1-2 ({stages[0]['iterations'] + stages[1]['iterations']} it.): "
+                  f"with, stages 1-2 ({stages[1]['cumulative_iterations']} it.): "
                   f"{stages[1]['psnr']:.2f} dB")
         for axis, image, label in zip(row, images, labels):
             axis.imshow(image)
@@ -151,11 +151,11 @@ def mean_table(results: dict) -> str:
     training minutes (cumulative for the pipeline's stages)."""
     from mi_nerf import pipeline
 
-    names = [summary["description"] for summary in next(iter(results.values()))["all"]]
+    models = [result["ablations"] + result["stages"] for result in results.values()]
     lines = ["| model | iterations | training min | val PSNR | SSIM | depth AbsRel | delta < 1.01 |",
              "|---|---|---|---|---|---|---|"]
-    for position, name in enumerate(names):
-        rows = [result["all"][position] for result in results.values()]
+    for position, name in enumerate(summary["description"] for summary in models[0]):
+        rows = [scene[position] for scene in models]
         mean = {key: float(np.nanmean([pipeline.metric(row, key) for row in rows]))
                 for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "cumulative_seconds")}
         lines.append(f"| {name} | {rows[0]['cumulative_iterations']} | {mean['cumulative_seconds'] / 60:.1f} | "
@@ -198,7 +198,7 @@ def main() -> None:
         plot_curves(scene, runs, stages, ablations, out / f"psnr_{scene}.png")
         plot_grid(scene, split, runs, ablations + stages, out / f"grid_{scene}.png")
         plot_encoding(scene, split, runs, ablations[0], stages, out / f"encoding_{scene}.png")
-        results[scene] = {"dataset": str(dataset), "ablations": ablations, "stages": stages, "all": ablations + stages}
+        results[scene] = {"dataset": str(dataset), "ablations": ablations, "stages": stages}
         sections.append(f"## {scene}\n\n{pipeline.markdown_table(stages, ablations)}\n\n"
                         f"![PSNR against iteration](psnr_{scene}.png)\n\n![images](grid_{scene}.png)\n\n"
                         f"![encoding](encoding_{scene}.png)\n")

@@ -177,14 +177,14 @@ def plot(results: list[dict], out: Path) -> None:
     figure.tight_layout()
     figure.savefig(out / "psnr_vs_time.png", dpi=110)
     plt.close(figure)
-    for key, label, name in (("train_seconds", "training time (min)", "error_vs_training_time.png"),
-                             ("render_seconds", "render time per image (s)", "error_vs_render_time.png")):
+    for key, divisor, label, name in (("train_seconds", 60, "training time (min)", "error_vs_training_time.png"),
+                                      ("render_seconds", 1, "render time per image (s)", "error_vs_render_time.png")):
         figure, axes = plt.subplots(1, 2, figsize=(10, 4))
         for axis, metric, scale, lower in ((axes[0], "psnr", 1, False), (axes[1], "abs_rel", 100, True)):
             everything = []
             for result in results:
                 points = result["points"] if key == "train_seconds" else result["points"][-1:]
-                xs = [p[key] / (60 if key == "train_seconds" else 1) for p in points]
+                xs = [p[key] / divisor for p in points]
                 ys = [scale * p[metric] for p in points]
                 axis.plot(xs, ys, marker="o", markersize=4, label=result["variant"])
                 everything += zip(xs, ys)

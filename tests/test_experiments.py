@@ -25,8 +25,9 @@ def test_experiments_write_the_report(sphere_dataset, tmp_path):
         assert (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())["scenes"]["sphere"]
     scale = pipeline.SCALES["tiny"]
-    assert [entry["stage"] for entry in results["all"]] == [s.name for s in scale.ablations + scale.stages]
-    assert all(np.isfinite(entry["psnr"]) and entry["train_seconds"] > 0 for entry in results["all"])
+    models = results["ablations"] + results["stages"]
+    assert [entry["stage"] for entry in models] == [s.name for s in scale.ablations + scale.stages]
+    assert all(np.isfinite(entry["psnr"]) and entry["train_seconds"] > 0 for entry in models)
     report = (out / "report.md").read_text()
     assert report.count("| pipeline |") == 4 and report.count("| ablation |") == 2
     assert "| pipeline | + fine-tuned with more samples and a lower rate | 28 |" in report  # cumulative iterations
