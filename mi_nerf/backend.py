@@ -16,8 +16,19 @@ import glob
 import os
 import re
 import sys
+from typing import TYPE_CHECKING
 
 from mi_nerf.errors import UserError
+
+if TYPE_CHECKING:  # the Dr.Jit array types of either backend, for annotations only
+    import drjit.cuda.ad
+    import drjit.llvm.ad
+
+    Float = drjit.llvm.ad.Float | drjit.cuda.ad.Float
+    UInt32 = drjit.llvm.ad.UInt32 | drjit.cuda.ad.UInt32
+    Bool = drjit.llvm.ad.Bool | drjit.cuda.ad.Bool
+    Array3f = drjit.llvm.ad.Array3f | drjit.cuda.ad.Array3f
+    TensorXf = drjit.llvm.ad.TensorXf | drjit.cuda.ad.TensorXf
 
 MINIMUM_LLVM = 17
 VARIANTS = {"llvm": "llvm_ad_rgb", "cuda": "cuda_ad_rgb"}
@@ -88,11 +99,13 @@ def _check_llvm(drjit_module) -> None:
         )
 
 
-def use(backend: str = "llvm"):
+def use(backend: str = "llvm", threads: int | None = None):
     """Load Mitsuba with the variant for ``backend`` ('llvm' or 'cuda') and return it.
 
     The first call fixes the backend for the process; asking for another one later is an
-    error, because Dr.Jit arrays of two backends cannot be mixed.
+    error, because Dr.Jit arrays of two backends cannot be mixed. ``threads``: Dr.Jit's
+    worker threads on the CPU (``drjit.set_thread_count``; Dr.Jit reads no environment
+    variable for it); None keeps Dr.Jit's default, one per core.
     """
     global _active_backend
     if backend not in VARIANTS:
@@ -110,6 +123,8 @@ def use(backend: str = "llvm"):
     variant = VARIANTS[backend]
     if mitsuba.variant() != variant:
         mitsuba.set_variant(variant)
+    if threads is not None:
+        drjit.set_thread_count(threads)
     _active_backend = backend
     return mitsuba
 
@@ -136,3 +151,12 @@ def array_types():
         from drjit.llvm.ad import Bool, Float, TensorXf, UInt32
     del drjit
     return Float, UInt32, TensorXf, Bool
+
+
+def array3f_type():
+    """The Array3f type (with autodiff) of the active backend."""
+    if active() == "cuda":
+        from drjit.cuda.ad import Array3f
+    else:
+        from drjit.llvm.ad import Array3f
+    return Array3f

@@ -1,7 +1,8 @@
 """The ``mi-nerf`` command: one sub-command per stage of the workflow.
 
-User mistakes (:class:`~mi_nerf.errors.UserError`) print ``error: <message>`` on one line
-and exit with status 2; Ctrl-C exits with 130. Both leave no traceback.
+User mistakes (:class:`~mi_nerf.errors.UserError`) and file-system errors (a full disk, a
+denied permission) print ``error: <message>`` on one line and exit with status 2; Ctrl-C
+exits with 130. None leaves a traceback.
 """
 
 from __future__ import annotations
@@ -58,24 +59,18 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def output_folder(path) -> None:
-    """Create the output folder ``path`` (and its parents), or fail with a one-line UserError."""
-    import os
+def _backend_options(suppress: bool) -> argparse.ArgumentParser:
+    """--backend and --threads, accepted before the sub-command and after it.
 
-    if path.exists() and not path.is_dir():
-        raise UserError(f"{path}: exists and is not a folder; choose another --out")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise UserError(f"{path}: cannot create the output folder ({error.strerror or error})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise UserError(f"{path}: the output folder is not writable")
-
-
-def _backend_options() -> argparse.ArgumentParser:
+    The main parser holds the defaults; the sub-commands' copies default to SUPPRESS, so a
+    value given after the sub-command overrides one given before it and nothing else does.
+    """
     parent = argparse.ArgumentParser(add_help=False)
-    parent.add_argument("--backend", choices=("llvm", "cuda"), default="llvm",
+    default = {"default": argparse.SUPPRESS} if suppress else {}
+    parent.add_argument("--backend", choices=("llvm", "cuda"), **({"default": "llvm"} | default),
                         help="Dr.Jit backend: llvm (CPU, default) or cuda (NVIDIA GPU)")
+    parent.add_argument("--threads", type=positive_int, **({"default": None} | default),
+                        help="Dr.Jit worker threads on the CPU (default: one per core)")
     return parent
 
 
@@ -137,18 +132,22 @@ def _run_inspect(arguments) -> None:
 
 
 def _add_train(commands, parent) -> None:
-    from mi_nerf.config import PRESET_DESCRIPTIONS
+    from mi_nerf.config import DEFAULT_PRESET, PRESET_DESCRIPTIONS
 
-    presets = "; ".join(f"{name}: {text}" for name, text in PRESET_DESCRIPTIONS.items())
+    presets = "\n".join(f"  {name:<12} {text}" for name, text in PRESET_DESCRIPTIONS.items())
     command = commands.add_parser("train", parents=[parent], help="train a NeRF on a dataset",
-                                  description=f"Train a NeRF. Presets: {presets}.")
+                                  formatter_class=argparse.RawDescriptionHelpFormatter,
+                                  description=f"Train a NeRF on a dataset folder.\n\npresets:\n{presets}\n\n"
+                                              "Config keys are group.key (field, sampling, optimisation, loss, "
+                                              "logging) or seed, deterministic, chunk; see mi_nerf/config.py.")
     command.add_argument("data", help="dataset folder")
     command.add_argument("--out", required=True, help="run folder (config, metrics.jsonl, checkpoint)")
-    command.add_argument("--preset", help="named configuration (default: cpu)")
-    command.add_argument("--config", help="TOML file of config keys (applied after the preset)")
-    command.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                         help="override one config key (repeatable; applied last)")
-    command.add_argument("--iters", type=positive_int, help="shorthand for --set iterations=N")
+    command.add_argument("--preset", help=f"named configuration (default: {DEFAULT_PRESET})")
+    command.add_argument("--config", help="TOML file of config keys, tables [field], [sampling], ... "
+                                          "(applied after the preset)")
+    command.add_argument("--set", action="append", default=[], metavar="GROUP.KEY=VALUE",
+                         help="override one config key, e.g. sampling.rays_per_step=512 (repeatable; applied last)")
+    command.add_argument("--iters", type=positive_int, help="shorthand for --set optimisation.iterations=N")
     command.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     command.set_defaults(handler=_run_train)
 
@@ -156,26 +155,22 @@ def _add_train(commands, parent) -> None:
 def _run_train(arguments) -> None:
     from pathlib import Path
 
+    from mi_nerf import checkpoint, train
     from mi_nerf import config as configuration
-    from mi_nerf import train
 
     out = Path(arguments.out)
-    overrides = list(arguments.set) + ([f"iterations={arguments.iters}"] if arguments.iters else [])
+    overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
     if arguments.resume:
-        stored, _ = train.open_run(out)
+        stored, _ = checkpoint.open_run(out)
         if arguments.preset or arguments.config:
             raise UserError("--resume continues the stored configuration; drop --preset and --config")
-        config = configuration.resolve(None, None, [f"{k}={v}" for k, v in vars(stored).items()] + overrides)
+        config = configuration.resolve(None, None, overrides, base=stored)
     else:
-        if (out / train.CHECKPOINT).exists():
+        if (out / checkpoint.CHECKPOINT).exists():
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
-        config = configuration.resolve(arguments.preset or "cpu", arguments.config, overrides)
-    trainer = train.Trainer(arguments.data, out, config)
-    if arguments.resume:
-        trainer.load_checkpoint(out / train.CHECKPOINT)
-    output_folder(out)
-    last = trainer.fit()
-    print(f"trained {out}: step {trainer.step}, loss {last.get('loss', float('nan')):.5f}, "
+        config = configuration.resolve(arguments.preset or configuration.DEFAULT_PRESET, arguments.config, overrides)
+    run, last = train.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print)
+    print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
 
@@ -198,13 +193,12 @@ def _add_render(commands, parent) -> None:
 def _run_render(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import data, evaluate, train
+    from mi_nerf import checkpoint, data, evaluate, files, memory
 
-    model, config, dataset = train.load_trained_model(arguments.run)
+    model, config, dataset = checkpoint.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False)
-    out = Path(arguments.out or Path(arguments.run) / arguments.split)
-    output_folder(out)
-    for _ in evaluate.render_split(model, split, out, arguments.chunk or config.chunk):
+    out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
+    for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config)):
         pass
     print(f"wrote {len(split)} views to {out}")
 
@@ -221,15 +215,14 @@ def _add_eval(commands, parent) -> None:
 def _run_eval(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import data, evaluate, train
+    from mi_nerf import checkpoint, data, evaluate, files, memory
 
-    model, config, dataset = train.load_trained_model(arguments.run)
+    model, config, dataset = checkpoint.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split)
     if arguments.views:
         split = data.first_views(split, arguments.views)
-    out = Path(arguments.out or Path(arguments.run) / arguments.split)
-    output_folder(out)
-    result = evaluate.score_split(model, split, out, arguments.chunk or config.chunk)
+    out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
+    result = evaluate.score_split(model, split, out, arguments.chunk or memory.render_chunk(config))
     print(evaluate.format_summary(result))
     print(f"wrote {out / 'metrics.json'}")
 
@@ -262,7 +255,7 @@ def _add_depth_eval(commands) -> None:
     command.add_argument("--no-plots", action="store_true", help="write no plots, even with --json")
     command.add_argument("--plot-max", type=_positive_float, default=0.1, metavar="X",
                          help="relative error at the top of the heat maps' colour scale (default 0.1 = 10%%)")
-    command.set_defaults(handler=_run_depth_eval, backend=None)  # files only: Dr.Jit is not loaded
+    command.set_defaults(handler=_run_depth_eval, uses_drjit=False)  # files only: Dr.Jit is not loaded
 
 
 def _run_depth_eval(arguments) -> None:
@@ -276,7 +269,7 @@ def _run_depth_eval(arguments) -> None:
     if arguments.no_plots:
         plots = None
     evaluation = depth_eval.run(arguments.prediction, arguments.ground_truth, arguments.mask,
-                                json_path=arguments.json, plots=plots, scale=arguments.plot_max)
+                                json_path=arguments.json, plot_folder=plots, scale=arguments.plot_max)
     print(depth_eval.format_table(evaluation.report))
     if plots is not None:
         print(f"wrote {len(evaluation.pairs)} heat map(s) and error_histogram.png to {plots}")
@@ -286,9 +279,10 @@ def _run_depth_eval(arguments) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
-    parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.")
+    parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.", parents=[_backend_options(False)])
+    parser.set_defaults(uses_drjit=True)
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    parent = _backend_options()
+    parent = _backend_options(True)
     _add_generate(commands, parent)
     _add_inspect(commands, parent)
     _add_train(commands, parent)
@@ -303,10 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     arguments = parser.parse_args(argv)
     try:
-        if arguments.backend is not None:
+        if arguments.uses_drjit:
             from mi_nerf import backend
 
-            backend.use(arguments.backend)
+            backend.use(arguments.backend, arguments.threads)
         arguments.handler(arguments)
     except UserError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -314,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as error:  # disk full, permission denied: name the file, no traceback
         where = f"{error.filename}: " if error.filename else ""
         print(f"error: {where}{error.strerror or error}", file=sys.stderr)
-        return 1
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -52,6 +52,29 @@ class Split:
         return len(self.images)
 
 
+@dataclass
+class SceneBounds:
+    """The scene box (2, 3) (min and max corner, scene units) and the near/far range of t."""
+
+    box: np.ndarray
+    near: float
+    far: float
+
+
+def scene_bounds(root: str | Path, split: Split | None = None) -> SceneBounds:
+    """The dataset's box and near/far from dataset.json, or, without it, a box around the
+    origin of the size the cameras frame (radius = 0.6 x the smallest camera distance) of
+    ``split`` (loaded from the train split when not given)."""
+    info = read_info(root)
+    if info is not None and "bounding_box" in info:
+        return SceneBounds(np.asarray(info["bounding_box"], dtype=np.float64), float(info["near"]), float(info["far"]))
+    if split is None:
+        split = load_split(root, "train", with_depth=False)
+    distances = np.linalg.norm(split.camera_to_world[:, :3, 3], axis=-1)
+    half = 0.6 * float(distances.min()) / math.sqrt(3.0)
+    return SceneBounds(np.array([[-half] * 3, [half] * 3]), 0.0, float(distances.max()) + 2.0 * half)
+
+
 def read_info(root: str | Path) -> dict | None:
     """The contents of ``dataset.json`` (scene, bounding box, near/far, ...), or None if absent."""
     path = Path(root) / "dataset.json"

@@ -73,15 +73,13 @@ def render_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: in
 
 
 def score_view(image: RenderedImage, split: data.Split, table: RayTable, index: int) -> dict:
-    """PSNR and SSIM of one rendered view, and the depth metrics of :mod:`mi_nerf.depth_eval`
+    """PSNR and SSIM of one rendered view, and the depth metrics of :func:`mi_nerf.metrics.view_metrics`
     (AbsRel, SqRel, RMSE, RMSE-log, MAE, deltas, mask IoU and the invalid-pixel counts) on the
     ground-truth mask when the split has depth."""
-    from mi_nerf import depth_eval
-
     target = table.target_image(index, split.intrinsics)
     scores = {"view": f"r_{index}", "psnr": metrics.psnr(image.colour, target), "ssim": metrics.ssim(image.colour, target)}
     if split.depth is not None:
-        scores.update(depth_eval.view_metrics(image.z_depth, image.opacity, split.depth[index],
+        scores.update(metrics.view_metrics(image.z_depth, image.opacity, split.depth[index],
                                               split.depth_mask[index]))
     return scores
 

@@ -165,6 +165,20 @@ def linear_from_srgb(encoded: np.ndarray) -> np.ndarray:
     return np.where(encoded <= 0.04045, encoded / 12.92, np.power((encoded + 0.055) / 1.055, 2.4))
 
 
+def make_output_folder(path: str | os.PathLike) -> Path:
+    """Create the output folder ``path`` (and its parents), or fail with a one-line UserError."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{path}: exists and is not a folder; choose another --out")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"{path}: cannot create the output folder ({error.strerror or error})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UserError(f"{path}: the output folder is not writable")
+    return path
+
+
 def replace_directory(source: Path, destination: Path) -> None:
     """Move the finished folder ``source`` onto ``destination``, replacing what was there.
 

@@ -9,63 +9,26 @@
 The grid's level resolutions grow geometrically from ``base_resolution`` to
 ``finest_resolution``; tables hold at most 2^table_size_log2 entries per level (coarse
 levels are dense). It uses ``drjit.nn.HashGridEncoding``; the table is one parameter
-('hash.table') so the optimizer owns it like every other weight. Same interface as
-:class:`mi_nerf.field.SingleNeRF` (``evaluate``, ``density_at``, parameter methods).
+('hash.table') so the optimizer owns it like every other weight. Sizes:
+:class:`mi_nerf.config.HashFieldConfig`.
 """
 
 from __future__ import annotations
-
-import math
-from dataclasses import dataclass
 
 import drjit as dr
 import numpy as np
 
 from mi_nerf import backend
 from mi_nerf.encoding import encoded_width, positional_encoding
-from mi_nerf.field import ParameterSet, affine, relu, sigmoid, uniform_weights
+from mi_nerf.base_field import ParameterSet
+from mi_nerf.config import HashFieldConfig
+from mi_nerf.layers import affine, relu, sigmoid, uniform_weights
 
 LOG_DENSITY_RANGE = (-15.0, 11.0)
 
 
-@dataclass(frozen=True)
-class HashFieldConfig:
-    """Sizes of a hash-grid field."""
-
-    levels: int = 16
-    """Resolution levels of the hash grid."""
-    features_per_level: int = 2
-    """Features stored per grid vertex and level."""
-    table_size_log2: int = 15
-    """log2 of the entries per level (2^15-2^17 keep the CPU gradient buffer cheap)."""
-    base_resolution: int = 16
-    """Cells per side of the coarsest level."""
-    finest_resolution: int = 256
-    """Cells per side of the finest level."""
-    hidden_width: int = 64
-    """Units of the density MLP's hidden layer."""
-    geometry_features: int = 15
-    """Features handed from the density MLP to the colour MLP."""
-    colour_width: int = 64
-    """Units of the colour MLP's two hidden layers."""
-    direction_frequencies: int = 4
-    """Positional-encoding frequencies of the view direction."""
-
-    @property
-    def grid_features(self) -> int:
-        """levels x features_per_level."""
-        return self.levels * self.features_per_level
-
-    @property
-    def per_level_scale(self) -> float:
-        """Growth factor b of the resolution per level: finest = base * b^(levels - 1)."""
-        if self.levels == 1:
-            return 1.0
-        return math.exp(math.log(self.finest_resolution / self.base_resolution) / (self.levels - 1))
-
-
-class HashNeRF(ParameterSet):
-    """Hash-grid radiance field; see the module docstring."""
+class HashGridField(ParameterSet):
+    """Hash-grid radiance field, a :class:`mi_nerf.base_field.RadianceField`; see the module docstring."""
 
     def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
         Float, _, _, _ = backend.array_types()

@@ -4,13 +4,15 @@
          -> (if Nf > 0) Nf importance samples from the coarse weights, merged with the
             coarse edges into Nc + Nf intervals -> fine field -> composite
 
-With an occupancy grid (``grid_resolution > 0``) samples in empty cells are removed
-before a field runs, and with ``termination_threshold > 0`` the fine field skips samples
-behind the point where the coarse pass's transmittance fell below the threshold.
-The fields are SingleNeRF MLPs (``field = 'nerf'``) or hash-grid fields (``'hash'``).
+With an occupancy grid (``sampling.grid_resolution > 0``) samples in empty cells are
+removed before a field runs, and with ``sampling.termination_threshold > 0`` the fine field
+skips samples behind the point where the coarse pass's transmittance fell below the
+threshold. The fields are :class:`~mi_nerf.mlp_field.MLPField` MLPs (``field.kind =
+'mlp'``) or :class:`~mi_nerf.hash_field.HashGridField` (``'hash'``).
 
-With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0``
-its DoubleNeRF, trained with loss = MSE(coarse) + MSE(fine).
+With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
+DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
+``get_loss_dict``); the training step weighs and sums them.
 """
 
 from __future__ import annotations
@@ -20,17 +22,19 @@ from typing import NamedTuple
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, culling, render, sampling
-from mi_nerf.config import TrainConfig
+from mi_nerf import backend, culling, losses, render, sampling
+from mi_nerf.base_field import RadianceField
+from mi_nerf.config import HashFieldConfig, LossConfig, TrainConfig
+from mi_nerf.data import SceneBounds
 from mi_nerf.encoding import normalize_to_box
-from mi_nerf.field import FieldConfig, ParameterSet, SingleNeRF
-from mi_nerf.hash_field import HashFieldConfig, HashNeRF
+from mi_nerf.hash_field import HashGridField
+from mi_nerf.mlp_field import MLPField
 from mi_nerf.occupancy import OccupancyGrid
 from mi_nerf.rays import RayBatch
 
 
 class ModelOutput(NamedTuple):
-    """The rendered rays of each field; ``fine`` is None for a SingleNeRF."""
+    """The rendered rays of each pass; ``fine`` is None for a SingleNeRF."""
 
     coarse: render.RenderedRays
     fine: render.RenderedRays | None
@@ -41,50 +45,35 @@ class ModelOutput(NamedTuple):
 
     @property
     def final(self) -> render.RenderedRays:
-        """The best estimate: the fine field's when there is one."""
+        """The best estimate: the fine pass's when there is one."""
         return self.fine if self.fine is not None else self.coarse
 
 
-def make_field(config: TrainConfig, seed: int):
-    """The field a TrainConfig asks for: a SingleNeRF MLP or a hash-grid field."""
-    if config.field == "hash":
-        return HashNeRF(HashFieldConfig(levels=config.hash_levels, table_size_log2=config.hash_table_log2,
-                                        base_resolution=config.hash_base_resolution,
-                                        finest_resolution=config.hash_finest_resolution,
-                                        hidden_width=config.width, colour_width=config.width,
-                                        direction_frequencies=config.direction_frequencies), seed)
-    return SingleNeRF(field_config(config), seed)
-
-
-def field_config(config: TrainConfig) -> FieldConfig:
-    """The FieldConfig that a TrainConfig describes."""
-    return FieldConfig(depth=config.depth, width=config.width, skip_layer=None if config.skip_layer < 0 else config.skip_layer,
-                       direction_width=config.direction_width,
-                       position_frequencies=config.position_frequencies,
-                       direction_frequencies=config.direction_frequencies,
-                       density_activation=config.density_activation, deterministic=config.deterministic)
+def make_field(config: TrainConfig, seed: int) -> RadianceField:
+    """The field ``config.field`` describes, initialised from ``seed``."""
+    if isinstance(config.field, HashFieldConfig):
+        return HashGridField(config.field, seed)
+    return MLPField(config.field, seed, config.deterministic)
 
 
 class NeRFModel:
-    """Coarse (+ fine) fields over a scene box, with near/far limits and an optional grid.
+    """Coarse (+ fine) fields over a scene box, with near/far limits and an optional grid."""
 
-    box_min, box_max: the scene's bounding box (scene units); near, far: the range of t.
-    """
-
-    def __init__(self, config: TrainConfig, box_min, box_max, near: float, far: float):
+    def __init__(self, config: TrainConfig, bounds: SceneBounds):
         self.config = config
-        self.box_min = [float(value) for value in box_min]
-        self.box_max = [float(value) for value in box_max]
-        self.near, self.far = float(near), float(far)
+        self.box_min = [float(value) for value in bounds.box[0]]
+        self.box_max = [float(value) for value in bounds.box[1]]
+        self.near, self.far = float(bounds.near), float(bounds.far)
         self.coarse = make_field(config, config.seed)
-        self.fine = make_field(config, config.seed + 1) if config.samples_fine > 0 else None
+        self.fine = make_field(config, config.seed + 1) if config.double else None
         self.grid: OccupancyGrid | None = None
-        if config.grid_resolution > 0:
-            spacing = float(np.linalg.norm(np.subtract(self.box_max, self.box_min))) / config.samples_coarse
-            self.grid = OccupancyGrid(self.box_min, self.box_max, config.grid_resolution, spacing,
-                                      config.grid_threshold, config.grid_decay)
+        sampling_config = config.sampling
+        if sampling_config.grid_resolution > 0:
+            spacing = float(np.linalg.norm(np.subtract(self.box_max, self.box_min))) / sampling_config.samples_coarse
+            self.grid = OccupancyGrid(self.box_min, self.box_max, sampling_config.grid_resolution, spacing,
+                                      sampling_config.grid_threshold, sampling_config.grid_decay)
 
-    def fields(self) -> dict[str, ParameterSet]:
+    def fields(self) -> dict[str, RadianceField]:
         """Prefix -> field, e.g. {'coarse.': ..., 'fine.': ...}."""
         fields = {"coarse.": self.coarse}
         if self.fine is not None:
@@ -113,10 +102,10 @@ class NeRFModel:
         """Coarse-field density at (3, N) points in scene units: TensorXf (N,) (grid updates)."""
         return self.coarse.density_at(normalize_to_box(points, self.box_min, self.box_max))
 
-    def _field_at(self, field, points, directions):
+    def _field_at(self, field: RadianceField, points, directions):
         return field.evaluate(normalize_to_box(points, self.box_min, self.box_max), directions)
 
-    def _evaluate(self, field: ParameterSet, rays: RayBatch, edges, stop=None) -> tuple[render.RenderedRays, int]:
+    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None) -> tuple[render.RenderedRays, int]:
         """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
 
         Without a grid and without ``stop`` every sample is evaluated. Otherwise only the
@@ -149,22 +138,33 @@ class NeRFModel:
 
     def __call__(self, rays: RayBatch, rng=None) -> ModelOutput:
         """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None."""
+        sampling_config = self.config.sampling
         t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
                                                  self.near, self.far)
-        edges = sampling.stratified_edges(t_start, t_end, self.config.samples_coarse, rng)
+        edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
         coarse, coarse_count = self._evaluate(self.coarse, rays, edges)
         if self.fine is None:
             return ModelOutput(coarse, None, coarse_count, 0)
-        fine_t = sampling.importance_samples(edges, coarse.weights, self.config.samples_fine, rng)
+        fine_t = sampling.importance_samples(edges, coarse.weights, sampling_config.samples_fine, rng)
         stop = None
-        if self.config.termination_threshold > 0:
-            stop = culling.stop_distance(edges, coarse.weights, self.config.termination_threshold)
+        if sampling_config.termination_threshold > 0:
+            stop = culling.stop_distance(edges, coarse.weights, sampling_config.termination_threshold)
         fine, fine_count = self._evaluate(self.fine, rays, sampling.merge_sorted(edges, fine_t), stop)
         return ModelOutput(coarse, fine, coarse_count, fine_count)
 
+    def get_loss_dict(self, output: ModelOutput, batch: RayBatch) -> dict:
+        """The named, unweighted loss terms of a rendered batch (Float, one entry each).
 
-def colour_mse(rendered: render.RenderedRays, target):
-    """Mean squared error over the R rays and 3 channels; target: Array3f (R)."""
-    _, _, TensorXf, _ = backend.array_types()
-    flat_target = TensorXf(dr.ravel(target, order="C"), (3, dr.width(target)))
-    return dr.mean(dr.square(rendered.colour - flat_target), axis=None)
+        - ``colour``: MSE of the final pass's colour against the target;
+        - ``coarse_colour`` (coarse + fine models): the same for the coarse pass.
+        """
+        terms = {"colour": losses.colour_mse(output.final.colour, batch.target)}
+        if output.fine is not None:
+            terms["coarse_colour"] = losses.colour_mse(output.coarse.colour, batch.target)
+        return terms
+
+
+def loss_weights(config: LossConfig) -> dict[str, float]:
+    """The weight of each term of :meth:`NeRFModel.get_loss_dict` (a term without a weight
+    here is an error, so a new term cannot be silently left out of the loss)."""
+    return {"colour": 1.0, "coarse_colour": config.coarse_weight}

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mi_nerf import config as configuration
-from mi_nerf import data, evaluate, files, train
+from mi_nerf import checkpoint, data, evaluate, files, memory, train
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class Scale:
     """The pipeline and ablations at one scale, on the preset's network."""
 
     preset: str
-    step_size: int
+    decay_steps: int
     stages: list[Stage]
     ablations: list[Stage]
 
@@ -50,28 +50,28 @@ class Scale:
 def _stages(iterations, single_samples, double_samples, finetune_samples, rates, gammas) -> list[Stage]:
     return [
         Stage("1-single-augmented", "SingleNeRF with foreground-weighted sampling",
-              (f"iterations={iterations[0]}", f"samples_coarse={single_samples}", "samples_fine=0",
-               "foreground_weight=2", f"learning_rate={rates[0]}", f"gamma={gammas[0]}")),
+              (f"optimisation.iterations={iterations[0]}", f"sampling.samples_coarse={single_samples}", "sampling.samples_fine=0",
+               "sampling.foreground_weight=2", f"optimisation.learning_rate={rates[0]}", f"optimisation.lr_decay={gammas[0]}")),
         Stage("2-single", "+ SingleNeRF without it",
-              (f"iterations={iterations[1]}", f"samples_coarse={single_samples}", "samples_fine=0",
-               f"learning_rate={rates[1]}", f"gamma={gammas[1]}")),
+              (f"optimisation.iterations={iterations[1]}", f"sampling.samples_coarse={single_samples}", "sampling.samples_fine=0",
+               f"optimisation.learning_rate={rates[1]}", f"optimisation.lr_decay={gammas[1]}")),
         Stage("3-double", "+ copied into coarse and fine, DoubleNeRF",
-              (f"iterations={iterations[2]}", f"samples_coarse={double_samples[0]}",
-               f"samples_fine={double_samples[1]}", f"learning_rate={rates[2]}", f"gamma={gammas[2]}")),
+              (f"optimisation.iterations={iterations[2]}", f"sampling.samples_coarse={double_samples[0]}",
+               f"sampling.samples_fine={double_samples[1]}", f"optimisation.learning_rate={rates[2]}", f"optimisation.lr_decay={gammas[2]}")),
         Stage("4-finetune", "+ fine-tuned with more samples and a lower rate",
-              (f"iterations={iterations[3]}", f"samples_coarse={finetune_samples[0]}",
-               f"samples_fine={finetune_samples[1]}", f"learning_rate={rates[3]}", f"gamma={gammas[3]}")),
+              (f"optimisation.iterations={iterations[3]}", f"sampling.samples_coarse={finetune_samples[0]}",
+               f"sampling.samples_fine={finetune_samples[1]}", f"optimisation.learning_rate={rates[3]}", f"optimisation.lr_decay={gammas[3]}")),
     ]
 
 
 def _ablations(iterations, single_samples, double_samples, rate, gamma) -> list[Stage]:
     return [
         Stage("no-encoding", "SingleNeRF without positional encoding",
-              (f"iterations={iterations[0]}", f"samples_coarse={single_samples}", "samples_fine=0",
-               "position_frequencies=0", "direction_frequencies=0", f"learning_rate={rate}", f"gamma={gamma}")),
+              (f"optimisation.iterations={iterations[0]}", f"sampling.samples_coarse={single_samples}", "sampling.samples_fine=0",
+               "field.position_frequencies=0", "field.direction_frequencies=0", f"optimisation.learning_rate={rate}", f"optimisation.lr_decay={gamma}")),
         Stage("double-scratch", "DoubleNeRF from scratch",
-              (f"iterations={iterations[1]}", f"samples_coarse={double_samples[0]}",
-               f"samples_fine={double_samples[1]}", f"learning_rate={rate}", f"gamma={gamma}")),
+              (f"optimisation.iterations={iterations[1]}", f"sampling.samples_coarse={double_samples[0]}",
+               f"sampling.samples_fine={double_samples[1]}", f"optimisation.learning_rate={rate}", f"optimisation.lr_decay={gamma}")),
     ]
 
 
@@ -91,23 +91,23 @@ SCALES = {
                   _stages((4, 4, 8, 12), 16, (8, 8), (16, 8), (5e-3, 5e-3, 1e-3, 1e-4), (0.9, 0.9, 0.9, 0.99)),
                   _ablations((8, 20), 16, (8, 8), 5e-3, 0.9)),
 }
-COMMON = ("schedule=step", "validate_every=0")
+COMMON = ("optimisation.schedule=step", "logging.validate_every=0")
 
 
 def stage_config(scale: str, stage: Stage, extra: list[str]) -> configuration.TrainConfig:
     """The resolved config of one stage or ablation at ``scale``; ``extra`` overrides come last."""
     chosen = SCALES[scale]
     return configuration.resolve(chosen.preset, None,
-                                 [*COMMON, f"step_size={chosen.step_size}", *stage.overrides, *extra])
+                                 [*COMMON, f"optimisation.decay_steps={chosen.decay_steps}", *stage.overrides, *extra])
 
 
 def score(run: Path, dataset: Path, split_name: str = "val", views: int | None = None) -> dict:
     """Render and score a finished run on a split; writes RUN/<split>/metrics.json."""
-    model, config, _ = train.load_trained_model(run)
+    model, config, _ = checkpoint.load_trained_model(run)
     split = data.load_split(dataset, split_name)
     if views:
         split = data.first_views(split, views)
-    return evaluate.score_split(model, split, run / split_name, config.chunk, progress=False)
+    return evaluate.score_split(model, split, run / split_name, memory.render_chunk(config), progress=False)
 
 
 def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, previous: Path | None = None,
@@ -116,15 +116,12 @@ def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, pr
     or from scratch), score it on the val split, and return the mean metrics with
     ``iterations`` and ``train_seconds``. A stage already scored is only read back."""
     if not (folder / "val" / "metrics.json").exists():
-        trainer = train.Trainer(dataset, folder, config, progress=progress)
-        if (folder / train.CHECKPOINT).exists():
-            trainer.load_checkpoint(folder / train.CHECKPOINT)
-        elif previous is not None:
-            trainer.initialise_from(previous / train.CHECKPOINT)
-        trainer.fit()
+        resume = (folder / checkpoint.CHECKPOINT).exists()
+        initialise = previous / checkpoint.CHECKPOINT if previous is not None and not resume else None
+        train.train_in_folder(dataset, folder, config, resume_run=resume, initialise=initialise, progress=progress)
         score(folder, dataset, "val", views)
     mean = files.read_json(folder / "val" / "metrics.json")["mean"]
-    return {"iterations": config.iterations, "train_seconds": training_seconds(folder), **mean}
+    return {"iterations": config.optimisation.iterations, "train_seconds": training_seconds(folder), **mean}
 
 
 def training_seconds(run: Path) -> float:

@@ -26,26 +26,34 @@ from mi_nerf.data import Split
 
 @dataclass
 class RayBatch:
-    """R rays on the device: origins and directions (Array3f), z_scale, target RGB (Array3f), alpha."""
+    """R rays on the device, with what the training loss compares them to."""
 
-    origins: object
-    directions: object
-    z_scale: object
-    target: object
-    alpha: object
+    origins: backend.Array3f
+    """Ray origins, scene units."""
+    directions: backend.Array3f
+    """Unit ray directions."""
+    z_scale: backend.Float
+    """dot(direction, camera forward): distance along the ray times z_scale is z-depth."""
+    target: backend.Array3f
+    """Linear RGB the rendered colour is compared with (on white unless ``background``)."""
+    alpha: backend.Float
+    """Alpha of the target pixel in [0, 1]."""
 
     def __len__(self) -> int:
         return dr.width(self.z_scale)
+
+    def select(self, start: int, count: int) -> "RayBatch":
+        """The rays [start, start + count) of the batch (a micro-batch)."""
+        _, UInt32, _, _ = backend.array_types()
+        index = dr.arange(UInt32, count) + start
+        return RayBatch(*(dr.gather(type(value), value, index) for value in
+                          (self.origins, self.directions, self.z_scale, self.target, self.alpha)))
 
 
 def composite_on_white(images: np.ndarray) -> np.ndarray:
     """(..., 4) straight-alpha RGBA -> (..., 3) RGB over a white background: c a + (1 - a)."""
     alpha = images[..., 3:4]
     return images[..., :3] * alpha + (1.0 - alpha)
-
-
-def _array3f():
-    return dr.cuda.ad.Array3f if backend.active() == "cuda" else dr.llvm.ad.Array3f
 
 
 class RayTable:
@@ -86,7 +94,7 @@ class RayTable:
     def _on_device(self):
         if self._device is None:
             Float, _, _, _ = backend.array_types()
-            Array3f = _array3f()
+            Array3f = backend.array3f_type()
             self._device = RayBatch(Array3f(*(Float(column) for column in self.origins.T)),
                                     Array3f(*(Float(column) for column in self.directions.T)),
                                     Float(self.z_scale), Array3f(*(Float(column) for column in self.target.T)),
@@ -98,7 +106,7 @@ class RayTable:
         _, UInt32, _, _ = backend.array_types()
         index = UInt32(np.ascontiguousarray(indices, dtype=np.uint32))
         table = self._on_device()
-        Array3f = _array3f()
+        Array3f = backend.array3f_type()
         return RayBatch(*(dr.gather(Array3f if isinstance(field, Array3f) else type(field), field, index)
                           for field in (table.origins, table.directions, table.z_scale, table.target, table.alpha)))
 

@@ -135,32 +135,18 @@ def expected_distance(weights, t, min_opacity: float = MIN_OPACITY):
     return dr.select(opacity > min_opacity, weighted_sum / dr.maximum(opacity, min_opacity), 0.0)
 
 
-def expected_z_depth(weights, t, z_scale, min_opacity: float = MIN_OPACITY):
-    """Expected z-depth (distance along the camera's viewing axis), distance * z_scale.
-
-    Args:
-        weights, t, min_opacity: as :func:`expected_distance`.
-        z_scale: Float (R), cos of the angle between each unit ray direction and the
-            camera's forward axis (dot(d, forward)).
-
-    Returns:
-        Float (R), scene units; 0 where the ray is empty.
-    """
-    return expected_distance(weights, t, min_opacity) * z_scale
-
-
 class RenderedRays(NamedTuple):
     """Everything :func:`composite_rays` computes for R rays."""
 
-    colour: object
+    colour: backend.TensorXf
     """TensorXf (3, R), composited over the background."""
-    opacity: object
+    opacity: backend.Float
     """Float (R), accumulated opacity a."""
-    distance: object
+    distance: backend.Float
     """Float (R), expected distance along the ray (0 where a ~ 0)."""
-    z_depth: object
+    z_depth: backend.Float | None
     """Float (R), expected z-depth, or None when no z_scale was given."""
-    weights: object
+    weights: backend.TensorXf
     """TensorXf (R, S), the compositing weights (input of importance sampling)."""
 
 
@@ -171,7 +157,8 @@ def composite_rays(sigmas, colours, edges, z_scale=None, background=1.0) -> Rend
         sigmas: TensorXf (R * S,) or (R, S), density at the interval midpoints.
         colours: TensorXf (3, R * S) or (3, R, S).
         edges: TensorXf (R, S + 1), the intervals' edges (from ``mi_nerf.sampling``).
-        z_scale: Float (R) or None, see :func:`expected_z_depth`.
+        z_scale: Float (R), cos of the angle between each unit ray direction and the camera's
+            forward axis (z-depth = distance * z_scale), or None.
         background: see :func:`composite_colour`.
     """
     weights = compositing_weights(sigmas, interval_lengths(edges))

@@ -16,7 +16,6 @@ Sample positions carry no gradient: these functions detach their inputs.
 
 from __future__ import annotations
 
-import sys
 from typing import Sequence
 
 import drjit as dr
@@ -28,12 +27,6 @@ from mi_nerf import backend
 EMPTY_RAY_WEIGHT = 1e-5
 # Stand-in for a zero direction component in the slab test (avoids 0 * inf = NaN).
 TINY_DIRECTION = 1e-12
-
-
-def _array3f():
-    """The Array3f type (with autodiff) of the active backend."""
-    Float, _, _, _ = backend.array_types()
-    return sys.modules[Float.__module__].Array3f
 
 
 def _sample_indices(ray_count: int, sample_count: int):
@@ -63,7 +56,7 @@ def clip_to_box(origins, directions, box_min: Sequence[float], box_max: Sequence
         zero-length segment whose samples all get zero weight.
     """
     Float, _, _, _ = backend.array_types()
-    Array3f = _array3f()
+    Array3f = backend.array3f_type()
     safe = dr.select(dr.abs(directions) < TINY_DIRECTION, dr.select(directions < 0, -TINY_DIRECTION, TINY_DIRECTION), directions)
     inverse = dr.rcp(safe)
     t_low = (Array3f(*[float(value) for value in box_min]) - origins) * inverse
@@ -248,7 +241,7 @@ def sample_positions(origins, directions, t):
         TensorXf (3, R * S) in scene units; column ray * S + sample.
     """
     _, _, TensorXf, _ = backend.array_types()
-    Array3f = _array3f()
+    Array3f = backend.array3f_type()
     ray_count, sample_count = t.shape
     ray, _ = _sample_indices(ray_count, sample_count)
     origin = dr.gather(Array3f, dr.detach(origins), ray)
@@ -260,7 +253,7 @@ def sample_positions(origins, directions, t):
 def sample_directions(directions, sample_count: int):
     """Each ray's direction repeated for its S samples: Array3f (R) -> TensorXf (3, R * S)."""
     _, _, TensorXf, _ = backend.array_types()
-    Array3f = _array3f()
+    Array3f = backend.array3f_type()
     ray_count = dr.width(directions)
     ray, _ = _sample_indices(ray_count, sample_count)
     repeated = dr.gather(Array3f, dr.detach(directions), ray)

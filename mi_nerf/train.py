@@ -1,16 +1,23 @@
-"""Training: batches of random rays, Adam with a learning-rate schedule, logs, checkpoints.
+"""Training: a pure step, and a loop with hooks.
 
-A run folder holds:
-- ``config.json``: the resolved TrainConfig and the dataset it trains on;
-- ``metrics.jsonl``: one JSON object a line, ``{"step", "loss", "psnr", "lr", "seconds"}``
-  every ``log_every`` steps (``seconds``: training time so far, validation and checkpoint
-  writes excluded, carried across a resume) and ``{"step", "val_psnr", ...}`` at each validation;
-- ``checkpoint.npz``: parameters, Adam moments, the step and the pixel generator's state,
-  written atomically every ``checkpoint_every`` steps and at the end.
+- :func:`train_step` is one optimisation step on one batch of rays: the model renders the
+  batch, names its loss terms (:meth:`~mi_nerf.model.NeRFModel.get_loss_dict`), the step
+  weighs and sums them (:func:`~mi_nerf.model.loss_weights`), back-propagates and takes one
+  Adam step. A batch too large for the memory budget is split into micro-batches whose
+  gradients add up to the whole batch's (mi_nerf.memory); their random numbers are the
+  whole batch's too (:class:`~mi_nerf.randomness.SlicedGenerator`), so the split step is the
+  same step up to float rounding.
+- :func:`fit` repeats it: it draws each step's pixels and random numbers from (seed, step)
+  (mi_nerf.randomness), sets the scheduled learning rate, refreshes the occupancy grid, and
+  calls its hooks after every step: logging to ``metrics.jsonl``, validation, checkpoints,
+  time budgets and evaluations (mi_nerf.sweep) are all hooks.
+- :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
+  its standard hooks, fresh, resumed or initialised from another run.
 
-Resuming loads the checkpoint and continues with exactly the state an uninterrupted run
-would have: the same pixels are drawn (numpy generator state), the same jitter (a Dr.Jit
-generator seeded by (seed, step)) and the same Adam moments.
+``metrics.jsonl`` holds one JSON object a line: ``{"step", "loss", "psnr", "lr",
+"samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps (``seconds``:
+training time so far, validation and checkpoint writes excluded, carried across a resume;
+``terms``: each named loss term) and ``{"step", "val_psnr"}`` at each validation.
 """
 
 from __future__ import annotations
@@ -18,248 +25,326 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from pathlib import Path
+from typing import Callable, Protocol, Sequence
 
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, data, files, metrics, sizing
+from mi_nerf import checkpoint, data, files, memory, metrics, randomness, sizing
+from mi_nerf import config as configuration
 from mi_nerf.config import TrainConfig, learning_rate_at
 from mi_nerf.errors import UserError
-from mi_nerf.model import NeRFModel, colour_mse
-from mi_nerf.rays import RayTable
-
-CHECKPOINT = "checkpoint.npz"
-CONFIG = "config.json"
-METRICS = "metrics.jsonl"
+from mi_nerf.model import NeRFModel, loss_weights
+from mi_nerf.rays import RayBatch, RayTable
 
 
 @dataclasses.dataclass
-class SceneBounds:
-    """Scene box (2, 3) and the near/far range of t, from dataset.json or the cameras."""
+class StepStats:
+    """What one step measured (Floats are detached and unevaluated until read)."""
 
-    box: np.ndarray
-    near: float
-    far: float
+    loss: object
+    """Float (1): the weighted sum of the loss terms."""
+    terms: dict
+    """Name -> Float (1): each unweighted loss term, averaged over the whole batch."""
+    samples: tuple[int, int]
+    """Samples the coarse and the fine field were evaluated at."""
+    micro_batches: int
+    """Slices the batch was rendered and back-propagated in."""
+    rays: int
+    """Rays in the batch."""
 
-
-def scene_bounds(root: str | Path, split: data.Split | None = None) -> SceneBounds:
-    """The dataset's box and near/far, or, without dataset.json, a box around the origin
-    of the size the cameras frame (radius = 0.6 x the smallest camera distance) of
-    ``split`` (loaded from the train split when not given)."""
-    info = data.read_info(root)
-    if info is not None and "bounding_box" in info:
-        return SceneBounds(np.asarray(info["bounding_box"], dtype=np.float64), float(info["near"]), float(info["far"]))
-    if split is None:
-        split = data.load_split(root, "train", with_depth=False)
-    distances = np.linalg.norm(split.camera_to_world[:, :3, 3], axis=-1)
-    half = 0.6 * float(distances.min()) / math.sqrt(3.0)
-    return SceneBounds(np.array([[-half] * 3, [half] * 3]), 0.0, float(distances.max()) + 2.0 * half)
+    @property
+    def samples_per_ray(self) -> float:
+        """Evaluated samples per ray (both fields)."""
+        return sum(self.samples) / self.rays
 
 
-def build_model(config: TrainConfig, bounds: SceneBounds) -> NeRFModel:
-    """A freshly initialised model for ``config`` over ``bounds``."""
-    return NeRFModel(config, bounds.box[0], bounds.box[1], bounds.near, bounds.far)
+def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config: TrainConfig, rng,
+               micro_batch_rays: int | None = None) -> StepStats:
+    """One optimisation step on ``batch``; returns its :class:`StepStats`.
 
-
-class Trainer:
-    """Owns the model, the optimizer, the ray table and the run folder."""
-
-    def __init__(self, dataset: str | Path, run: str | Path, config: TrainConfig, progress: bool = True):
-        self.dataset = Path(dataset)
-        self.run = Path(run)
-        self.config = config
-        self.progress = progress
-        self.train_split = data.load_split(self.dataset, "train", with_depth=False)
-        self.bounds = scene_bounds(self.dataset, self.train_split)
-        if config.size_to_scene:
-            config = dataclasses.replace(config, **sizing.scene_sized_settings(
-                self.bounds.box, self.train_split.camera_to_world, self.train_split.intrinsics, config.samples_fine > 0))
-            self.config = config
-        self.table = RayTable(self.train_split)
-        self.validation = self._validation_split()
-        self.validation_table = None if self.validation is None else RayTable(self.validation)
-        self.model = build_model(config, self.bounds)
-        self.optimizer = dr.opt.Adam(lr=config.learning_rate)
-        self.optimizer.update(self.model.parameters())
-        self.generator = np.random.default_rng(config.seed)
-        self.step = 0
-        self.trained_seconds = 0.0  # time spent in train_step, summed over every fit of this run
-        self.samples_per_ray = 0.0
-        self.evaluated_samples = (0, 0)  # samples the coarse and fine fields ran on in the last step
-
-    def _validation_split(self):
-        if self.config.validate_every == 0:
-            return None
-        try:
-            split = data.load_split(self.dataset, "val", with_depth=False)
-        except UserError:
-            return None  # a dataset without val views: validation is skipped, as logged
-        return data.first_views(split, self.config.validation_views)
-
-    # ------------------------------------------------------------------ state
-
-    def save_checkpoint(self) -> None:
-        """Write parameters, Adam state, step and generator state atomically."""
-        self.model.load_parameters(self.optimizer)  # the fields still hold the pre-step values
-        arrays = {f"parameter/{name}": value for name, value in self.model.to_numpy().items()}
-        for name, (_, _, _, (count, first, second, _)) in self.optimizer.state.items():
-            arrays[f"adam_first/{name}"] = first.numpy()
-            arrays[f"adam_second/{name}"] = second.numpy()
-            arrays[f"adam_count/{name}"] = np.array(count.numpy(), dtype=np.uint32)
-        if self.model.grid is not None:
-            arrays["grid_density"] = self.model.grid.state()
-        arrays["step"] = np.array(self.step)
-        arrays["trained_seconds"] = np.array(self.trained_seconds)
-        arrays["generator"] = np.array(json.dumps(self.generator.bit_generator.state))
-        arrays["config"] = np.array(json.dumps(dataclasses.asdict(self.config)))
-        broken = [key for key, value in arrays.items()
-                  if key.startswith(("parameter/", "adam_")) and not np.all(np.isfinite(value))]
-        if broken:  # a NaN gradient can leave the parameters NaN while the loss still looked finite
-            raise UserError(f"training diverged: {broken[0]} is not finite at step {self.step}; the last good "
-                            f"checkpoint ({self.run / CHECKPOINT}) is kept. Try a lower learning_rate.")
-        with files.atomic_path(self.run / CHECKPOINT) as temporary:
-            with open(temporary, "wb") as handle:
-                np.savez(handle, **arrays)
-
-    def initialise_from(self, path: str | Path) -> None:
-        """Start from another run's parameters (step 0, fresh Adam and schedule).
-
-        A SingleNeRF checkpoint loaded into a DoubleNeRF is copied into both the coarse and
-        the fine field (the reference pipeline's third stage).
-        """
-        arrays = read_checkpoint(path)
-        if self.model.fine is not None and not any(key.startswith("parameter/fine.") for key in arrays):
-            arrays.update({key.replace("parameter/coarse.", "parameter/fine.", 1): value
-                           for key, value in list(arrays.items()) if key.startswith("parameter/coarse.")})
-        self.model.from_numpy(checkpoint_parameters(arrays, self.model, path))
-        self.optimizer = dr.opt.Adam(lr=self.config.learning_rate)
-        self.optimizer.update(self.model.parameters())
-
-    def load_checkpoint(self, path: str | Path) -> None:
-        """Restore the state written by :meth:`save_checkpoint`."""
-        Float, UInt32, _, _ = backend.array_types()
-        arrays = read_checkpoint(path)
-        parameters = checkpoint_parameters(arrays, self.model, path)
-        needed = ["step", "generator"] + [f"adam_{kind}/{name}" for name in parameters
-                                          for kind in ("count", "first", "second")]
-        missing = [key for key in needed if key not in arrays]
-        if missing:
-            raise UserError(f"{path}: checkpoint is incomplete (no {missing[0]!r})")
-        self.model.from_numpy(parameters)
-        self.optimizer = dr.opt.Adam(lr=self.config.learning_rate)
-        self.optimizer.update(self.model.parameters())
-        for name, (value, promoted, rate, _) in list(self.optimizer.state.items()):
-            moments = (UInt32(arrays[f"adam_count/{name}"]), Float(arrays[f"adam_first/{name}"]),
-                       Float(arrays[f"adam_second/{name}"]), None)
-            self.optimizer.state[name] = (value, promoted, rate, moments)
-        if self.model.grid is not None and "grid_density" in arrays:
-            self.model.grid.load_state(arrays["grid_density"])
-        self.step = int(arrays["step"])
-        self.trained_seconds = float(arrays.get("trained_seconds", 0.0))
-        self.generator.bit_generator.state = json.loads(str(arrays["generator"]))
-        self._truncate_metrics()
-
-    def _truncate_metrics(self) -> None:
-        """Drop metrics.jsonl lines logged after the checkpoint (an interrupted run's tail),
-        so the resumed run's lines follow on without duplicates."""
-        if (self.run / METRICS).exists():
-            kept = [record for record in read_metrics(self.run) if record.get("step", 0) <= self.step]
-            files.write_text(self.run / METRICS, "".join(json.dumps(record) + "\n" for record in kept))
-
-    # ------------------------------------------------------------------ steps
-
-    def train_step(self):
-        """One optimisation step; returns (loss, final-output MSE) as unevaluated Floats."""
-        config = self.config
-        batch = self.table.gather(self.table.draw(config.rays_per_step, self.generator, config.foreground_weight))
-        self.model.load_parameters(self.optimizer)
-        output = self.model(batch, rng=dr.rng(seed=config.seed * 1_000_003 + self.step))
-        coarse_loss = colour_mse(output.coarse, batch.target)
-        loss = coarse_loss if output.fine is None else coarse_loss + colour_mse(output.fine, batch.target)
+    loss = sum over terms of weight * term, each term a mean over the batch's rays. With
+    ``micro_batch_rays`` smaller than the batch, the batch is rendered and back-propagated in
+    consecutive slices of that many rays, each slice's loss scaled by its share of the rays,
+    so the summed gradient is the whole batch's. ``rng``: the step's ``drjit.rng`` generator.
+    The learning rate is the optimizer's (set by the caller).
+    """
+    rays = len(batch)
+    size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
+    parts = [(start, min(size, rays - start)) for start in range(0, rays, size)]
+    weights = loss_weights(config.loss)
+    shared = randomness.SlicedGenerator(rng, rays) if len(parts) > 1 and rng is not None else None
+    model.load_parameters(optimizer)
+    totals: dict = {}
+    samples = [0, 0]
+    for start, count in parts:
+        part = batch if len(parts) == 1 else batch.select(start, count)
+        part_rng = rng if shared is None else shared.view(start, count)
+        output = model(part, rng=part_rng)
+        terms = model.get_loss_dict(output, part)
+        share = count / rays
+        loss = sum(weights[name] * value for name, value in terms.items()) * share
         # A batch whose samples were all culled (empty space) has a loss without gradient.
         dr.backward(loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
-        self.optimizer.set_learning_rate(learning_rate_at(config, self.step))
-        self.optimizer.step()
-        self.step += 1
-        final_loss = coarse_loss if output.fine is None else colour_mse(output.fine, batch.target)
-        self.evaluated_samples = (output.coarse_samples, output.fine_samples)
-        self.samples_per_ray = sum(self.evaluated_samples) / config.rays_per_step
-        self._update_grid()
-        return dr.detach(loss), dr.detach(final_loss)
+        for name, value in {"loss": loss, **{name: value * share for name, value in terms.items()}}.items():
+            totals[name] = dr.detach(value) if name not in totals else totals[name] + dr.detach(value)
+        samples[0] += output.coarse_samples
+        samples[1] += output.fine_samples
+        if len(parts) > 1:  # bound memory: finish this slice's gradients before the next one
+            dr.eval([value.grad for value in _parameter_values(optimizer)])
+    optimizer.step()
+    loss = totals.pop("loss")
+    return StepStats(loss, totals, (samples[0], samples[1]), len(parts), rays)
 
-    def _update_grid(self) -> None:
-        """Refresh the occupancy grid every grid_update_every steps after the warm-up, with
-        jitter seeded by (seed, step) so a resumed run refreshes identically."""
-        config, grid = self.config, self.model.grid
-        if grid is None or self.step < config.grid_warmup or self.step % config.grid_update_every != 0:
+
+def _parameter_values(optimizer: dr.opt.Adam) -> list:
+    return [state[0] for state in optimizer.state.values()]
+
+
+# --------------------------------------------------------------------------- data and runs
+
+
+@dataclasses.dataclass
+class TrainingData:
+    """What a run trains on: the train split's rays, the scene bounds and the val views."""
+
+    dataset: Path
+    split: data.Split
+    bounds: data.SceneBounds
+    table: RayTable
+    validation: data.Split | None = None
+    validation_table: RayTable | None = None
+
+
+def load_training_data(dataset: str | Path, validation_views: int = 0) -> TrainingData:
+    """The train split of ``dataset`` as rays, and its first ``validation_views`` val views
+    (none when 0). A dataset without a val split trains without validation, said once on
+    stderr."""
+    dataset = Path(dataset)
+    split = data.load_split(dataset, "train", with_depth=False)
+    training = TrainingData(dataset, split, data.scene_bounds(dataset, split), RayTable(split))
+    if validation_views > 0:
+        try:
+            validation = data.first_views(data.load_split(dataset, "val", with_depth=False), validation_views)
+        except UserError as error:
+            print(f"warning: no validation ({error})", file=sys.stderr)
+        else:
+            training.validation, training.validation_table = validation, RayTable(validation)
+    return training
+
+
+def sized_config(config: TrainConfig, training: TrainingData) -> TrainConfig:
+    """``config`` with the scene-sized values of mi_nerf.sizing when ``sampling.size_to_scene``."""
+    if not config.sampling.size_to_scene:
+        return config
+    split = training.split
+    sized = sizing.scene_sized_settings(training.bounds.box, split.camera_to_world, split.intrinsics, config.double)
+    field_changes = ({"finest_resolution": sized["hash_finest_resolution"]} if config.field.kind == "hash"
+                     else {"position_frequencies": sized["position_frequencies"]})
+    return configuration.replace(config, field=field_changes,
+                                 sampling={"samples_coarse": sized["samples_coarse"],
+                                           "samples_fine": sized["samples_fine"]})
+
+
+@dataclasses.dataclass
+class TrainingRun:
+    """The state of one training: model, optimizer, step, time, and the schedule in use."""
+
+    config: TrainConfig
+    training: TrainingData
+    model: NeRFModel
+    optimizer: dr.opt.Adam
+    plan: memory.Plan
+    step: int = 0
+    trained_seconds: float = 0.0
+    """Time spent in steps (grid refreshes included; hooks excluded), over every fit of the run."""
+    learning_rate: Callable[[int], float] | None = None
+    """Step -> learning rate; the config's schedule unless a hook replaced it."""
+    last: StepStats | None = None
+
+    def __post_init__(self):
+        if self.learning_rate is None:
+            self.learning_rate = lambda step: learning_rate_at(self.config.optimisation, step)
+
+    def sync_model(self) -> NeRFModel:
+        """The model holding the optimizer's current parameters (for rendering)."""
+        self.model.load_parameters(self.optimizer)
+        return self.model
+
+
+def start(training: TrainingData, config: TrainConfig, initialise: str | Path | None = None) -> TrainingRun:
+    """A new run on ``training`` at step 0, optionally from another run's parameters."""
+    config = sized_config(config, training)
+    plan = memory.plan(config, training)
+    model = NeRFModel(config, training.bounds)
+    if initialise is not None:
+        checkpoint.initialise_from(initialise, model)
+    return TrainingRun(config, training, model, checkpoint.new_optimizer(model, config.optimisation.learning_rate),
+                       plan)
+
+
+def resume(run: TrainingRun, path: str | Path) -> TrainingRun:
+    """Continue ``run`` from the checkpoint at ``path``."""
+    run.step, run.trained_seconds = checkpoint.load_into(path, run.model, run.optimizer)
+    return run
+
+
+def draw_batch(run: TrainingRun, step: int) -> RayBatch:
+    """The rays step ``step`` trains on (mi_nerf.randomness.pixels)."""
+    sampling_config = run.config.sampling
+    table = run.training.table
+    return table.gather(table.draw(sampling_config.rays_per_step, randomness.pixels(run.config.seed, step),
+                                   sampling_config.foreground_weight))
+
+
+def update_grid(run: TrainingRun) -> None:
+    """Refresh the occupancy grid every grid_update_every steps after the warm-up (jitter
+    from mi_nerf.randomness.grid, so a resumed run refreshes identically)."""
+    sampling_config, grid = run.config.sampling, run.model.grid
+    if grid is None or run.step < sampling_config.grid_warmup or run.step % sampling_config.grid_update_every:
+        return
+    grid.update(run.sync_model().density, randomness.grid(run.config.seed, run.step))
+
+
+class Hook(Protocol):
+    """Called by :func:`fit` after every step, outside the timed part. A hook may also have
+    a ``close()`` method, which :func:`fit` calls when it returns or fails."""
+
+    def after_step(self, run: TrainingRun) -> None:
+        """``run.step`` is the number of steps taken; ``run.last`` the last step's stats."""
+
+
+def until_iterations(run: TrainingRun) -> bool:
+    """The default stopping rule of :func:`fit`: the config's iterations are done."""
+    return run.step >= run.config.optimisation.iterations
+
+
+def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingRun], bool] = until_iterations
+        ) -> TrainingRun:
+    """Train until ``until(run)``; after every step call each hook's ``after_step(run)``."""
+    try:
+        while not until(run):
+            started = time.perf_counter()
+            batch = draw_batch(run, run.step)
+            run.optimizer.set_learning_rate(run.learning_rate(run.step))
+            run.last = train_step(run.model, run.optimizer, batch, run.config,
+                                  randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays)
+            run.step += 1
+            update_grid(run)
+            dr.sync_thread()  # LLVM kernels run asynchronously: the time must include them
+            run.trained_seconds += time.perf_counter() - started
+            for hook in hooks:
+                hook.after_step(run)
+    finally:
+        for hook in hooks:
+            if hasattr(hook, "close"):
+                hook.close()
+    return run
+
+
+# --------------------------------------------------------------------------- the standard hooks
+
+
+class MetricsLog:
+    """Appends a record to ``metrics.jsonl`` every ``log_every`` steps and at the last one;
+    stops the run with a UserError when the loss is not finite."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.last: dict = {}
+
+    def after_step(self, run: TrainingRun) -> None:
+        every, last_step = run.config.logging.log_every, run.config.optimisation.iterations
+        if run.step % every and run.step != last_step:
             return
-        self.model.load_parameters(self.optimizer)
-        grid.update(self.model.density, np.random.default_rng([config.seed, self.step]))
-
-    def validate(self) -> dict:
-        """Mean PSNR of the model on the kept val views (images composited on white)."""
-        from mi_nerf.evaluate import render_view
-
-        self.model.load_parameters(self.optimizer)
-        table = self.validation_table
-        values = []
-        for index in range(len(self.validation)):
-            image = render_view(self.model, table, index, self.validation.intrinsics, self.config.chunk)
-            values.append(metrics.psnr(image.colour, table.target_image(index, self.validation.intrinsics)))
-        return {"step": self.step, "val_psnr": float(np.mean(values))}
-
-    def _check_finite(self, loss: float) -> None:
+        stats = run.last
+        loss = float(stats.loss.array[0])
         if not math.isfinite(loss):
-            raise UserError(f"training diverged: the loss is {loss} at step {self.step}; the last good checkpoint "
-                            f"({self.run / CHECKPOINT}) is kept. Try a lower learning_rate.")
+            raise UserError(f"training diverged: the loss is {loss} at step {run.step}; the last good checkpoint "
+                            f"({self.path.parent / checkpoint.CHECKPOINT}) is kept. "
+                            "Try a lower optimisation.learning_rate.")
+        terms = {name: float(value.array[0]) for name, value in stats.terms.items()}
+        self.last = {"step": run.step, "loss": loss, "psnr": metrics.psnr_from_mse(terms["colour"]),
+                     "lr": run.learning_rate(run.step - 1), "samples_per_ray": stats.samples_per_ray,
+                     "seconds": run.trained_seconds, "terms": terms}
+        append_metrics(self.path, self.last)
 
-    def fit(self) -> dict:
-        """Train to ``config.iterations`` steps; returns the last logged metrics."""
+
+class Validation:
+    """Mean PSNR on the kept val views every ``validate_every`` steps, appended to the log."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.last: dict = {}
+
+    def after_step(self, run: TrainingRun) -> None:
+        every, training = run.config.logging.validate_every, run.training
+        if training.validation is None or every == 0 or run.step % every:
+            return
+        self.last = {"step": run.step, "val_psnr": validation_psnr(run)}
+        append_metrics(self.path, self.last)
+
+
+class Checkpoints:
+    """Writes the checkpoint every ``checkpoint_every`` steps and at the last step."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def after_step(self, run: TrainingRun) -> None:
+        if run.step % run.config.logging.checkpoint_every and run.step != run.config.optimisation.iterations:
+            return
+        checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+
+
+class ProgressBar:
+    """A tqdm bar over the run's iterations, showing the last loss, PSNR and val PSNR."""
+
+    def __init__(self, run: TrainingRun, log: MetricsLog, validation: Validation):
         from tqdm import tqdm
 
-        config = self.config
-        self.run.mkdir(parents=True, exist_ok=True)
-        for name in (CHECKPOINT, CONFIG, METRICS):  # temporaries of a writer that was killed mid-write
-            for stale in self.run.glob(f".{name}.*.tmp{Path(name).suffix}"):
-                stale.unlink(missing_ok=True)
-        files.write_json(self.run / CONFIG, {"dataset": str(self.dataset.resolve()), **dataclasses.asdict(config)})
-        log = open(self.run / METRICS, "a")
-        last: dict = {}
-        with log, tqdm(total=config.iterations, initial=self.step, desc="train", unit="step",
-                       disable=not self.progress, dynamic_ncols=True) as progress:
-            while self.step < config.iterations:
-                start = time.perf_counter()
-                loss, final_loss = self.train_step()
-                dr.sync_thread()  # LLVM kernels run asynchronously: keep the progress bar honest
-                self.trained_seconds += time.perf_counter() - start
-                progress.update()
-                if self.step % config.log_every == 0 or self.step == config.iterations:
-                    loss_value = float(loss.array[0])
-                    self._check_finite(loss_value)
-                    last = {"step": self.step, "loss": loss_value, "psnr": metrics.psnr_from_mse(float(final_loss.array[0])),
-                            "lr": learning_rate_at(config, self.step - 1), "samples_per_ray": self.samples_per_ray,
-                            "seconds": self.trained_seconds}
-                    log.write(json.dumps(last) + "\n")
-                    log.flush()
-                    progress.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{last['psnr']:.2f}")
-                if self.validation is not None and self.step % config.validate_every == 0:
-                    result = self.validate()
-                    log.write(json.dumps(result) + "\n")
-                    log.flush()
-                    progress.set_postfix(loss=f"{last.get('loss', math.nan):.4f}", val_psnr=f"{result['val_psnr']:.2f}")
-                if self.step % config.checkpoint_every == 0 or self.step == config.iterations:
-                    log.flush()
-                    self.save_checkpoint()
-        return last
+        self.log, self.validation = log, validation
+        self.bar = tqdm(total=run.config.optimisation.iterations, initial=run.step, desc="train", unit="step",
+                        dynamic_ncols=True)
+
+    def after_step(self, run: TrainingRun) -> None:
+        self.bar.update()
+        if self.log.last.get("step") == run.step or self.validation.last.get("step") == run.step:
+            shown = {"loss": f"{self.log.last.get('loss', math.nan):.4f}",
+                     "psnr": f"{self.log.last.get('psnr', math.nan):.2f}"}
+            if self.validation.last:
+                shown["val_psnr"] = f"{self.validation.last['val_psnr']:.2f}"
+            self.bar.set_postfix(shown)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def validation_psnr(run: TrainingRun) -> float:
+    """Mean PSNR of the model on the kept val views (images composited on white)."""
+    from mi_nerf.evaluate import render_view
+
+    model, training = run.sync_model(), run.training
+    table, split = training.validation_table, training.validation
+    values = [metrics.psnr(render_view(model, table, index, split.intrinsics, run.plan.render_chunk).colour,
+                           table.target_image(index, split.intrinsics)) for index in range(len(split))]
+    return float(np.mean(values))
+
+
+def append_metrics(path: Path, record: dict) -> None:
+    """Append one strict-JSON line to a metrics.jsonl file and flush it."""
+    with open(path, "a") as handle:
+        handle.write(json.dumps(files.json_ready(record), allow_nan=False) + "\n")
 
 
 def read_metrics(run: str | Path) -> list[dict]:
     """The records of a run's metrics.jsonl, in order; a line cut short by an interruption
     is skipped."""
     records = []
-    for line in (Path(run) / METRICS).read_text().splitlines():
+    for line in (Path(run) / checkpoint.METRICS).read_text().splitlines():
         try:
             records.append(json.loads(line))
         except json.JSONDecodeError:
@@ -267,44 +352,44 @@ def read_metrics(run: str | Path) -> list[dict]:
     return records
 
 
-def open_run(run: str | Path):
-    """(config, dataset path) of an existing run folder, with clear errors."""
-    run = Path(run)
-    stored = files.read_json(run / CONFIG) if (run / CONFIG).exists() else None
-    if stored is None or not (run / CHECKPOINT).exists():
-        raise UserError(f"{run}: not a training run (needs {CONFIG} and {CHECKPOINT}); train one with mi-nerf train")
-    dataset = stored.pop("dataset", None)
-    if not isinstance(dataset, str):
-        raise UserError(f"{run / CONFIG}: no 'dataset' path; is this a run folder written by mi-nerf train?")
-    fields = {field.name for field in dataclasses.fields(TrainConfig)}
-    return TrainConfig(**{key: value for key, value in stored.items() if key in fields}), Path(dataset)
+def _truncate_metrics(folder: Path, step: int) -> None:
+    """Drop metrics.jsonl lines logged after the checkpoint (an interrupted run's tail), so
+    the resumed run's lines follow on without duplicates."""
+    if (folder / checkpoint.METRICS).exists():
+        kept = [record for record in read_metrics(folder) if record.get("step", 0) <= step]
+        files.write_text(folder / checkpoint.METRICS, "".join(json.dumps(record) + "\n" for record in kept))
 
 
-def load_trained_model(run: str | Path) -> tuple[NeRFModel, TrainConfig, Path]:
-    """The trained model of a run folder (for rendering and evaluation)."""
-    config, dataset = open_run(run)
-    model = build_model(config, scene_bounds(dataset))  # the train images only without dataset.json
-    path = Path(run) / CHECKPOINT
-    stored = read_checkpoint(path)
-    model.from_numpy(checkpoint_parameters(stored, model, path))
-    if model.grid is not None and "grid_density" in stored:
-        model.grid.load_state(stored["grid_density"])
-    return model, config, dataset
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Temporaries of a writer that was killed mid-write (mi_nerf.files.atomic_path)."""
+    for name in (checkpoint.CHECKPOINT, checkpoint.CONFIG, checkpoint.METRICS):
+        for stale in folder.glob(f".{name}.*.tmp{Path(name).suffix}"):
+            stale.unlink(missing_ok=True)
 
 
-def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
-    """Every array of a checkpoint file, or a one-line UserError when it cannot be read."""
-    try:
-        with np.load(path) as stored:
-            return {key: stored[key] for key in stored.files}
-    except Exception as error:  # truncated or corrupt: EOFError, BadZipFile, ValueError, OSError, ...
-        raise UserError(f"{path}: cannot read checkpoint ({files.first_line(error)})") from None
-
-
-def checkpoint_parameters(arrays: dict, model: NeRFModel, path: str | Path) -> dict[str, np.ndarray]:
-    """The model's parameters from checkpoint ``arrays``, checking the names and shapes."""
-    parameters = {key.split("/", 1)[1]: value for key, value in arrays.items() if key.startswith("parameter/")}
-    expected = {name: tuple(value.shape) for name, value in model.parameters().items()}
-    if {name: tuple(value.shape) for name, value in parameters.items()} != expected:
-        raise UserError(f"{path}: checkpoint parameters do not match this configuration")
-    return parameters
+def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
+                    initialise: str | Path | None = None, progress: bool = True,
+                    announce: Callable[[str], None] | None = None) -> tuple[TrainingRun, dict]:
+    """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
+    (metrics log, validation, checkpoints): a new run, the folder's own run resumed
+    (``resume_run``), or a new run from another run's parameters (``initialise``).
+    ``announce`` receives the one-line memory estimate. Returns the run and its last log record."""
+    folder = Path(folder)
+    training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0)
+    run = start(training, config, initialise)
+    if resume_run:
+        resume(run, folder / checkpoint.CHECKPOINT)
+    if announce is not None:
+        announce(run.plan.describe())
+    files.make_output_folder(folder)
+    _remove_stale_temporaries(folder)
+    if resume_run:
+        _truncate_metrics(folder, run.step)
+    checkpoint.write_config(folder, run.config, training.dataset)
+    log = MetricsLog(folder / checkpoint.METRICS)
+    validation = Validation(folder / checkpoint.METRICS)
+    hooks = [log, validation, Checkpoints(folder / checkpoint.CHECKPOINT)]
+    if progress:
+        hooks.append(ProgressBar(run, log, validation))
+    fit(run, hooks)
+    return run, log.last

@@ -1,6 +1,7 @@
 """Training throughput of one preset: network samples per second, step time, MLP share.
 
-    .venv/bin/python scripts/bench_step.py --preset cpu [--set key=value ...] [--steps 20] [--data DIR]
+    .venv/bin/python scripts/bench_step.py --preset cpu [--set group.key=value ...] [--steps 20] [--data DIR]
+        [--threads N]
 
 Runs ``--steps`` timed training steps (after 3 untimed warm-up steps that compile the
 kernels) on a dataset (default: a small generated `blocks` dataset in a temporary folder)
@@ -20,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+WARM_UP = 3
+
 
 def timed(function, repeats: int) -> float:
     """Median wall time in milliseconds of ``function()`` (which must evaluate its work)."""
@@ -31,7 +34,7 @@ def timed(function, repeats: int) -> float:
     return statistics.median(durations)
 
 
-def mlp_time(trainer, repeats: int) -> float:
+def mlp_time(run, repeats: int) -> float:
     """Median ms of forward + backward of the coarse (and fine) field alone, on as many
     random samples as the last step evaluated in each."""
     import drjit as dr
@@ -40,25 +43,25 @@ def mlp_time(trainer, repeats: int) -> float:
     from mi_nerf import backend
 
     _, _, TensorXf, _ = backend.array_types()
-    counts = [count for count in trainer.evaluated_samples if count > 0]
+    counts = [count for count in run.last.samples if count > 0]
     generator = np.random.default_rng(0)
     inputs = []
-    for field, count in zip(trainer.model.fields().values(), counts):
+    for field, count in zip(run.model.fields().values(), counts):
         points = TensorXf(generator.uniform(-1, 1, (3, count)).astype(np.float32))
         directions = generator.normal(size=(3, count))
         directions = TensorXf((directions / np.linalg.norm(directions, axis=0)).astype(np.float32))
         inputs.append((field, points, directions))
 
     def step():
-        trainer.model.load_parameters(trainer.optimizer)
+        run.sync_model()
         total = 0
         for field, points, directions in inputs:
             sigma, colour = field.evaluate(points, directions)
             total = total + dr.sum(sigma, axis=None) + dr.sum(colour, axis=None)
         dr.backward(total)
-        dr.eval([value.grad for value in trainer.optimizer.values()])
+        dr.eval([value.grad for value in run.optimizer.values()])
         dr.sync_thread()
-        for value in trainer.optimizer.values():
+        for value in run.optimizer.values():
             dr.clear_grad(value)
 
     step()
@@ -72,13 +75,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--data", help="dataset folder (default: a generated 64 px blocks dataset)")
     parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     arguments = parser.parse_args()
 
     from mi_nerf import backend
 
-    backend.use(arguments.backend)
-    import drjit as dr
-
+    backend.use(arguments.backend, arguments.threads)
     from mi_nerf import config as configuration
     from mi_nerf import generate, train
 
@@ -88,23 +90,23 @@ def main() -> None:
         if dataset is None:
             dataset = Path(folder) / "blocks"
             generate.generate(generate.GenerateOptions("blocks", 64, 64, (10, 1, 1), spp=4, progress=False), dataset)
-        trainer = train.Trainer(dataset, Path(folder) / "run", config, progress=False)
+        run = train.start(train.load_training_data(dataset), config)
+        train.fit(run, until=lambda run: run.step >= WARM_UP)  # compiles the kernels
+        marks = [run.trained_seconds]
 
-        def step():
-            loss, _ = trainer.train_step()
-            dr.eval(loss)
-            dr.sync_thread()
+        class Mark:
+            def after_step(self, run):
+                marks.append(run.trained_seconds)
 
-        for _ in range(3):
-            step()
-        step_ms = timed(step, arguments.steps)
-        samples = sum(trainer.evaluated_samples)
-        network_ms = mlp_time(trainer, max(3, arguments.steps // 2))
+        train.fit(run, [Mark()], until=lambda run: run.step >= WARM_UP + arguments.steps)
+        step_ms = 1000.0 * statistics.median(b - a for a, b in zip(marks, marks[1:]))
+        samples = sum(run.last.samples)
+        network_ms = mlp_time(run, max(3, arguments.steps // 2))
     result = {
         "preset": arguments.preset,
         "overrides": arguments.set,
         "backend": arguments.backend,
-        "rays_per_step": config.rays_per_step,
+        "rays_per_step": config.sampling.rays_per_step,
         "samples_per_step": samples,
         "step_ms": round(step_ms, 2),
         "samples_per_s": round(samples / (step_ms / 1000.0)),

@@ -1,7 +1,7 @@
 """The reference's staged pipeline on one dataset, with a table of every stage's val scores.
 
     .venv/bin/python scripts/pipeline.py DATA --out DIR [--scale cpu|seed|tiny] [--ablations]
-        [--set key=value ...] [--views N]
+        [--set group.key=value ...] [--views N]
 
 Stages (mi_nerf.pipeline): SingleNeRF with foreground-weighted sampling, without it, copied
 into a DoubleNeRF, fine-tuned; ``--ablations`` adds the no-encoding SingleNeRF and the
@@ -23,11 +23,12 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], help="config override for every stage")
     parser.add_argument("--views", type=int, help="score only the first N val views")
     parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     arguments = parser.parse_args()
 
     from mi_nerf import backend
 
-    backend.use(arguments.backend)
+    backend.use(arguments.backend, arguments.threads)
     from pathlib import Path
 
     from mi_nerf import files, pipeline

@@ -115,15 +115,14 @@ def trained(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("culling")
     generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, progress=False), folder / "data")
-    settings = config.resolve("tiny", None, ["iterations=120", "validate_every=0", "samples_coarse=32"])
-    trainer = train.Trainer(folder / "data", folder / "run", settings, progress=False)
-    trainer.fit()
-    trainer.model.load_parameters(trainer.optimizer)
-    return trainer
+    settings = config.resolve("tiny", None, ["optimisation.iterations=120", "logging.validate_every=0", "sampling.samples_coarse=32"])
+    run, _ = train.train_in_folder(folder / "data", folder / "run", settings, progress=False)
+    run.sync_model()
+    return run
 
 
-def render_test_view(model, trainer):
-    table = RayTable(trainer.train_split)
+def render_test_view(model, run):
+    table = RayTable(run.training.split)
     indices = np.arange(24 * 24, dtype=np.uint32)
     with dr.suspend_grad():
         output = model(table.gather(indices))
@@ -154,7 +153,7 @@ def test_a_batch_with_every_sample_culled_is_finite_with_finite_gradients(traine
     assert grid.occupied_fraction() == 0.0
     model.grid = grid
     try:
-        table = RayTable(trained.train_split)
+        table = RayTable(trained.training.split)
         batch = table.gather(np.arange(64, dtype=np.uint32))
         model.load_parameters(trained.optimizer)
         output = model(batch, rng=dr.rng(seed=3))

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from mi_nerf import cli, depth_eval, files
+from mi_nerf import cli, depth_eval, files, metrics
 
 METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou"]
 COUNTS = ["mask_pixels", "valid_pixels", "invalid_prediction", "invalid_ground_truth", "invalid_alpha"]
@@ -34,19 +34,19 @@ def run_cli(arguments, capsys):
 def test_scaled_prediction_gives_abs_rel_and_deltas():
     z, a = ground_truth()
     prediction = (z * np.float32(1.02)).astype(np.float32)
-    result = depth_eval.view_metrics(prediction, a, z, a)
+    result = metrics.view_metrics(prediction, a, z, a)
     assert result["abs_rel"] == pytest.approx(0.02, abs=1e-6)
     assert result["rmse_log"] == pytest.approx(math.log(1.02), abs=1e-6)
     assert result["delta_1.01"] == 0.0 and result["delta_1.05"] == 1.0 and result["delta_1.25"] == 1.0
     assert result["mask_iou"] == 1.0 and result["valid_pixels"] == result["mask_pixels"] == int(a.sum())
     # pixels outside the mask do not matter, whatever they hold
     prediction[a == 0] = np.nan
-    assert depth_eval.view_metrics(prediction, a, z, a)["abs_rel"] == pytest.approx(0.02, abs=1e-6)
+    assert metrics.view_metrics(prediction, a, z, a)["abs_rel"] == pytest.approx(0.02, abs=1e-6)
 
 
 def test_offset_prediction_gives_mae_and_rmse():
     z, a = ground_truth(1)
-    result = depth_eval.view_metrics(np.where(a > 0, z + 0.1, 0), a, z, a)
+    result = metrics.view_metrics(np.where(a > 0, z + 0.1, 0), a, z, a)
     assert result["mae"] == pytest.approx(0.1, abs=1e-6)
     assert result["rmse"] == pytest.approx(0.1, abs=1e-6)
 
@@ -55,7 +55,7 @@ def test_hand_computed_two_by_two():
     g = np.array([[1.0, 2.0], [4.0, 0.0]])
     a = np.array([[1.0, 1.0], [1.0, 0.0]])
     p = np.array([[2.0, 1.0], [4.0, 7.0]])
-    result = depth_eval.view_metrics(p, np.ones_like(a), g, a)
+    result = metrics.view_metrics(p, np.ones_like(a), g, a)
     # errors 1, -1, 0 on g = 1, 2, 4
     assert result["abs_rel"] == pytest.approx((1 + 0.5 + 0) / 3, abs=1e-12)
     assert result["sq_rel"] == pytest.approx((1 / 1 + 1 / 2 + 0) / 3, abs=1e-12)
@@ -70,13 +70,13 @@ def test_invalid_predictions_are_counted_and_excluded():
     g = np.full((2, 3), 2.0)
     a = np.ones((2, 3))
     p = np.array([[np.nan, np.inf, -np.inf], [0.0, -1.0, 2.2]])
-    result = depth_eval.view_metrics(p, a, g, a)
+    result = metrics.view_metrics(p, a, g, a)
     assert (result["mask_pixels"], result["valid_pixels"], result["invalid_prediction"]) == (6, 1, 5)
     assert result["invalid_ground_truth"] == 0
     assert result["abs_rel"] == pytest.approx(0.1, abs=1e-12)
     assert result["mae"] == pytest.approx(0.2, abs=1e-12)
     # everything invalid: NaN metrics, still counted
-    result = depth_eval.view_metrics(np.full((2, 3), np.nan), a, g, a)
+    result = metrics.view_metrics(np.full((2, 3), np.nan), a, g, a)
     assert result["valid_pixels"] == 0 and result["invalid_prediction"] == 6
     assert all(math.isnan(result[key]) for key in METRICS[:-1])
 
@@ -85,12 +85,12 @@ def test_invalid_ground_truth_is_counted_and_excluded():
     g = np.array([[np.nan, np.inf], [0.0, 2.0], [3.0, -1.0]])
     a = np.ones_like(g)
     p = np.array([[1.0, 1.0], [1.0, 2.0], [np.nan, 1.0]])
-    result = depth_eval.view_metrics(p, a, g, a)
+    result = metrics.view_metrics(p, a, g, a)
     assert result["invalid_ground_truth"] == 4 and result["invalid_prediction"] == 1  # (2, 0) counts twice
     assert result["valid_pixels"] == 1 and result["abs_rel"] == 0.0
     # a NaN alpha is no hit, and counted
     a[0, 0] = np.nan
-    result = depth_eval.view_metrics(p, np.ones_like(g), g, a)
+    result = metrics.view_metrics(p, np.ones_like(g), g, a)
     assert result["invalid_alpha"] == 1 and result["mask_pixels"] == 5 and result["invalid_ground_truth"] == 3
 
 
@@ -100,9 +100,9 @@ def test_mask_iou_of_half_overlap():
     true_hit[:, :2] = 1  # left half
     predicted_hit = np.zeros((4, 4))
     predicted_hit[:2, :] = 1  # top half
-    result = depth_eval.view_metrics(g, predicted_hit, g, true_hit)
+    result = metrics.view_metrics(g, predicted_hit, g, true_hit)
     assert result["mask_iou"] == pytest.approx(4 / 12)
-    assert depth_eval.view_metrics(g, np.zeros((4, 4)), g, np.zeros((4, 4)))["mask_iou"] == 1.0
+    assert metrics.view_metrics(g, np.zeros((4, 4)), g, np.zeros((4, 4)))["mask_iou"] == 1.0
 
 
 def test_mask_both_differs_from_gt(tmp_path, capsys):

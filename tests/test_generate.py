@@ -87,22 +87,20 @@ def test_nerf_synthetic_layout_without_depth_loads(dataset_copy):
 
 
 def test_a_run_on_a_dataset_without_dataset_json_reloads_with_the_same_bounds(dataset_copy, tmp_path):
-    from mi_nerf import config, train
+    from mi_nerf import checkpoint, config, train
 
     (dataset_copy / "dataset.json").unlink()
-    trainer = train.Trainer(dataset_copy, tmp_path / "run", config.resolve("tiny", None, ["iterations=2"]),
-                            progress=False)
-    trainer.fit()
-    model, _, _ = train.load_trained_model(tmp_path / "run")
-    reloaded = train.scene_bounds(dataset_copy)  # derived from the train cameras, as in training
-    np.testing.assert_array_equal(reloaded.box, trainer.bounds.box)
-    assert (reloaded.near, reloaded.far) == (trainer.bounds.near, trainer.bounds.far)
+    run, _ = train.train_in_folder(dataset_copy, tmp_path / "run", config.resolve("tiny", None, ["optimisation.iterations=2"]),
+                                   progress=False)
+    model, _, _ = checkpoint.load_trained_model(tmp_path / "run")
+    reloaded = data.scene_bounds(dataset_copy)  # derived from the train cameras, as in training
+    np.testing.assert_array_equal(reloaded.box, run.training.bounds.box)
+    assert (reloaded.near, reloaded.far) == (run.training.bounds.near, run.training.bounds.far)
     from mi_nerf.evaluate import render_view
     from mi_nerf.rays import RayTable
 
     split = data.load_split(dataset_copy, "test")
-    trainer.model.load_parameters(trainer.optimizer)
-    images = [render_view(m, RayTable(split), 0, split.intrinsics, 1024) for m in (trainer.model, model)]
+    images = [render_view(m, RayTable(split), 0, split.intrinsics, 1024) for m in (run.sync_model(), model)]
     np.testing.assert_allclose(images[1].z_depth, images[0].z_depth, atol=1e-6)
 
 

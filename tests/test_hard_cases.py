@@ -16,10 +16,12 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
 from mi_nerf import config, encoding, render, sampling  # noqa: E402
-from mi_nerf.model import NeRFModel, colour_mse  # noqa: E402
+from mi_nerf.data import SceneBounds  # noqa: E402
+from mi_nerf.losses import colour_mse  # noqa: E402
+from mi_nerf.model import NeRFModel  # noqa: E402
 from mi_nerf.rays import RayBatch  # noqa: E402
 
-Array3f = sampling._array3f()
+Array3f = backend.array3f_type()
 BOX_MIN, BOX_MAX = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
 
 
@@ -334,9 +336,9 @@ MODEL_RAYS = (
 
 @pytest.mark.parametrize("samples_fine", [0, 8])
 def test_model_on_rays_that_miss_start_inside_and_hit(samples_fine):
-    settings = config.resolve("tiny", None, [f"samples_fine={samples_fine}", "density_activation=softplus"])
+    settings = config.resolve("tiny", None, [f"sampling.samples_fine={samples_fine}", "field.density_activation=softplus"])
     near, far = 0.5, 8.0
-    model = NeRFModel(settings, BOX_MIN, BOX_MAX, near, far)
+    model = NeRFModel(settings, SceneBounds(np.array([BOX_MIN, BOX_MAX], dtype=float), near, far))
     origins, directions = rays([r[0] for r in MODEL_RAYS], [r[1] for r in MODEL_RAYS])
     kinds = np.array([r[2] for r in MODEL_RAYS])
     count = len(MODEL_RAYS)
@@ -349,9 +351,9 @@ def test_model_on_rays_that_miss_start_inside_and_hit(samples_fine):
         dr.enable_grad(value)
     for rng in (None, dr.rng(seed=1)):
         output = model(batch, rng=rng)
-        loss = colour_mse(output.final, target) + dr.mean(output.final.distance) + dr.mean(output.final.opacity)
+        loss = colour_mse(output.final.colour, target) + dr.mean(output.final.distance) + dr.mean(output.final.opacity)
         if output.fine is not None:
-            loss += colour_mse(output.coarse, target)
+            loss += colour_mse(output.coarse.colour, target)
         dr.backward(loss)
         for rendered in filter(None, (output.coarse, output.fine)):
             colour, opacity = rendered.colour.numpy(), rendered.opacity.numpy()

@@ -47,7 +47,7 @@ def test_hand_computed_example():
     np.testing.assert_allclose(render.composite_colour(weights, colours, black).numpy(), [[WEIGHTS[0]], [0], [WEIGHTS[1]]], atol=1e-6)
     distance = render.expected_distance(weights, tensor(MIDPOINTS))
     np.testing.assert_allclose(distance.numpy(), [2.496761], atol=1e-5)
-    np.testing.assert_allclose(render.expected_z_depth(weights, tensor(MIDPOINTS), Float(0.5)).numpy(), [1.248380], atol=1e-5)
+    np.testing.assert_allclose((render.expected_distance(weights, tensor(MIDPOINTS)) * Float(0.5)).numpy(), [1.248380], atol=1e-5)
 
 
 def test_composite_rays_wires_the_steps():

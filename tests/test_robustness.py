@@ -30,9 +30,9 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import cli, config, generate, train  # noqa: E402
+from mi_nerf import checkpoint, cli, config, generate, losses, train  # noqa: E402
 
-TINY = ["--preset", "tiny", "--set", "validate_every=0"]
+TINY = ["--preset", "tiny", "--set", "logging.validate_every=0"]
 
 
 # ------------------------------------------------------------------ helpers
@@ -72,7 +72,7 @@ def assert_refused(capsys, arguments, message, *watched):
 
 
 def read_metrics(run):
-    return [json.loads(line) for line in (run / train.METRICS).read_text().splitlines()]
+    return [json.loads(line) for line in (run / checkpoint.METRICS).read_text().splitlines()]
 
 
 def temporaries(folder):
@@ -118,13 +118,13 @@ def test_train_on_a_corrupt_dataset(dataset_copy, tmp_path, capsys, damage, mess
 BAD_TRAIN_OPTIONS = {
     "zero iters": (["--iters", "0"], "argument --iters: expected a positive integer, got 0"),
     "negative iters": (["--iters", "-5"], "argument --iters: expected a positive integer"),
-    "negative iterations": (["--set", "iterations=-1"], "iterations must be positive, got -1"),
-    "zero samples": (["--set", "samples_coarse=0"], "samples_coarse must be positive, got 0"),
-    "zero rays": (["--set", "rays_per_step=0"], "rays_per_step must be positive"),
-    "negative fine samples": (["--set", "samples_fine=-2"], "samples_fine must be zero or positive"),
-    "not a number": (["--set", "learning_rate=fast"], "learning_rate must be float"),
+    "negative iterations": (["--set", "optimisation.iterations=-1"], "iterations must be positive, got -1"),
+    "zero samples": (["--set", "sampling.samples_coarse=0"], "samples_coarse must be positive, got 0"),
+    "zero rays": (["--set", "sampling.rays_per_step=0"], "rays_per_step must be positive"),
+    "negative fine samples": (["--set", "sampling.samples_fine=-2"], "samples_fine must be zero or positive"),
+    "not a number": (["--set", "optimisation.learning_rate=fast"], "learning_rate must be float"),
     "unknown key": (["--set", "colour=red"], "unknown config key 'colour'"),
-    "no value": (["--set", "iterations"], "expected key=value"),
+    "no value": (["--set", "iterations"], "expected group.key=value"),
     "unknown preset": (["--preset", "huge"], "unknown preset 'huge'"),
     "unknown backend": (["--backend", "metal"], "argument --backend: invalid choice: 'metal'"),
 }
@@ -142,8 +142,9 @@ def test_train_refuses_bad_options(sphere_dataset, tmp_path, capsys, case):
 @pytest.mark.parametrize("text, message", [
     ("width = [\n", "not valid TOML"),
     ("widht = 3\n", "unknown config key 'widht'"),
-    ("width = 'wide'\n", "width must be int, got 'wide'"),
-    ("iterations = 0\n", "iterations must be positive"),
+    ("[field]\nwidth = 'wide'\n", "field.width must be int, got 'wide'"),
+    ("[optimisation]\niterations = 0\n", "optimisation.iterations must be positive"),
+    ("width = 32\n", "unknown config key 'width'; did you mean field.width?"),
 ])
 def test_train_refuses_a_bad_config_file(sphere_dataset, tmp_path, capsys, text, message):
     path = tmp_path / "run.toml"
@@ -221,7 +222,7 @@ CORRUPT_CHECKPOINTS = {
 @pytest.mark.parametrize("case", sorted(CORRUPT_CHECKPOINTS))
 def test_resume_render_and_eval_refuse_a_corrupt_checkpoint(sphere_dataset, run_copy, tmp_path, capsys, case):
     damage, message = CORRUPT_CHECKPOINTS[case]
-    damage(run_copy / train.CHECKPOINT)
+    damage(run_copy / checkpoint.CHECKPOINT)
     entry_points = [["train", sphere_dataset, "--out", run_copy, "--resume", "--iters", "8"]]
     if case not in ("no step", "no moments"):  # render and eval need the parameters only
         entry_points += [["render", run_copy, "--split", "val"], ["eval", run_copy, "--split", "val"]]
@@ -231,8 +232,8 @@ def test_resume_render_and_eval_refuse_a_corrupt_checkpoint(sphere_dataset, run_
 
 
 def test_resume_refuses_a_checkpoint_of_another_configuration(sphere_dataset, run_copy, tmp_path, capsys):
-    stored = json.loads((run_copy / train.CONFIG).read_text())
-    (run_copy / train.CONFIG).write_text(json.dumps({**stored, "width": 8}))
+    stored = json.loads((run_copy / checkpoint.CONFIG).read_text())
+    (run_copy / checkpoint.CONFIG).write_text(json.dumps({**stored, "field": {**stored["field"], "width": 8}}))
     assert_refused(capsys, ["train", sphere_dataset, "--out", run_copy, "--resume"],
                    "checkpoint parameters do not match this configuration", tmp_path)
 
@@ -249,13 +250,13 @@ def test_render_and_eval_refuse_a_folder_that_is_not_a_run(sphere_dataset, tmp_p
 
 @pytest.mark.parametrize("command", ["render", "eval"])
 def test_render_and_eval_refuse_a_broken_run_config(run_copy, tmp_path, capsys, command):
-    stored = json.loads((run_copy / train.CONFIG).read_text())
+    stored = json.loads((run_copy / checkpoint.CONFIG).read_text())
     for config_text, message in ((json.dumps({key: v for key, v in stored.items() if key != "dataset"}),
                                   "no 'dataset' path"),
                                  (json.dumps({**stored, "dataset": str(tmp_path / "moved")}),
                                   "moved: dataset folder not found"),
                                  ("{", "config.json: not valid JSON")):
-        (run_copy / train.CONFIG).write_text(config_text)
+        (run_copy / checkpoint.CONFIG).write_text(config_text)
         assert_refused(capsys, [command, run_copy, "--split", "val"], message, tmp_path)
 
 
@@ -291,7 +292,7 @@ def small_dataset(tmp_path_factory):
     return out
 
 
-FAULT_SETTINGS = [*TINY, "--iters", "60", "--set", "checkpoint_every=10", "--set", "log_every=5"]
+FAULT_SETTINGS = [*TINY, "--iters", "60", "--set", "logging.checkpoint_every=10", "--set", "logging.log_every=5"]
 
 
 def test_json_files_are_strict_json(tmp_path):
@@ -318,15 +319,15 @@ def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_data
         # between checkpoints, with a metrics tail the resumed run must drop.
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and process.poll() is None:
-            lines = (killed / train.METRICS).read_text().splitlines() if (killed / train.METRICS).exists() else []
-            if (killed / train.CHECKPOINT).exists() and any('"step": 15' in line for line in lines):
+            lines = (killed / checkpoint.METRICS).read_text().splitlines() if (killed / checkpoint.METRICS).exists() else []
+            if (killed / checkpoint.CHECKPOINT).exists() and any('"step": 15' in line for line in lines):
                 break
             time.sleep(0.002)
         process.send_signal(signal.SIGKILL)
     finally:
         process.wait()
     assert process.returncode == -signal.SIGKILL, f"the run ended (status {process.returncode}) before the kill"
-    with np.load(killed / train.CHECKPOINT) as stored:  # complete and readable, never half-written
+    with np.load(killed / checkpoint.CHECKPOINT) as stored:  # complete and readable, never half-written
         killed_step = int(stored["step"])
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))
     assert killed_step in (10, 20, 30, 40, 50)
@@ -340,26 +341,26 @@ def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_data
     resumed, uninterrupted = read_metrics(killed), read_metrics(whole)
     assert [r["step"] for r in resumed] == [r["step"] for r in uninterrupted] == list(range(5, 65, 5))
     np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
-    with np.load(killed / train.CHECKPOINT) as first, np.load(whole / train.CHECKPOINT) as second:
+    with np.load(killed / checkpoint.CHECKPOINT) as first, np.load(whole / checkpoint.CHECKPOINT) as second:
         assert int(first["step"]) == int(second["step"]) == 60
     assert temporaries(killed) == [] and temporaries(whole) == []
 
 
 def _poison_step(monkeypatch, step):
     """Make the loss of 0-based step ``step`` NaN, so its gradients (and then the parameters) are NaN."""
-    original_mse, original_step = train.colour_mse, train.Trainer.train_step
+    original_mse, original_draw = losses.colour_mse, train.draw_batch
     current = {}
 
-    def train_step(self):
-        current["step"] = self.step
-        return original_step(self)
+    def draw_batch(run, index):
+        current["step"] = index
+        return original_draw(run, index)
 
-    def colour_mse(rendered, target):
-        loss = original_mse(rendered, target)
+    def colour_mse(colour, target):
+        loss = original_mse(colour, target)
         return loss * float("nan") if current.get("step") == step else loss
 
-    monkeypatch.setattr(train.Trainer, "train_step", train_step)
-    monkeypatch.setattr(train, "colour_mse", colour_mse)
+    monkeypatch.setattr(train, "draw_batch", draw_batch)
+    monkeypatch.setattr(losses, "colour_mse", colour_mse)
 
 
 @pytest.mark.parametrize("log_every, checkpoint_every, stop_step", [
@@ -371,12 +372,12 @@ def test_non_finite_training_stops_naming_the_step_and_keeps_the_last_good_check
     _poison_step(monkeypatch, 12)
     run = tmp_path / "run"
     status = run_cli(["train", small_dataset, "--out", run, *TINY, "--iters", "40",
-                      "--set", f"log_every={log_every}", "--set", f"checkpoint_every={checkpoint_every}"])
+                      "--set", f"logging.log_every={log_every}", "--set", f"logging.checkpoint_every={checkpoint_every}"])
     last_line = capsys.readouterr().err.strip().splitlines()[-1]
     assert status == 2
     assert last_line.startswith("error: training diverged") and f"at step {stop_step}" in last_line, last_line
     assert "last good checkpoint" in last_line
-    with np.load(run / train.CHECKPOINT) as stored:
+    with np.load(run / checkpoint.CHECKPOINT) as stored:
         assert int(stored["step"]) == 10
         for key in stored.files:
             if key.startswith(("parameter/", "adam_first/", "adam_second/")):
@@ -393,11 +394,11 @@ def test_an_absurd_learning_rate_never_writes_a_broken_checkpoint(small_dataset,
     # lr = 1e6: Adam's steps are bounded by lr, colours are sigmoids, so the loss stays finite
     # (training just learns nothing); whatever happens, no checkpoint holds NaN.
     run = tmp_path / "run"
-    status = run_cli(["train", small_dataset, "--out", run, *TINY, "--iters", "20", "--set", "learning_rate=1e6",
-                      "--set", "checkpoint_every=5", "--set", "log_every=5"])
+    status = run_cli(["train", small_dataset, "--out", run, *TINY, "--iters", "20", "--set", "optimisation.learning_rate=1e6",
+                      "--set", "logging.checkpoint_every=5", "--set", "logging.log_every=5"])
     error = capsys.readouterr().err
     assert status == 0 or (status == 2 and "training diverged" in error)
-    with np.load(run / train.CHECKPOINT) as stored:
+    with np.load(run / checkpoint.CHECKPOINT) as stored:
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))
 
 
@@ -405,16 +406,15 @@ def test_an_absurd_learning_rate_never_writes_a_broken_checkpoint(small_dataset,
 
 
 def _train_losses(dataset, run, extra=()):
-    settings = config.resolve("tiny", None, ["validate_every=0", "iterations=20", "log_every=5", *extra])
-    trainer = train.Trainer(dataset, run, settings, progress=False)
-    trainer.fit()
+    settings = config.resolve("tiny", None, ["logging.validate_every=0", "optimisation.iterations=20", "logging.log_every=5", *extra])
+    train.train_in_folder(dataset, run, settings, progress=False)
     return [record["loss"] for record in read_metrics(run)]
 
 
 def test_the_same_seed_gives_the_same_losses(small_dataset, tmp_path):
-    first = _train_losses(small_dataset, tmp_path / "a", ["samples_fine=8"])
-    second = _train_losses(small_dataset, tmp_path / "b", ["samples_fine=8"])
-    other_seed = _train_losses(small_dataset, tmp_path / "c", ["samples_fine=8", "seed=1"])
+    first = _train_losses(small_dataset, tmp_path / "a", ["sampling.samples_fine=8"])
+    second = _train_losses(small_dataset, tmp_path / "b", ["sampling.samples_fine=8"])
+    other_seed = _train_losses(small_dataset, tmp_path / "c", ["sampling.samples_fine=8", "seed=1"])
     assert len(first) == 4
     # Not always bitwise: the adjoint of the field's bias broadcast is an atomic scatter-add
     # whose order varies between threads (see docs/robustness.md); measured <= 2e-7 here.
@@ -423,11 +423,11 @@ def test_the_same_seed_gives_the_same_losses(small_dataset, tmp_path):
 
 
 def test_deterministic_training_gives_bitwise_identical_losses(small_dataset, tmp_path):
-    settings = ["samples_fine=8", "deterministic=true"]
+    settings = ["sampling.samples_fine=8", "deterministic=true"]
     first = _train_losses(small_dataset, tmp_path / "a", settings)
     second = _train_losses(small_dataset, tmp_path / "b", settings)
     assert second == first
-    with np.load(tmp_path / "a" / train.CHECKPOINT) as one, np.load(tmp_path / "b" / train.CHECKPOINT) as two:
+    with np.load(tmp_path / "a" / checkpoint.CHECKPOINT) as one, np.load(tmp_path / "b" / checkpoint.CHECKPOINT) as two:
         for key in one.files:
             if key.startswith("parameter/"):
                 np.testing.assert_array_equal(one[key], two[key], err_msg=key)
@@ -442,7 +442,7 @@ def _render_first_view(dataset, run):
     from mi_nerf import data, evaluate
     from mi_nerf.rays import RayTable
 
-    model, settings, _ = train.load_trained_model(run)
+    model, settings, _ = checkpoint.load_trained_model(run)
     split = data.load_split(dataset, "test")
     return evaluate.render_view(model, RayTable(split), 0, split.intrinsics, settings.chunk)
 
@@ -470,20 +470,21 @@ def test_compositing_gradients_are_bitwise_reproducible():
 def test_one_thread_gives_bitwise_identical_gradients(small_dataset, tmp_path):
     # The remaining non-determinism is the order of atomic adds between threads: with one
     # thread, two evaluations of the same step agree to the bit.
-    settings = config.resolve("tiny", None, ["validate_every=0", "samples_fine=8"])
-    trainer = train.Trainer(small_dataset, tmp_path / "run", settings, progress=False)
+    settings = config.resolve("tiny", None, ["logging.validate_every=0", "sampling.samples_fine=8"])
+    run = train.start(train.load_training_data(small_dataset), settings)
+    table = run.training.table
     threads = dr.thread_count()
     dr.set_thread_count(1)
     try:
         gradients = []
         for _ in range(2):
-            batch = trainer.table.gather(trainer.table.draw(settings.rays_per_step, np.random.default_rng(0)))
-            trainer.model.load_parameters(trainer.optimizer)
-            output = trainer.model(batch, rng=dr.rng(seed=5))
-            loss = train.colour_mse(output.coarse, batch.target) + train.colour_mse(output.fine, batch.target)
+            batch = table.gather(table.draw(settings.sampling.rays_per_step, np.random.default_rng(0)))
+            output = run.sync_model()(batch, rng=dr.rng(seed=5))
+            loss = losses.colour_mse(output.coarse.colour, batch.target) + losses.colour_mse(output.fine.colour,
+                                                                                                batch.target)
             dr.backward(loss)
-            gradients.append({name: value.grad.numpy().copy() for name, value in trainer.optimizer.items()})
-            for value in trainer.optimizer.values():
+            gradients.append({name: value.grad.numpy().copy() for name, value in run.optimizer.items()})
+            for value in run.optimizer.values():
                 dr.clear_grad(value)
     finally:
         dr.set_thread_count(threads)
@@ -513,12 +514,11 @@ def test_generate_twice_gives_identical_files(tmp_path):
 def test_short_training_on_hard_scenes_stays_finite(tmp_path, scene):
     dataset = tmp_path / scene
     generate.generate(generate.GenerateOptions(scene, 16, 16, (6, 1, 1), spp=4, progress=False), dataset)
-    settings = config.resolve("tiny", None, ["iterations=20", "log_every=5", "validate_every=10", "samples_fine=8"])
-    trainer = train.Trainer(dataset, tmp_path / "run", settings, progress=False)
-    trainer.fit()
+    settings = config.resolve("tiny", None, ["optimisation.iterations=20", "logging.log_every=5", "logging.validate_every=10", "sampling.samples_fine=8"])
+    train.train_in_folder(dataset, tmp_path / "run", settings, progress=False)
     records = read_metrics(tmp_path / "run")
     losses = [record["loss"] for record in records if "loss" in record]
     assert len(losses) == 4 and all(np.isfinite(losses))
     assert all(np.isfinite(record["val_psnr"]) for record in records if "val_psnr" in record)
-    with np.load(tmp_path / "run" / train.CHECKPOINT) as stored:
+    with np.load(tmp_path / "run" / checkpoint.CHECKPOINT) as stored:
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))

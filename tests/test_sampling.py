@@ -11,7 +11,7 @@ import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
 from mi_nerf import sampling  # noqa: E402
 
-Array3f = sampling._array3f()
+Array3f = backend.array3f_type()
 BOX_MIN, BOX_MAX = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
 
 

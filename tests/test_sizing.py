@@ -32,9 +32,9 @@ def test_finest_band_spans_at_least_two_pixels_and_the_next_would_not():
 
 
 def test_training_applies_the_rule(sphere_dataset, tmp_path):
-    settings = config.resolve("tiny", None, ["size_to_scene=true"])
-    trainer = train.Trainer(sphere_dataset, tmp_path / "run", settings, progress=False)
-    split = trainer.train_split
-    expected = sizing.scene_sized_settings(trainer.bounds.box, split.camera_to_world, split.intrinsics, False)
-    assert trainer.config.position_frequencies == expected["position_frequencies"]
-    assert trainer.config.samples_coarse == expected["samples_coarse"]
+    settings = config.resolve("tiny", None, ["sampling.size_to_scene=true"])
+    run = train.start(train.load_training_data(sphere_dataset), settings)
+    split = run.training.split
+    expected = sizing.scene_sized_settings(run.training.bounds.box, split.camera_to_world, split.intrinsics, False)
+    assert run.config.field.position_frequencies == expected["position_frequencies"]
+    assert run.config.sampling.samples_coarse == expected["samples_coarse"]

@@ -1,6 +1,6 @@
-"""scripts/speed_vs_error.py: the Pareto front by hand, and a seconds-long sweep end to end."""
+"""The speed-against-error sweep: the Pareto front by hand, and a seconds-long sweep end to end
+through scripts/speed_vs_error.py."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -8,30 +8,24 @@ from pathlib import Path
 
 import numpy as np
 
+from mi_nerf import plots
+
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "speed_vs_error.py"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("speed_vs_error", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_pareto_front_keeps_only_undominated_points():
-    module = load_script()
     points = [(3.0, 0.5), (1.0, 2.0), (2.0, 1.0), (2.5, 1.5), (4.0, 0.5), (0.5, 3.0)]
-    assert module.pareto_front(points, lower_is_better=True) == [(0.5, 3.0), (1.0, 2.0), (2.0, 1.0), (3.0, 0.5)]
+    assert plots.pareto_front(points, lower_is_better=True) == [(0.5, 3.0), (1.0, 2.0), (2.0, 1.0), (3.0, 0.5)]
     psnr = [(1.0, 20.0), (2.0, 19.0), (3.0, 25.0), (3.0, 24.0)]
-    assert module.pareto_front(psnr, lower_is_better=False) == [(1.0, 20.0), (3.0, 25.0)]
-    assert module.pareto_front([], lower_is_better=True) == []
+    assert plots.pareto_front(psnr, lower_is_better=False) == [(1.0, 20.0), (3.0, 25.0)]
+    assert plots.pareto_front([], lower_is_better=True) == []
 
 
 def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     out = tmp_path / "sweep"
     command = [sys.executable, str(SCRIPT), str(sphere_dataset), "--out", str(out), "--variants", "classic,fast",
                "--minutes", "0.05", "--eval-at", "0.02,0.05", "--eval-views", "1",
-               "--set", "rays_per_step=64", "--set", "width=16", "--set", "direction_width=8"]
+               "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16"]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert completed.returncode == 0, completed.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())

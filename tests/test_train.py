@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf import cli, config, train
+from mi_nerf import checkpoint, cli, config
 from mi_nerf.errors import UserError
 
 
@@ -27,7 +27,7 @@ def read_metrics(run):
 def trained_run(training_dataset, tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "tiny"
     arguments = ["train", str(training_dataset), "--out", str(run), "--preset", "tiny", "--iters", "150",
-                 "--set", "validate_every=50", "--set", "samples_fine=16"]
+                 "--set", "logging.validate_every=50", "--set", "sampling.samples_fine=16"]
     assert cli.main(arguments) == 0
     return run
 
@@ -61,8 +61,8 @@ def test_render_writes_every_view(trained_run, tmp_path):
 
 
 def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
-    settings = ["--preset", "tiny", "--set", "log_every=5", "--set", "checkpoint_every=20",
-                "--set", "validate_every=0", "--set", "samples_fine=8"]
+    settings = ["--preset", "tiny", "--set", "logging.log_every=5", "--set", "logging.checkpoint_every=20",
+                "--set", "logging.validate_every=0", "--set", "sampling.samples_fine=8"]
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     assert cli.main(["train", str(training_dataset), "--out", str(whole), "--iters", "40", *settings]) == 0
     assert cli.main(["train", str(training_dataset), "--out", str(parts), "--iters", "20", *settings]) == 0
@@ -73,7 +73,7 @@ def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
     assert all(later > earlier for earlier, later in zip(seconds, seconds[1:])), seconds
     # Multi-threaded float reductions on the LLVM backend vary in the last bits.
     np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
-    with np.load(whole / train.CHECKPOINT) as first, np.load(parts / train.CHECKPOINT) as second:
+    with np.load(whole / checkpoint.CHECKPOINT) as first, np.load(parts / checkpoint.CHECKPOINT) as second:
         assert int(first["step"]) == int(second["step"]) == 40
         for key in first.files:
             if key.startswith("parameter/"):
@@ -88,11 +88,13 @@ def test_training_refuses_to_overwrite_a_run(trained_run, training_dataset, caps
 
 @pytest.mark.parametrize("overrides, message", [
     (["colour=red"], "unknown config key 'colour'"),
-    (["iterations=-3"], "iterations must be positive"),
-    (["samples_coarse=0"], "samples_coarse must be positive"),
-    (["learning_rate=fast"], "learning_rate must be float"),
-    (["schedule=cosine"], "schedule must be"),
-    (["iterations"], "expected key=value"),
+    (["optimisation.iterations=-3"], "iterations must be positive"),
+    (["sampling.samples_coarse=0"], "samples_coarse must be positive"),
+    (["optimisation.learning_rate=fast"], "learning_rate must be float"),
+    (["optimisation.schedule=cosine"], "schedule must be"),
+    (["iterations"], "expected group.key=value"),
+    (["depth=4"], "did you mean field.mlp_depth?"),
+    (["field.levels=4"], "field.levels does not apply to the 'mlp' field"),
 ])
 def test_bad_config_values_are_refused(overrides, message):
     with pytest.raises(UserError, match=message):
@@ -101,9 +103,13 @@ def test_bad_config_values_are_refused(overrides, message):
 
 def test_config_file_and_precedence(tmp_path):
     path = tmp_path / "run.toml"
-    path.write_text("rays_per_step = 128\nlearning_rate = 1\n")
-    resolved = config.resolve("tiny", str(path), ["rays_per_step=64"])
-    assert resolved.rays_per_step == 64 and resolved.learning_rate == 1.0 and resolved.width == 32
+    path.write_text("[sampling]\nrays_per_step = 128\n[optimisation]\nlearning_rate = 1\n")
+    resolved = config.resolve("tiny", str(path), ["sampling.rays_per_step=64"])
+    assert resolved.sampling.rays_per_step == 64 and resolved.optimisation.learning_rate == 1.0
+    assert resolved.field.width == 32
+    path.write_text("[field]\nkind = 'hash'\nlevels = 8\n")
+    resolved = config.resolve("tiny", str(path), [])
+    assert (resolved.field.kind, resolved.field.levels, resolved.field.table_size_log2) == ("hash", 8, 15)
     path.write_text("widht = 3\n")
     with pytest.raises(UserError, match="unknown config key 'widht'"):
         config.resolve(None, str(path), [])
@@ -114,15 +120,18 @@ def test_config_file_and_precedence(tmp_path):
 def test_reference_presets_match_the_report():
     single, double = config.resolve("seed-single"), config.resolve("seed-double")
     for preset in (single, double):
-        assert (preset.depth, preset.width, preset.skip_layer, preset.direction_width) == (8, 256, 4, 128)
-        assert (preset.position_frequencies, preset.direction_frequencies) == (10, 4)
-        assert (preset.rays_per_step, preset.learning_rate, preset.gamma, preset.step_size) == (4096, 5e-4, 0.9, 1000)
-    assert (single.samples_coarse, single.samples_fine) == (256, 0)
-    assert (double.samples_coarse, double.samples_fine) == (96, 128)
+        field = preset.field
+        assert (field.mlp_depth, field.width, field.skip_layer, field.direction_width) == (8, 256, 4, 128)
+        assert (field.position_frequencies, field.direction_frequencies) == (10, 4)
+        optimisation = preset.optimisation
+        assert (preset.sampling.rays_per_step, optimisation.learning_rate, optimisation.lr_decay,
+                optimisation.decay_steps) == (4096, 5e-4, 0.9, 1000)
+    assert (single.sampling.samples_coarse, single.sampling.samples_fine) == (256, 0)
+    assert (double.sampling.samples_coarse, double.sampling.samples_fine) == (96, 128)
 
 
 def test_step_schedule_values():
-    settings = config.resolve("seed-single")
+    settings = config.resolve("seed-single").optimisation
     assert config.learning_rate_at(settings, 999) == pytest.approx(5e-4)
     assert config.learning_rate_at(settings, 1000) == pytest.approx(4.5e-4)
     assert config.learning_rate_at(settings, 2500) == pytest.approx(5e-4 * 0.81)

@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 import skimage.data
 
-from mi_nerf import backend
+from mi_nerf import backend, files
 
 Colour = tuple[float, float, float]
 FLOOR = -0.6  # height of the invisible floor that free-standing objects stand on
@@ -152,17 +152,12 @@ def stripes(count: int, colour_a: Colour, colour_b: Colour, stripe_pixels: int =
     return np.where(first[None, :, None], np.array(colour_a), np.array(colour_b)).astype(np.float32)
 
 
-def srgb_to_linear(image: np.ndarray) -> np.ndarray:
-    """Convert sRGB values in [0, 1] to linear."""
-    return np.where(image <= 0.04045, image / 12.92, ((image + 0.055) / 1.055) ** 2.4)
-
-
 def photo(name: str) -> np.ndarray:
     """A bundled scikit-image sample photo (e.g. 'astronaut', 'chelsea') as a linear RGB float image."""
     image = np.asarray(getattr(skimage.data, name)(), dtype=np.float32) / 255.0
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
-    return srgb_to_linear(image[:, :, :3])
+    return files.linear_from_srgb(image[:, :, :3])
 
 
 # --------------------------------------------------------------------------- lighting

@@ -1,5 +1,6 @@
-"""The SingleNeRF MLP: numpy reference forward, gradients, init scale, parameter handling."""
+"""The MLP field (SingleNeRF): numpy reference forward, gradients, init scale, parameter handling."""
 
+import dataclasses
 import time
 
 import numpy as np
@@ -13,9 +14,12 @@ import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 from drjit.opt import Adam  # noqa: E402
 
 from mi_nerf.encoding import positional_encoding  # noqa: E402
-from mi_nerf.field import FieldConfig, SingleNeRF, initial_parameters, parameter_shapes  # noqa: E402
+from mi_nerf.config import MLPFieldConfig  # noqa: E402
+from mi_nerf.encoding import encoded_width  # noqa: E402
+from mi_nerf.errors import UserError  # noqa: E402
+from mi_nerf.mlp_field import MLPField, initial_parameters, parameter_shapes  # noqa: E402
 
-SMALL = FieldConfig(depth=4, width=32, skip_layer=1, direction_width=16, position_frequencies=2, direction_frequencies=1)
+SMALL = MLPFieldConfig(mlp_depth=4, width=32, skip_layer=1, direction_width=16, position_frequencies=2, direction_frequencies=1)
 
 
 def numpy_forward(parameters, config, positions, directions):
@@ -27,7 +31,7 @@ def numpy_forward(parameters, config, positions, directions):
 
     relu = lambda x: np.maximum(x, 0.0)  # noqa: E731
     hidden = relu(affine("trunk.0", positions))
-    for layer in range(1, config.depth):
+    for layer in range(1, config.mlp_depth):
         inputs = np.concatenate([hidden, positions]) if layer - 1 == config.skip_layer else hidden
         hidden = relu(affine(f"trunk.{layer}", inputs))
     raw_density = affine("density", hidden)[0]
@@ -40,13 +44,13 @@ def numpy_forward(parameters, config, positions, directions):
 
 def random_inputs(config, count, seed=0):
     generator = np.random.default_rng(seed)
-    positions = generator.uniform(-1, 1, (config.position_channels, count)).astype(np.float32)
-    directions = generator.uniform(-1, 1, (config.direction_channels, count)).astype(np.float32)
+    positions = generator.uniform(-1, 1, (encoded_width(config.position_frequencies), count)).astype(np.float32)
+    directions = generator.uniform(-1, 1, (encoded_width(config.direction_frequencies), count)).astype(np.float32)
     return positions, directions
 
 
 def test_parameter_shapes_follow_the_architecture():
-    shapes = parameter_shapes(FieldConfig())
+    shapes = parameter_shapes(MLPFieldConfig())
     assert shapes["trunk.0.weight"] == (256, 63)
     assert shapes["trunk.4.weight"] == (256, 256)
     assert shapes["trunk.5.weight"] == (256, 256 + 63)  # after layer 4: concat(h, gamma(x))
@@ -55,21 +59,21 @@ def test_parameter_shapes_follow_the_architecture():
     assert shapes["feature.weight"] == (256, 256)
     assert shapes["direction.weight"] == (128, 256 + 27)
     assert shapes["rgb.weight"] == (3, 128)
-    no_skip = parameter_shapes(FieldConfig(depth=3, skip_layer=None, width=8))
+    no_skip = parameter_shapes(MLPFieldConfig(mlp_depth=3, skip_layer=-1, width=8))
     assert all(no_skip[f"trunk.{i}.weight"][1] == 8 for i in (1, 2))
 
 
 def test_config_validation():
-    with pytest.raises(ValueError):
-        FieldConfig(depth=4, skip_layer=3)
-    with pytest.raises(ValueError):
-        FieldConfig(density_activation="exp")
+    with pytest.raises(UserError, match="field.skip_layer must be -1"):
+        MLPFieldConfig(mlp_depth=4, skip_layer=3)
+    with pytest.raises(UserError, match="field.density_activation must be relu or softplus"):
+        MLPFieldConfig(density_activation="exp")
 
 
 @pytest.mark.parametrize("activation", ["relu", "softplus"])
 def test_forward_matches_numpy_reference(activation):
-    config = FieldConfig(**{**SMALL.__dict__, "density_activation": activation})
-    field = SingleNeRF(config, seed=3)
+    config = dataclasses.replace(SMALL, density_activation=activation)
+    field = MLPField(config, seed=3)
     positions, directions = random_inputs(config, 200)
     sigma, rgb = field(TensorXf(positions), TensorXf(directions))
     assert sigma.shape == (200,) and rgb.shape == (3, 200)
@@ -80,8 +84,8 @@ def test_forward_matches_numpy_reference(activation):
 
 
 def test_default_size_forward():
-    config = FieldConfig()
-    field = SingleNeRF(config)
+    config = MLPFieldConfig()
+    field = MLPField(config)
     positions, directions = random_inputs(config, 64)
     sigma, rgb = field(TensorXf(positions), TensorXf(directions))
     sigma, rgb = sigma.numpy(), rgb.numpy()
@@ -94,11 +98,11 @@ def test_activation_scale_at_init():
     # Points in the box, encoded with L = 10 like in training. He init keeps the mean
     # square of the activations, so the last hidden layer neither collapses (Dr.Jit's
     # default Linear init does) nor explodes after 8 layers.
-    config = FieldConfig()
+    config = MLPFieldConfig()
     generator = np.random.default_rng(0)
     positions = positional_encoding(TensorXf(generator.uniform(-1, 1, (3, 2048)).astype(np.float32)), 10)
     for seed in range(3):
-        hidden = SingleNeRF(config, seed=seed).trunk(positions).numpy()
+        hidden = MLPField(config, seed=seed).trunk(positions).numpy()
         ratio = hidden.std() / positions.numpy().std()
         assert 0.1 < ratio < 10, f"seed {seed}: hidden/input std ratio {ratio}"
         assert (hidden.max(axis=1) > 0).mean() > 0.8, "most units must be alive at init"
@@ -108,7 +112,7 @@ def test_gradients_match_finite_differences_of_the_reference():
     # Central differences of the float64 reference with h = 1e-5: float32 differences
     # of a deep ReLU net are dominated by rounding and by samples crossing a ReLU kink.
     config = SMALL
-    field = SingleNeRF(config, seed=5)
+    field = MLPField(config, seed=5)
     positions, directions = random_inputs(config, 16, seed=1)
     generator = np.random.default_rng(2)
     sigma_coefficients = generator.normal(size=16)
@@ -148,14 +152,14 @@ def test_gradients_match_finite_differences_of_the_reference():
 
 
 def test_numpy_round_trip_and_prefixed_loading():
-    field = SingleNeRF(SMALL, seed=1)
-    other = SingleNeRF(SMALL, seed=2)
+    field = MLPField(SMALL, seed=1)
+    other = MLPField(SMALL, seed=2)
     other.from_numpy(field.to_numpy())
     for name, value in field.to_numpy().items():
         np.testing.assert_array_equal(other.to_numpy()[name], value)
 
     mixed = {**field.parameters("coarse."), **other.parameters("fine."), "unrelated": TensorXf([1.0])}
-    third = SingleNeRF(SMALL, seed=3)
+    third = MLPField(SMALL, seed=3)
     third.load_parameters(mixed, prefix="coarse.")
     assert third.parameters()["trunk.0.weight"] is mixed["coarse.trunk.0.weight"]
 
@@ -174,7 +178,7 @@ def test_initial_parameters_are_reproducible():
 def test_two_fields_train_with_one_adam():
     # The training-loop pattern: register both fields once under prefixes, then before
     # every step hand the optimizer's current tensors back to each field.
-    coarse, fine = SingleNeRF(SMALL, seed=1), SingleNeRF(SMALL, seed=2)
+    coarse, fine = MLPField(SMALL, seed=1), MLPField(SMALL, seed=2)
     optimizer = Adam(lr=1e-2)
     optimizer.update(coarse.parameters("coarse."))
     optimizer.update(fine.parameters("fine."))
@@ -199,8 +203,8 @@ def test_two_fields_train_with_one_adam():
 @pytest.mark.benchmark
 def test_benchmark_default_field_forward_backward():
     """Forward + backward of the default 8 x 256 field at 65,536 samples (run with -m benchmark)."""
-    config = FieldConfig()
-    field = SingleNeRF(config)
+    config = MLPFieldConfig()
+    field = MLPField(config)
     parameters = field.parameters()
     dr.enable_grad(parameters)
     positions, directions = (TensorXf(array) for array in random_inputs(config, 65536))

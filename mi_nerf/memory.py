@@ -1,0 +1,169 @@
+"""Memory that is bounded, not hoped for: estimate a run's peak before it starts, split a
+step into micro-batches that fit the budget, size render chunks, refuse what cannot fit.
+
+Reverse-mode AD keeps, for the backward pass, the activations of every layer of every
+sample of the batch. Per sample a field keeps about
+
+    MLP field:   P + 2 width mlp_depth + 2 width + D + 2 direction_width + 8 floats
+                 (P = 3 + 6 L encoded position channels, D = 3 + 6 L_d for the direction;
+                 each layer's output before and after its ReLU)
+    hash field:  16 levels + levels x features + 2 hidden + 2 (1 + geometry) + D
+                 + 4 colour_width + 8 floats (the 16 per level: the interpolation state
+                 the table gradient needs)
+
+and the renderer about RENDER_FLOATS more (positions, directions, intervals, alphas,
+transmittance, weights, colours and their adjoints). A coarse + fine model evaluates Nc
+coarse and Nc + Nf fine samples per ray. Peak step bytes = 4 x ACTIVATION_FACTOR x rays x
+sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers the
+backward pass's transient adjoints and Dr.Jit's own copies and was fitted to measured peaks
+(see tests/test_memory.py and the README). Culled samples (occupancy grid) only make the
+true peak smaller.
+
+The fixed part is the training data in memory: the images (16 bytes a pixel) and the ray
+table on the host and on the device (mi_nerf.rays), plus the hash table with its gradient
+and Adam moments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+from mi_nerf.config import HashFieldConfig, MLPFieldConfig, TrainConfig
+from mi_nerf.encoding import encoded_width
+from mi_nerf.errors import UserError
+
+GB = 1e9
+BYTES_PER_FLOAT = 4
+ACTIVATION_FACTOR = 2.0
+RENDER_FLOATS = 24
+FORWARD_FACTOR = 3.0  # a render chunk keeps a few layers' outputs alive at once, no graph
+BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
+MINIMUM_MICRO_BATCH = 32
+MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
+
+
+def physical_memory() -> float:
+    """Bytes of physical memory of this machine."""
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def field_floats(field: MLPFieldConfig | HashFieldConfig) -> int:
+    """Floats one evaluated sample keeps for the backward pass of ``field`` (module docstring)."""
+    directions = encoded_width(field.direction_frequencies)
+    if isinstance(field, HashFieldConfig):
+        return (16 * field.levels + field.grid_features + 2 * field.hidden_width + 2 * (1 + field.geometry_features)
+                + directions + 4 * field.colour_width + 8)
+    return (encoded_width(field.position_frequencies) + 2 * field.width * field.mlp_depth + 2 * field.width
+            + directions + 2 * field.direction_width + 8)
+
+
+def samples_per_pass(config: TrainConfig) -> list[int]:
+    """Samples per ray each field is evaluated at (before culling): [Nc] or [Nc, Nc + Nf]."""
+    coarse = config.sampling.samples_coarse
+    return [coarse, coarse + config.sampling.samples_fine] if config.double else [coarse]
+
+
+def step_bytes_per_ray(config: TrainConfig) -> float:
+    """Estimated peak bytes of a training step per ray of the batch."""
+    per_sample = field_floats(config.field) + RENDER_FLOATS
+    return BYTES_PER_FLOAT * ACTIVATION_FACTOR * per_sample * sum(samples_per_pass(config))
+
+
+def render_bytes_per_ray(config: TrainConfig) -> float:
+    """Estimated peak bytes of rendering (no AD graph) per ray of a chunk."""
+    field = config.field
+    widest = max(field.width, field.direction_width) if isinstance(field, MLPFieldConfig) else max(
+        field.hidden_width, field.colour_width, field.grid_features)
+    return BYTES_PER_FLOAT * FORWARD_FACTOR * (widest + RENDER_FLOATS) * max(samples_per_pass(config))
+
+
+def data_bytes(pixels: int) -> float:
+    """Bytes the training data of ``pixels`` pixels holds in memory: the float32 RGBA images
+    and the ray table (origins, directions, z-scale, target, alpha) on host and device."""
+    return pixels * (4 * BYTES_PER_FLOAT + 2 * 11 * BYTES_PER_FLOAT)
+
+
+def parameter_bytes(config: TrainConfig) -> float:
+    """Bytes of the hash tables with gradient and Adam moments (MLP weights are negligible)."""
+    if not isinstance(config.field, HashFieldConfig):
+        return 0.0
+    field = config.field
+    fields = 2 if config.double else 1
+    return fields * 5 * BYTES_PER_FLOAT * field.features_per_level * field.levels * 2**field.table_size_log2
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a run uses memory: micro-batches, render chunks and the estimated peak."""
+
+    rays: int
+    micro_batch_rays: int
+    render_chunk: int
+    step_bytes: float
+    fixed_bytes: float
+    budget_bytes: float
+
+    @property
+    def micro_batches(self) -> int:
+        return math.ceil(self.rays / self.micro_batch_rays)
+
+    @property
+    def peak_bytes(self) -> float:
+        """The estimated peak of the whole process."""
+        return self.fixed_bytes + self.step_bytes
+
+    def describe(self) -> str:
+        """One line for the user."""
+        split = (f"{self.micro_batches} micro-batches of {self.micro_batch_rays} rays" if self.micro_batches > 1
+                 else f"one batch of {self.rays} rays")
+        return (f"memory: about {self.peak_bytes / GB:.1f} GB at peak (data and parameters "
+                f"{self.fixed_bytes / GB:.1f} GB, a step {self.step_bytes / GB:.1f} GB as {split}; "
+                f"budget {self.budget_bytes / GB:.1f} GB)")
+
+
+def budget(config: TrainConfig) -> float:
+    """The budget in bytes: ``optimisation.memory_budget_gb``, or half the physical memory."""
+    requested = config.optimisation.memory_budget_gb
+    return requested * GB if requested > 0 else 0.5 * physical_memory()
+
+
+def render_chunk(config: TrainConfig) -> int:
+    """Rays per render chunk: ``config.chunk``, or fewer where the budget needs it."""
+    return max(1, min(config.chunk, int(budget(config) // render_bytes_per_ray(config))))
+
+
+def plan_for(config: TrainConfig, pixels: int, machine_bytes: float | None = None) -> Plan:
+    """The memory plan of training ``config`` on ``pixels`` training pixels.
+
+    Micro-batches: the largest equal split of the batch whose step estimate fits the budget.
+    Refuses (UserError) when even a micro-batch of MINIMUM_MICRO_BATCH rays does not fit the
+    budget, or when the data, the parameters and the step together exceed MACHINE_SHARE of
+    the machine's memory (``machine_bytes``, default the physical memory).
+    """
+    machine_bytes = physical_memory() if machine_bytes is None else machine_bytes
+    allowed = budget(config)
+    rays = config.sampling.rays_per_step
+    per_ray = step_bytes_per_ray(config)
+    fitting = int(allowed // per_ray)
+    if fitting < min(MINIMUM_MICRO_BATCH, rays):
+        raise UserError(f"a training step of this configuration needs about {per_ray * MINIMUM_MICRO_BATCH / GB:.1f} "
+                        f"GB per {MINIMUM_MICRO_BATCH} rays, more than the memory budget of {allowed / GB:.1f} GB; "
+                        "use fewer samples per ray or a smaller field, or raise optimisation.memory_budget_gb")
+    parts = math.ceil(rays / max(1, fitting))
+    micro_batch = math.ceil(rays / parts)
+    fixed = BASE_BYTES + data_bytes(pixels) + parameter_bytes(config)
+    result = Plan(rays, micro_batch, render_chunk(config), per_ray * micro_batch, fixed, allowed)
+    if result.peak_bytes > MACHINE_SHARE * machine_bytes:
+        raise UserError(f"this run needs about {result.peak_bytes / GB:.1f} GB (training data and parameters "
+                        f"{fixed / GB:.1f} GB, a step {result.step_bytes / GB:.1f} GB) but this machine has "
+                        f"{machine_bytes / GB:.1f} GB; train on fewer or smaller images (--downscale), or lower "
+                        "optimisation.memory_budget_gb")
+    return result
+
+
+def plan(config: TrainConfig, training) -> Plan:
+    """:func:`plan_for` the pixels of a :class:`mi_nerf.train.TrainingData`."""
+    return plan_for(config, len(training.table) + (0 if training.validation_table is None
+                                                   else len(training.validation_table)))
