@@ -73,6 +73,10 @@ class MLPFieldConfig:
     density_bias: float = 0.1
     """Initial bias of the density output before its activation, in 1 / scene unit; a small
     positive value keeps the ReLU of most samples alive at the start."""
+    view_dependent: bool = True
+    """Whether the colour sees the view direction; False: a diffuse-only colour head (the
+    direction layer reads the feature alone), which cannot fake shading with view-dependent
+    colour."""
 
     def __post_init__(self):
         _positive("field", self, "mlp_depth", "width", "direction_width")
@@ -106,6 +110,8 @@ class HashFieldConfig:
     """Units of the colour MLP's two hidden layers."""
     direction_frequencies: int = 4
     """Positional-encoding frequencies of the view direction."""
+    view_dependent: bool = True
+    """Whether the colour MLP sees the view direction; False: a diffuse-only colour head."""
 
     def __post_init__(self):
         _positive("field", self, "levels", "features_per_level", "hidden_width", "geometry_features", "colour_width")
@@ -210,13 +216,25 @@ class OptimisationConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """The loss of a step: the sum of the model's named terms times these weights."""
+    """The loss of a step: the sum of the model's named terms times these weights
+    (mi_nerf.model.NeRFModel.get_loss_dict)."""
 
     coarse_weight: float = 1.0
     """Weight of the coarse pass's colour MSE in a coarse + fine model (the reference: 1)."""
+    random_background: bool = True
+    """On training images with an alpha channel, composite each ray's target and prediction
+    over a random colour b ~ U[0, 1]^3 instead of white (instant-ngp): target c a + (1 - a) b,
+    prediction C + (1 - A)(b - 1). White no longer hides a translucent object, so the field
+    must become opaque where the object is. Validation, eval and render stay on white."""
+    opacity_weight: float = 0.0
+    """Weight of the opacity term, mean (A - alpha)^2 of the final pass's accumulated opacity
+    against the target alpha."""
+    distortion_weight: float = 0.0
+    """Weight of mip-NeRF 360's distortion loss of the final pass's weights, with t
+    normalised by the scene box's diagonal (mi_nerf.losses.distortion)."""
 
     def __post_init__(self):
-        _check(self.coarse_weight >= 0, "loss.coarse_weight", "be zero or positive", self.coarse_weight)
+        _non_negative("loss", self, "coarse_weight", "opacity_weight", "distortion_weight")
 
 
 @dataclass(frozen=True)
@@ -499,11 +517,11 @@ def from_dict(stored: dict, source: str) -> TrainConfig:
         elif name in LEGACY_NAMES:
             group, key = LEGACY_NAMES[name]
             nested.setdefault(group, {})[key] = value
-    if kind == "hash":  # the old hash field used `width` for both of its MLP widths
-        width = nested["field"].pop("width", None)
-        nested["field"] = {key: value for key, value in nested["field"].items() if key in ("kind", *_keys(HashFieldConfig))}
-        if width is not None:
-            nested["field"].update(hidden_width=width, colour_width=width)
+    width = nested["field"].get("width")
+    nested["field"] = {key: value for key, value in nested["field"].items()
+                       if key in ("kind", *_keys(FIELD_KINDS[kind]))}
+    if kind == "hash" and width is not None:  # the old hash field used `width` for both of its MLP widths
+        nested["field"].update(hidden_width=width, colour_width=width)
     values = as_dict(TrainConfig())
     _apply_table(values, nested, source)
     return _build(values)

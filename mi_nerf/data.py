@@ -47,6 +47,8 @@ class Split:
     file_paths: list[str]
     depth: np.ndarray | None = None
     depth_mask: np.ndarray | None = None
+    has_alpha: bool = True
+    """Whether the image files have an alpha channel (RGB files get alpha 1)."""
 
     def __len__(self) -> int:
         return len(self.images)
@@ -192,7 +194,7 @@ def load_split(root: str | Path, split: str, with_depth: bool = True) -> Split:
         images.append(image)
     height, width = images[0].shape[:2]
     split_data = Split(split, np.stack(images), np.stack(matrices), _intrinsics(transforms, path, width, height),
-                       [str(frame["file_path"]) for frame in frames])
+                       [str(frame["file_path"]) for frame in frames], has_alpha=files.png_has_alpha(image_paths[0]))
     if with_depth:
         info = read_info(root)
         if (info is not None and "depth_convention" in info) or depth_path(image_paths[0]).exists():
@@ -224,4 +226,4 @@ def first_views(split: Split, count: int) -> Split:
     keep = slice(0, min(count, len(split)))
     return Split(split.name, split.images[keep], split.camera_to_world[keep], split.intrinsics,
                  split.file_paths[keep], None if split.depth is None else split.depth[keep],
-                 None if split.depth_mask is None else split.depth_mask[keep])
+                 None if split.depth_mask is None else split.depth_mask[keep], split.has_alpha)

@@ -122,6 +122,14 @@ def read_png(path: str | os.PathLike) -> np.ndarray:
     return image
 
 
+def png_has_alpha(path: str | os.PathLike) -> bool:
+    """Whether an image file has an alpha channel (reads the header only)."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return "A" in image.getbands() or "transparency" in image.info
+
+
 def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray]) -> None:
     """Write float32 (H, W) channels, e.g. {"Z": depth, "A": mask}, to an EXR file."""
     import OpenEXR

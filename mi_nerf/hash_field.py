@@ -5,6 +5,7 @@
     (s, g) = W_1 h + b_1                     1 + geometry_features
     sigma = exp(clip(s, -15, 11))            1 / scene unit (instant-ngp's exponential density)
     c   = relu(W_2 concat(g, gamma(d)) + b_2), relu(W_3 c + b_3), rgb = sigmoid(W_4 c + b_4)
+          (W_2 g + b_2 when view_dependent is False: a diffuse-only colour)
 
 The grid's level resolutions grow geometrically from ``base_resolution`` to
 ``finest_resolution``; tables hold at most 2^table_size_log2 entries per level (coarse
@@ -44,7 +45,7 @@ class HashGridField(ParameterSet):
     def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
         """Name -> shape: the hash table (flat) and the MLP weights (out, in) and biases."""
         config = self.config
-        directions = encoded_width(config.direction_frequencies)
+        directions = encoded_width(config.direction_frequencies) if config.view_dependent else 0
         layers = {
             "density.0": (config.hidden_width, config.grid_features),
             "density.1": (1 + config.geometry_features, config.hidden_width),
@@ -92,7 +93,7 @@ class HashGridField(ParameterSet):
     def evaluate(self, points, directions):
         """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points seen along unit directions."""
         sigma, geometry = self._density_and_geometry(points)
-        encoded = positional_encoding(directions, self.config.direction_frequencies)
+        encoded = positional_encoding(directions, self.config.direction_frequencies) if self.config.view_dependent else None
         hidden = relu(affine(self._parameters, "colour.0", geometry, encoded))
         hidden = relu(affine(self._parameters, "colour.1", hidden))
         return sigma, sigmoid(affine(self._parameters, "colour.2", hidden))

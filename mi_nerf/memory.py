@@ -7,17 +7,19 @@ sample of the batch. Per sample a field keeps about
     MLP field:   P + 2 width mlp_depth + 2 width + D + 2 direction_width + 8 floats
                  (P = 3 + 6 L encoded position channels, D = 3 + 6 L_d for the direction;
                  each layer's output before and after its ReLU)
-    hash field:  16 levels + levels x features + 2 hidden + 2 (1 + geometry) + D
-                 + 4 colour_width + 8 floats (the 16 per level: the interpolation state
+    hash field:  4 levels + levels x features + 2 hidden + 2 (1 + geometry) + D
+                 + 4 colour_width + 8 floats (the 4 per level: the interpolation state
                  the table gradient needs)
 
 and the renderer about RENDER_FLOATS more (positions, directions, intervals, alphas,
 transmittance, weights, colours and their adjoints). A coarse + fine model evaluates Nc
 coarse and Nc + Nf fine samples per ray. Peak step bytes = 4 x ACTIVATION_FACTOR x rays x
 sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers the
-backward pass's transient adjoints and Dr.Jit's own copies and was fitted to measured peaks
-(see tests/test_memory.py and the README). Culled samples (occupancy grid) only make the
-true peak smaller.
+backward pass's transient adjoints and Dr.Jit's own copies. A render chunk has no AD graph
+but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
+(widest layer + RENDER_FLOATS) floats per sample of the larger pass. Both factors were
+fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a margin; culled
+samples (occupancy grid, box clipping) only make the true peak smaller.
 
 The fixed part is the training data in memory: the images (16 bytes a pixel) and the ray
 table on the host and on the device (mi_nerf.rays), plus the hash table with its gradient
@@ -36,9 +38,9 @@ from mi_nerf.errors import UserError
 
 GB = 1e9
 BYTES_PER_FLOAT = 4
-ACTIVATION_FACTOR = 2.0
+ACTIVATION_FACTOR = 1.5
 RENDER_FLOATS = 24
-FORWARD_FACTOR = 3.0  # a render chunk keeps a few layers' outputs alive at once, no graph
+FORWARD_FACTOR = 8.0  # a render chunk keeps several evaluated layer outputs of both passes alive
 BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
 MINIMUM_MICRO_BATCH = 32
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
@@ -53,7 +55,7 @@ def field_floats(field: MLPFieldConfig | HashFieldConfig) -> int:
     """Floats one evaluated sample keeps for the backward pass of ``field`` (module docstring)."""
     directions = encoded_width(field.direction_frequencies)
     if isinstance(field, HashFieldConfig):
-        return (16 * field.levels + field.grid_features + 2 * field.hidden_width + 2 * (1 + field.geometry_features)
+        return (4 * field.levels + field.grid_features + 2 * field.hidden_width + 2 * (1 + field.geometry_features)
                 + directions + 4 * field.colour_width + 8)
     return (encoded_width(field.position_frequencies) + 2 * field.width * field.mlp_depth + 2 * field.width
             + directions + 2 * field.direction_width + 8)

@@ -9,7 +9,8 @@ Architecture (Mildenhall et al. 2020, fig. 7), with every size configurable
     h_(s+1) = relu(W_(s+1) concat(h_s, gamma(x)) + b_(s+1))   the skip, s = skip_layer
     sigma = relu(w_sigma . h_(mlp_depth-1) + b_sigma)  (or softplus)
     f = W_f h_(mlp_depth-1) + b_f                       width channels, no activation
-    g = relu(W_d concat(f, gamma(d)) + b_d)             direction_width channels
+    g = relu(W_d concat(f, gamma(d)) + b_d)             direction_width channels (W_d f + b_d
+                                                        when view_dependent is False)
     rgb = sigmoid(W_c g + b_c)
 
 Every layer is one matrix product over the whole (channels, N) batch
@@ -45,7 +46,8 @@ def parameter_shapes(config: MLPFieldConfig) -> dict[str, tuple[int, ...]]:
     shapes["density.bias"] = (1,)
     shapes["feature.weight"] = (config.width, config.width)
     shapes["feature.bias"] = (config.width,)
-    shapes["direction.weight"] = (config.direction_width, config.width + encoded_width(config.direction_frequencies))
+    directions = encoded_width(config.direction_frequencies) if config.view_dependent else 0
+    shapes["direction.weight"] = (config.direction_width, config.width + directions)
     shapes["direction.bias"] = (config.direction_width,)
     shapes["rgb.weight"] = (3, config.direction_width)
     shapes["rgb.bias"] = (3,)
@@ -105,8 +107,8 @@ class MLPField(ParameterSet):
     def evaluate(self, points, directions):
         """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points (in [-1, 1] inside the
         scene box) seen along (3, N) unit directions: encodes both, then :meth:`__call__`."""
-        return self(positional_encoding(points, self.config.position_frequencies),
-                    positional_encoding(directions, self.config.direction_frequencies))
+        encoded_directions = positional_encoding(directions, self.config.direction_frequencies)
+        return self(positional_encoding(points, self.config.position_frequencies), encoded_directions)
 
     def density_at(self, points):
         """sigma (N,) at (3, N) box-normalised points (the colour head is skipped)."""
@@ -157,7 +159,7 @@ class MLPField(ParameterSet):
         hidden = self.trunk(positions_encoded)
         sigma = self._density_from_hidden(hidden)
         feature = self._affine("feature", hidden)
-        view_hidden = relu(self._affine("direction", feature, directions_encoded))
+        view_hidden = relu(self._affine("direction", feature, directions_encoded if self.config.view_dependent else None))
         rgb = sigmoid(self._affine("rgb", view_hidden))
         return sigma, rgb
 

@@ -42,6 +42,8 @@ class ModelOutput(NamedTuple):
     """Samples the coarse field was evaluated at (after culling)."""
     fine_samples: int = 0
     """Samples the fine field was evaluated at (after culling)."""
+    final_edges: object = None
+    """TensorXf (R, S + 1): the interval edges of the final pass."""
 
     @property
     def final(self) -> render.RenderedRays:
@@ -69,7 +71,7 @@ class NeRFModel:
         self.grid: OccupancyGrid | None = None
         sampling_config = config.sampling
         if sampling_config.grid_resolution > 0:
-            spacing = float(np.linalg.norm(np.subtract(self.box_max, self.box_min))) / sampling_config.samples_coarse
+            spacing = self.diagonal / sampling_config.samples_coarse
             self.grid = OccupancyGrid(self.box_min, self.box_max, sampling_config.grid_resolution, spacing,
                                       sampling_config.grid_threshold, sampling_config.grid_decay)
 
@@ -144,27 +146,48 @@ class NeRFModel:
         edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
         coarse, coarse_count = self._evaluate(self.coarse, rays, edges)
         if self.fine is None:
-            return ModelOutput(coarse, None, coarse_count, 0)
+            return ModelOutput(coarse, None, coarse_count, 0, edges)
         fine_t = sampling.importance_samples(edges, coarse.weights, sampling_config.samples_fine, rng)
         stop = None
         if sampling_config.termination_threshold > 0:
             stop = culling.stop_distance(edges, coarse.weights, sampling_config.termination_threshold)
-        fine, fine_count = self._evaluate(self.fine, rays, sampling.merge_sorted(edges, fine_t), stop)
-        return ModelOutput(coarse, fine, coarse_count, fine_count)
+        fine_edges = sampling.merge_sorted(edges, fine_t)
+        fine, fine_count = self._evaluate(self.fine, rays, fine_edges, stop)
+        return ModelOutput(coarse, fine, coarse_count, fine_count, fine_edges)
 
     def get_loss_dict(self, output: ModelOutput, batch: RayBatch) -> dict:
-        """The named, unweighted loss terms of a rendered batch (Float, one entry each).
+        """The named, unweighted loss terms of a rendered batch (Float, one entry each);
+        terms whose weight (:func:`loss_weights`) is 0 are not built.
 
-        - ``colour``: MSE of the final pass's colour against the target;
-        - ``coarse_colour`` (coarse + fine models): the same for the coarse pass.
+        - ``colour``: MSE of the final pass's colour against the target, both on the batch's
+          background when it has one (random backgrounds), else on white;
+        - ``coarse_colour`` (coarse + fine models): the same for the coarse pass;
+        - ``opacity``: MSE of the final pass's accumulated opacity against the alpha;
+        - ``distortion``: mip-NeRF 360's distortion of the final pass's weights, t in units
+          of the box diagonal.
         """
-        terms = {"colour": losses.colour_mse(output.final.colour, batch.target)}
-        if output.fine is not None:
-            terms["coarse_colour"] = losses.colour_mse(output.coarse.colour, batch.target)
+        weights = loss_weights(self.config.loss)
+        passes = {"colour": output.final} | ({"coarse_colour": output.coarse} if output.fine is not None else {})
+        terms = {}
+        for name, rendered in passes.items():
+            colour = rendered.colour
+            if batch.background is not None:
+                colour = render.over_background(colour, rendered.opacity, batch.background)
+            terms[name] = losses.colour_mse(colour, batch.target)
+        if weights["opacity"] > 0:
+            terms["opacity"] = losses.opacity_mse(output.final.opacity, batch.alpha)
+        if weights["distortion"] > 0:
+            terms["distortion"] = losses.distortion(output.final.weights, output.final_edges, self.diagonal)
         return terms
+
+    @property
+    def diagonal(self) -> float:
+        """Length of the scene box's diagonal (scene units)."""
+        return float(np.linalg.norm(np.subtract(self.box_max, self.box_min)))
 
 
 def loss_weights(config: LossConfig) -> dict[str, float]:
     """The weight of each term of :meth:`NeRFModel.get_loss_dict` (a term without a weight
     here is an error, so a new term cannot be silently left out of the loss)."""
-    return {"colour": 1.0, "coarse_colour": config.coarse_weight}
+    return {"colour": 1.0, "coarse_colour": config.coarse_weight, "opacity": config.opacity_weight,
+            "distortion": config.distortion_weight}

@@ -38,6 +38,9 @@ class RayBatch:
     """Linear RGB the rendered colour is compared with (on white unless ``background``)."""
     alpha: backend.Float
     """Alpha of the target pixel in [0, 1]."""
+    background: backend.Array3f | None = None
+    """The background the target is composited on, when it is not white (see
+    :meth:`with_background`); the loss composites the prediction on the same one."""
 
     def __len__(self) -> int:
         return dr.width(self.z_scale)
@@ -46,8 +49,17 @@ class RayBatch:
         """The rays [start, start + count) of the batch (a micro-batch)."""
         _, UInt32, _, _ = backend.array_types()
         index = dr.arange(UInt32, count) + start
-        return RayBatch(*(dr.gather(type(value), value, index) for value in
-                          (self.origins, self.directions, self.z_scale, self.target, self.alpha)))
+        values = (self.origins, self.directions, self.z_scale, self.target, self.alpha, self.background)
+        return RayBatch(*(None if value is None else dr.gather(type(value), value, index) for value in values))
+
+    def with_background(self, background: np.ndarray) -> "RayBatch":
+        """The batch with its targets on per-ray backgrounds b ((R, 3) linear RGB in [0, 1])
+        instead of white: target_b = c a + (1 - a) b = target_white + (1 - a)(b - 1)."""
+        Float, _, _, _ = backend.array_types()
+        Array3f = backend.array3f_type()
+        colours = Array3f(*(Float(np.ascontiguousarray(column, dtype=np.float32)) for column in background.T))
+        return RayBatch(self.origins, self.directions, self.z_scale,
+                        dr.fma(1.0 - self.alpha, colours - 1.0, self.target), self.alpha, colours)
 
 
 def composite_on_white(images: np.ndarray) -> np.ndarray:

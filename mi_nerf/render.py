@@ -135,6 +135,58 @@ def expected_distance(weights, t, min_opacity: float = MIN_OPACITY):
     return dr.select(opacity > min_opacity, weighted_sum / dr.maximum(opacity, min_opacity), 0.0)
 
 
+def median_distance(weights, edges):
+    """Distance at which the transmittance crosses 1/2 (the median of the ray's termination
+    distribution); 0 for rays whose opacity never exceeds 1/2.
+
+    With T_k = 1 - sum_(j < k) w_j the transmittance at the near edge e_k of interval k,
+    the crossing is in the interval with T_k >= 1/2 > T_(k+1). The density is constant
+    inside an interval (the quadrature's own assumption), so T decays exponentially there,
+    T(t) = T_k (T_(k+1) / T_k)^((t - e_k) / delta_k), and
+
+        t_median = e_k + delta_k ln(2 T_k) / ln(T_k / T_(k+1))
+
+    (= e_k for an opaque interval, T_(k+1) = 0). Not differentiable (weights detached).
+
+    Args:
+        weights: TensorXf (R, S).
+        edges: TensorXf (R, S + 1).
+
+    Returns:
+        Float (R), scene units. Example: w = (0.393469, 0.383400) over edges (2, 2.5, 3):
+        T = (1, 0.606531, 0.223131), the crossing is in interval 1:
+        2.5 + 0.5 ln(1.213061) / ln(2.718282) = 2.596574.
+    """
+    ray_count, count = weights.shape
+    values = dr.detach(weights.array)
+    before = 1.0 - dr.block_prefix_sum(values, count, exclusive=True)
+    after = dr.maximum(before - values, 0.0)
+    crossing = (before >= 0.5) & (after < 0.5)
+    fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
+    near = dr.detach(edges[:, :-1].array)
+    length = dr.detach(interval_lengths(edges).array)
+    return dr.block_sum(dr.select(crossing, dr.fma(fraction, length, near), 0.0), count)
+
+
+def over_background(colour, opacity, background):
+    """The colour composited on white, moved onto another background:
+    C_b = C_white + (1 - a)(b - 1), since C_white = sum_i w_i c_i + (1 - a).
+
+    Args:
+        colour: TensorXf (3, R), composited on white (``RenderedRays.colour``).
+        opacity: Float (R).
+        background: Array3f (R), linear RGB.
+
+    Returns:
+        TensorXf (3, R). Differentiable in ``colour`` and ``opacity``.
+    """
+    _, _, TensorXf, _ = backend.array_types()
+    ray_count = dr.width(opacity)
+    shift = TensorXf(dr.ravel(background - 1.0, order="C"), (3, ray_count))
+    uncovered = TensorXf(dr.concat([1.0 - opacity] * 3), (3, ray_count))
+    return dr.fma(uncovered, shift, colour)
+
+
 class RenderedRays(NamedTuple):
     """Everything :func:`composite_rays` computes for R rays."""
 
@@ -144,6 +196,8 @@ class RenderedRays(NamedTuple):
     """Float (R), accumulated opacity a."""
     distance: backend.Float
     """Float (R), expected distance along the ray (0 where a ~ 0)."""
+    median_distance: backend.Float
+    """Float (R), where the transmittance crosses 1/2 (0 where a <= 1/2), :func:`median_distance`."""
     z_depth: backend.Float | None
     """Float (R), expected z-depth, or None when no z_scale was given."""
     weights: backend.TensorXf
@@ -167,6 +221,7 @@ def composite_rays(sigmas, colours, edges, z_scale=None, background=1.0) -> Rend
         colour=composite_colour(weights, colours, background),
         opacity=accumulated_opacity(weights),
         distance=distance,
+        median_distance=median_distance(weights, edges),
         z_depth=None if z_scale is None else distance * z_scale,
         weights=weights,
     )

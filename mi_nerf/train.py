@@ -192,12 +192,22 @@ def resume(run: TrainingRun, path: str | Path) -> TrainingRun:
     return run
 
 
+def random_backgrounds(config: TrainConfig, training: TrainingData) -> bool:
+    """Whether a run composites its targets on random backgrounds: ``loss.random_background``
+    and training images with an alpha channel."""
+    return config.loss.random_background and training.split.has_alpha
+
+
 def draw_batch(run: TrainingRun, step: int) -> RayBatch:
-    """The rays step ``step`` trains on (mi_nerf.randomness.pixels)."""
+    """The rays step ``step`` trains on, and their random backgrounds when the run uses them
+    (both from mi_nerf.randomness.pixels)."""
     sampling_config = run.config.sampling
     table = run.training.table
-    return table.gather(table.draw(sampling_config.rays_per_step, randomness.pixels(run.config.seed, step),
-                                   sampling_config.foreground_weight))
+    generator = randomness.pixels(run.config.seed, step)
+    batch = table.gather(table.draw(sampling_config.rays_per_step, generator, sampling_config.foreground_weight))
+    if random_backgrounds(run.config, run.training):
+        batch = batch.with_background(generator.random((sampling_config.rays_per_step, 3)))
+    return batch
 
 
 def update_grid(run: TrainingRun) -> None:

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Idempotent set-up: a libLLVM >= 17 for Dr.Jit, a virtual environment in .venv,
-# and mi_nerf installed into it (editable) with its test extra.
+# Idempotent set-up: a libLLVM >= 17 for Dr.Jit, a virtual environment in .venv (made with
+# $PYTHON, default python3, which must be >= 3.11), and mi_nerf installed into it (editable)
+# with its test extra.
 # Safe to run any number of times; each step is skipped when already done.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -35,6 +36,11 @@ fi
 
 python="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
+    if ! "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+        found="$("$python" --version 2>/dev/null || echo "not found")"
+        echo "setup: mi_nerf needs Python >= 3.11, but $python is ${found#Python }; set PYTHON=/path/to/python3.11 (or newer)" >&2
+        exit 1
+    fi
     echo "setup: creating .venv"
     "$python" -m venv .venv
 fi

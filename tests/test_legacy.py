@@ -1,0 +1,54 @@
+"""Run folders written before the config was nested (flat config.json: depth, gamma,
+step_size, hash_*, field = 'nerf' | 'hash') still load, render and resume.
+
+tests/data/legacy/{mlp,hash} were written by mi_nerf at commit da6bab8 (`mi-nerf train`
+with the tiny preset + 8 fine samples, and a shrunken fast preset, on a 16 px sphere)."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from mi_nerf import checkpoint, cli, config
+
+LEGACY = Path(__file__).parent / "data" / "legacy"
+
+
+@pytest.fixture
+def legacy_run(sphere_dataset, tmp_path, request):
+    folder = tmp_path / request.param
+    shutil.copytree(LEGACY / request.param, folder)
+    stored = json.loads((folder / checkpoint.CONFIG).read_text())
+    (folder / checkpoint.CONFIG).write_text(json.dumps({**stored, "dataset": str(sphere_dataset)}))
+    return folder
+
+
+@pytest.mark.parametrize("legacy_run", ["mlp"], indirect=True)
+def test_a_flat_mlp_config_maps_to_the_nested_one(legacy_run):
+    stored, _ = checkpoint.open_run(legacy_run)
+    expected = config.resolve("tiny", None, ["optimisation.iterations=4", "logging.validate_every=0",
+                                             "sampling.samples_fine=8"])
+    assert stored == expected
+
+
+@pytest.mark.parametrize("legacy_run", ["hash"], indirect=True)
+def test_a_flat_hash_config_keeps_only_what_applied(legacy_run):
+    stored, _ = checkpoint.open_run(legacy_run)
+    field = stored.field
+    assert field.kind == "hash" and (field.levels, field.table_size_log2, field.finest_resolution) == (4, 10, 256)
+    assert (field.hidden_width, field.colour_width) == (16, 16)  # the old `width` set both
+    assert (stored.optimisation.lr_decay, stored.optimisation.decay_steps) == (0.1, 3000)
+    assert (stored.sampling.grid_resolution, stored.sampling.rays_per_step) == (8, 32)
+
+
+@pytest.mark.parametrize("legacy_run", ["mlp", "hash"], indirect=True)
+def test_a_legacy_run_renders_and_resumes(legacy_run, tmp_path):
+    assert cli.main(["render", str(legacy_run), "--split", "val", "--out", str(tmp_path / "val")]) == 0
+    assert (tmp_path / "val" / "r_0_depth.exr").exists()
+    steps = {"mlp": 6, "hash": 3}[legacy_run.name]
+    dataset = json.loads((legacy_run / checkpoint.CONFIG).read_text())["dataset"]
+    assert cli.main(["train", dataset, "--out", str(legacy_run), "--resume", "--iters", str(steps)]) == 0
+    resumed, _ = checkpoint.open_run(legacy_run)
+    assert resumed.optimisation.iterations == steps
+    assert "field" in json.loads((legacy_run / checkpoint.CONFIG).read_text())  # rewritten in the nested form
