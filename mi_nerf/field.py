@@ -30,7 +30,7 @@ from typing import Mapping
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend
+from mi_nerf import backend, blas
 from mi_nerf.encoding import encoded_width, positional_encoding
 
 DENSITY_ACTIVATIONS = ("relu", "softplus")
@@ -151,15 +151,16 @@ def affine(parameters: Mapping, name: str, inputs, extra_inputs=None, determinis
     The bias is broadcast over the N columns; its gradient then sums N contributions per
     entry with atomic adds, whose order varies between threads. ``deterministic`` adds it as
     the product b @ ones(1, N) instead, whose gradient is a matrix product: bitwise
-    reproducible, a few percent slower.
+    reproducible, a few percent slower. The weight products go through :func:`mi_nerf.blas.matmul`
+    (the host sgemm on LLVM where that measures faster; Dr.Jit's ``@`` otherwise and on CUDA).
     """
     weight = parameters[f"{name}.weight"]
     bias = dr.reshape(parameters[f"{name}.bias"], (weight.shape[0], 1))
     if extra_inputs is None:
-        product = weight @ inputs
+        product = blas.matmul(weight, inputs)
     else:
         split = inputs.shape[0]
-        product = weight[:, :split] @ inputs + weight[:, split:] @ extra_inputs
+        product = blas.matmul(weight[:, :split], inputs) + blas.matmul(weight[:, split:], extra_inputs)
     if deterministic:
         return product + bias @ dr.ones(type(product), (1, product.shape[1]))
     return product + bias
