@@ -152,7 +152,7 @@ def _host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool 
         _hook("before", role)
     start = time.perf_counter()
     dr.eval(a, b)
-    dr.sync_thread()
+    dr.sync_thread()  # the inputs are written by kernels that may still run
     synced = time.perf_counter()
     if _hook is not None:
         _hook("synced", role)
@@ -162,14 +162,19 @@ def _host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool 
     if transpose_b:
         right = right.T
     rows, inner, columns = left.shape[0], left.shape[1], right.shape[1]
-    out = np.empty((rows, columns), dtype=np.float32)
-    _set_threads()
-    if inner == 0:
-        out.fill(0.0)
-    elif rows and columns:
+    computed = synced
+    if rows == 0 or columns == 0 or inner == 0:
+        result = dr.zeros(tensor, (rows, columns))
+    else:
+        # The output lives in Dr.Jit's caching allocator: a fresh numpy array of this size
+        # is a new mmap whose first touch page-faults (measured: ~10 ms of kernel time for a
+        # 128 x 131072 product, 20% of its sgemm); Dr.Jit reuses its freed blocks.
+        result = dr.empty(tensor, (rows, columns))
+        dr.make_opaque(result)
+        out = result.numpy()
+        _set_threads()
         np.matmul(left, right, out=out)
-    computed = time.perf_counter()
-    result = tensor(out)
+        computed = time.perf_counter()
     if _records is not None:
         _records.append((role, rows, inner, columns, synced - start, computed - synced,
                          time.perf_counter() - computed))

@@ -1,14 +1,17 @@
-"""Training throughput of one preset: network samples per second, step time, MLP share.
+"""Training throughput of one preset: network samples per second, step time, GEMM share.
 
-    .venv/bin/python scripts/bench_step.py --preset cpu [--set key=value ...] [--steps 20] [--data DIR]
+    .venv/bin/python scripts/bench_step.py --preset cpu [--set key=value ...] [--steps 20] [--data DIR] [--threads N]
 
 Runs ``--steps`` timed training steps (after 3 untimed warm-up steps that compile the
 kernels) on a dataset (default: a small generated `blocks` dataset in a temporary folder)
 and reports the median step time and network samples per second, where samples are those
 the fields were evaluated at in a step: rays x (Nc + (Nc + Nf)) for a coarse + fine model
-without culling, fewer where an occupancy grid or box clipping removed some. ``mlp_fraction`` is the median time of the
-field's forward + backward pass on the same number of samples, alone, divided by the
-median step time. The last line printed is one JSON object.
+without culling, fewer where an occupancy grid or box clipping removed some.
+``gemm_fraction`` is the time the step's own host sgemm calls took (mi_nerf.blas's timers,
+on the step's own inputs) over the step time, median over the steps; products left on
+Dr.Jit by the route rule are not in it. (The former ``mlp_fraction`` timed the field alone on
+random inputs and came out above 1; ``scripts/profile_step.py`` breaks the whole step down.)
+The last line printed is one JSON object.
 """
 
 from __future__ import annotations
@@ -31,40 +34,6 @@ def timed(function, repeats: int) -> float:
     return statistics.median(durations)
 
 
-def mlp_time(trainer, repeats: int) -> float:
-    """Median ms of forward + backward of the coarse (and fine) field alone, on as many
-    random samples as the last step evaluated in each."""
-    import drjit as dr
-    import numpy as np
-
-    from mi_nerf import backend
-
-    _, _, TensorXf, _ = backend.array_types()
-    counts = [count for count in trainer.evaluated_samples if count > 0]
-    generator = np.random.default_rng(0)
-    inputs = []
-    for field, count in zip(trainer.model.fields().values(), counts):
-        points = TensorXf(generator.uniform(-1, 1, (3, count)).astype(np.float32))
-        directions = generator.normal(size=(3, count))
-        directions = TensorXf((directions / np.linalg.norm(directions, axis=0)).astype(np.float32))
-        inputs.append((field, points, directions))
-
-    def step():
-        trainer.model.load_parameters(trainer.optimizer)
-        total = 0
-        for field, points, directions in inputs:
-            sigma, colour = field.evaluate(points, directions)
-            total = total + dr.sum(sigma, axis=None) + dr.sum(colour, axis=None)
-        dr.backward(total)
-        dr.eval([value.grad for value in trainer.optimizer.values()])
-        dr.sync_thread()
-        for value in trainer.optimizer.values():
-            dr.clear_grad(value)
-
-    step()
-    return timed(step, repeats)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="cpu")
@@ -72,6 +41,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--data", help="dataset folder (default: a generated 64 px blocks dataset)")
     parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--threads", type=int, default=None, help="Dr.Jit (and BLAS) threads; default: all cores")
     arguments = parser.parse_args()
 
     from mi_nerf import backend
@@ -79,9 +49,11 @@ def main() -> None:
     backend.use(arguments.backend)
     import drjit as dr
 
+    from mi_nerf import blas, generate, train
     from mi_nerf import config as configuration
-    from mi_nerf import generate, train
 
+    if arguments.threads:
+        dr.set_thread_count(arguments.threads)
     config = configuration.resolve(arguments.preset, None, arguments.set)
     with tempfile.TemporaryDirectory() as folder:
         dataset = arguments.data
@@ -90,16 +62,21 @@ def main() -> None:
             generate.generate(generate.GenerateOptions("blocks", 64, 64, (10, 1, 1), spp=4, progress=False), dataset)
         trainer = train.Trainer(dataset, Path(folder) / "run", config, progress=False)
 
+        gemm_fractions = []
+
         def step():
-            loss, _ = trainer.train_step()
-            dr.eval(loss)
-            dr.sync_thread()
+            start = time.perf_counter()
+            with blas.profile() as records:
+                loss, _ = trainer.train_step()
+                dr.eval(loss)
+                dr.sync_thread()
+            gemm_fractions.append(sum(record[5] for record in records) / (time.perf_counter() - start))
 
         for _ in range(3):
             step()
+        gemm_fractions.clear()
         step_ms = timed(step, arguments.steps)
         samples = sum(trainer.evaluated_samples)
-        network_ms = mlp_time(trainer, max(3, arguments.steps // 2))
     result = {
         "preset": arguments.preset,
         "overrides": arguments.set,
@@ -108,11 +85,11 @@ def main() -> None:
         "samples_per_step": samples,
         "step_ms": round(step_ms, 2),
         "samples_per_s": round(samples / (step_ms / 1000.0)),
-        "mlp_ms": round(network_ms, 2),
-        "mlp_fraction": round(network_ms / step_ms, 3),
+        "threads": dr.thread_count(),
+        "gemm_fraction": round(statistics.median(gemm_fractions), 3),
     }
     print(f"{arguments.preset}: {step_ms:.1f} ms per step, {result['samples_per_s']:,} samples/s, "
-          f"MLP {100 * result['mlp_fraction']:.0f}% of the step")
+          f"host sgemm {100 * result['gemm_fraction']:.0f}% of the step")
     print(json.dumps(result))
 
 

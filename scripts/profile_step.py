@@ -1,0 +1,305 @@
+"""Where one classic training step spends its time: every GEMM by role and shape, every other kernel by stage.
+
+    .venv/bin/python scripts/profile_step.py [--preset cpu] [--set key=value ...] [--data DIR]
+                                             [--threads 1] [--steps 3] [--route host|drjit|rule]
+
+It runs a few warm-up steps, then ``--steps`` profiled steps, and prints per step (medians):
+
+- each host GEMM (mi_nerf.blas) by role and shape, from the op's own timers: forward
+  (``W X``), dX (``W^T G``), dW (``G X^T``); GFLOP/s against the 310 GFLOP/s FMA ceiling;
+- the GEMMs left on Dr.Jit (``BatchedGemm`` kernels: the thin heads' products, or all of
+  them with ``--route drjit``);
+- every other Dr.Jit kernel from ``drjit.kernel_history()``, attributed to the stage that
+  launched it: ray batch, sampling, encoding, field forward (bias + activation, fused),
+  compositing, loss, backward (the adjoints of all of those, fused by Dr.Jit; the ones that
+  hold a scatter-add are counted apart, as bias-gradient atomics), Adam;
+- host syncs (the wait in each host GEMM beyond the kernels it launched), kernel
+  compilation (codegen + LLVM time, 0 once cached) and the rest (Python, tracing, AD).
+
+Stages are marked by evaluating the outputs of the sampling, encoding, field, compositing
+and loss functions (wrapped for the profiled steps only), and kernels run with
+``JitFlag.LaunchBlocking`` so each is timed alone; the profiled step is therefore a little
+slower than a plain one, which is printed beside it. The only call into the training API is
+:func:`run_step`. The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import statistics
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+CEILING = 310.0
+ROLE_NAMES = {"forward": "forward", "grad_a": "dW", "grad_b": "dX", "tangent": "tangent"}
+
+
+def run_step(trainer) -> None:
+    """One training step of ``trainer``, evaluated; the only coupling to mi_nerf.train."""
+    import drjit as dr
+
+    loss, _ = trainer.train_step()
+    dr.eval(loss)
+    dr.sync_thread()
+
+
+class StageRecorder:
+    """Attributes Dr.Jit kernels to the stage that was running when they were launched."""
+
+    def __init__(self):
+        self.stage = "step start"
+        self.in_backward = False
+        self.kernels: list[tuple[str, dict]] = []
+        self.sync_kernel_seconds = 0.0
+
+    def flush(self, stage: str | None = None) -> float:
+        """Take the kernels launched so far, label them with the current stage; then switch."""
+        import drjit as dr
+
+        seconds = 0.0
+        for kernel in dr.kernel_history():
+            label = self.stage
+            if kernel["type"] == dr.KernelType.BatchedGemm:
+                label = "Dr.Jit GEMM (thin heads)"
+            elif self.in_backward and "ir" in kernel and "reduce_add" in kernel["ir"].getvalue():
+                label = "backward: scatter-add (bias gradients, atomics)"
+            kernel = {key: value for key, value in kernel.items() if key != "ir"}
+            self.kernels.append((label, kernel))
+            seconds += kernel.get("execution_time", 0.0) / 1000.0
+        if stage is not None:
+            self.stage = stage
+        return seconds
+
+    def gemm_hook(self, stage: str, role: str) -> None:
+        """Called by mi_nerf.blas around the evaluation of each host product's inputs."""
+        if stage == "before":
+            self.flush()
+            self.stage = "backward: elementwise adjoints" if self.in_backward else "field forward: bias + activation"
+        else:
+            self.sync_kernel_seconds += self.flush()
+
+
+@contextlib.contextmanager
+def stage_markers(recorder: StageRecorder, trainer):
+    """Wrap the step's stage functions so that each evaluates its output under its label."""
+    import drjit as dr
+
+    from mi_nerf import culling, field, model, rays, render, sampling, train
+
+    def marked(function, stage, after=None):
+        def wrapper(*args, **kwargs):
+            recorder.flush()
+            result = function(*args, **kwargs)
+            recorder.stage = stage
+            dr.eval(result)
+            recorder.flush(after or "between stages")
+            return result
+        return wrapper
+
+    patches = [(sampling, name, "sampling") for name in
+               ("clip_to_box", "stratified_edges", "importance_samples", "merge_sorted", "sample_positions",
+                "sample_directions", "interval_midpoints", "interval_lengths")]
+    patches += [(culling, name, "sampling") for name in ("compact", "select_columns", "expand_columns", "stop_distance")]
+    patches += [(model, "normalize_to_box", "encoding"), (field, "positional_encoding", "encoding"),
+                (render, "composite_rays", "compositing"), (train, "colour_mse", "loss")]
+    originals = []
+    for module, name, stage in patches:
+        if hasattr(module, name):
+            originals.append((module, name, getattr(module, name)))
+            setattr(module, name, marked(getattr(module, name), stage))
+    table = trainer.table
+    original_gather = table.gather
+    table.gather = marked(original_gather, "ray batch")
+    optimizer = trainer.optimizer
+    original_rate, original_step = optimizer.set_learning_rate, optimizer.step
+
+    def set_learning_rate(*args, **kwargs):  # called right after dr.backward()
+        recorder.flush("between stages")
+        recorder.in_backward = False
+        return original_rate(*args, **kwargs)
+
+    def step(*args, **kwargs):
+        recorder.flush("adam")
+        result = original_step(*args, **kwargs)
+        dr.eval(optimizer.values())
+        recorder.flush("after adam")
+        return result
+
+    original_mse = train.colour_mse
+
+    def loss_then_backward(*args, **kwargs):  # the last loss term is followed by dr.backward()
+        result = original_mse(*args, **kwargs)
+        recorder.in_backward = True
+        recorder.stage = "backward: elementwise adjoints"
+        return result
+
+    optimizer.set_learning_rate, optimizer.step = set_learning_rate, step
+    train.colour_mse = loss_then_backward
+    try:
+        yield
+    finally:
+        train.colour_mse = original_mse
+        optimizer.set_learning_rate, optimizer.step = original_rate, original_step
+        table.gather = original_gather
+        for module, name, function in originals:
+            setattr(module, name, function)
+
+
+def profile_steps(trainer, steps: int):
+    """Profile ``steps`` steps; returns one summary dict per step."""
+    import drjit as dr
+
+    from mi_nerf import blas
+
+    summaries = []
+    for _ in range(steps):
+        recorder = StageRecorder()
+        dr.kernel_history_clear()
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True), \
+                dr.scoped_set_flag(dr.JitFlag.LaunchBlocking, True), \
+                blas.profile(recorder.gemm_hook) as records, stage_markers(recorder, trainer):
+            start = time.perf_counter()
+            run_step(trainer)
+            wall = time.perf_counter() - start
+            recorder.flush()
+        summaries.append(summarise(recorder, records, wall))
+    return summaries
+
+
+def summarise(recorder: StageRecorder, records, wall: float) -> dict:
+    """Seconds by group, GEMM rows by (role, shape), compile time and the rest."""
+    stages: dict = defaultdict(float)
+    compile_seconds, kernel_seconds, kernels = 0.0, 0.0, 0
+    drjit_gemm_flop = 0.0
+    for label, kernel in recorder.kernels:
+        seconds = kernel.get("execution_time", 0.0) / 1000.0
+        stages[label] += seconds
+        kernel_seconds += seconds
+        kernels += 1
+        compile_seconds += (kernel.get("codegen_time", 0.0) + kernel.get("backend_time", 0.0)) / 1000.0
+    gemms: dict = defaultdict(lambda: {"calls": 0, "seconds": 0.0, "gflop": 0.0})
+    sync_seconds = 0.0
+    for role, rows, inner, columns, sync, gemm, wrap in records:
+        entry = gemms[(ROLE_NAMES.get(role, role), rows, inner, columns)]
+        entry["calls"] += 1
+        entry["seconds"] += gemm + wrap
+        entry["gflop"] += 2.0 * rows * inner * columns / 1e9
+        sync_seconds += sync
+    host_gemm_seconds = sum(entry["seconds"] for entry in gemms.values())
+    host_sync = max(0.0, sync_seconds - recorder.sync_kernel_seconds)
+    accounted = kernel_seconds + host_gemm_seconds + host_sync + compile_seconds
+    del drjit_gemm_flop
+    return {
+        "wall_s": wall,
+        "kernels": kernels,
+        "stages": dict(stages),
+        "gemms": {key: dict(value) for key, value in gemms.items()},
+        "host_gemm_s": host_gemm_seconds,
+        "host_sync_s": host_sync,
+        "compile_s": compile_seconds,
+        "other_s": max(0.0, wall - accounted),
+    }
+
+
+def median_summary(summaries: list[dict]) -> dict:
+    """The per-key median over the profiled steps."""
+    def median(values):
+        return statistics.median(values) if values else 0.0
+
+    stage_names = sorted({name for summary in summaries for name in summary["stages"]})
+    gemm_keys = sorted({key for summary in summaries for key in summary["gemms"]})
+    result = {key: median([summary[key] for summary in summaries])
+              for key in ("wall_s", "kernels", "host_gemm_s", "host_sync_s", "compile_s", "other_s")}
+    result["stages"] = {name: median([summary["stages"].get(name, 0.0) for summary in summaries]) for name in stage_names}
+    result["gemms"] = {}
+    for key in gemm_keys:
+        entries = [summary["gemms"][key] for summary in summaries if key in summary["gemms"]]
+        result["gemms"][key] = {"calls": entries[0]["calls"], "gflop": entries[0]["gflop"],
+                                "seconds": median([entry["seconds"] for entry in entries])}
+    return result
+
+
+def report(profile: dict, plain_step_s: float, samples: int) -> dict:
+    """Print the table; return the JSON-able record."""
+    wall = profile["wall_s"]
+    print(f"plain step {1000 * plain_step_s:.1f} ms ({samples:,} samples, {samples / plain_step_s:,.0f} samples/s); "
+          f"profiled step {1000 * wall:.1f} ms, {profile['kernels']:.0f} Dr.Jit kernels")
+    print(f"{'host GEMM (role, m x k x n)':44s} {'calls':>5s} {'ms':>8s} {'GFLOP/s':>8s} {'% of 310':>8s} {'% step':>7s}")
+    gemm_rows = []
+    for (role, rows, inner, columns), entry in sorted(profile["gemms"].items(), key=lambda item: -item[1]["seconds"]):
+        rate = entry["gflop"] / entry["seconds"] if entry["seconds"] > 0 else 0.0
+        print(f"  {role:8s} {rows:6d} x {inner:6d} x {columns:6d}          {entry['calls']:5d} "
+              f"{1000 * entry['seconds']:8.1f} {rate:8.1f} {100 * rate / CEILING:7.0f}% {100 * entry['seconds'] / wall:6.1f}%")
+        gemm_rows.append({"role": role, "m": rows, "k": inner, "n": columns, "calls": entry["calls"],
+                          "ms": round(1000 * entry["seconds"], 3), "gflops": round(rate, 1)})
+    total_flop = sum(entry["gflop"] for entry in profile["gemms"].values())
+    if profile["host_gemm_s"] > 0:
+        print(f"  {'all host GEMMs':44s} {'':5s} {1000 * profile['host_gemm_s']:8.1f} "
+              f"{total_flop / profile['host_gemm_s']:8.1f} {100 * total_flop / profile['host_gemm_s'] / CEILING:7.0f}% "
+              f"{100 * profile['host_gemm_s'] / wall:6.1f}%")
+    print(f"{'everything else':44s} {'':5s} {'ms':>8s} {'':8s} {'':8s} {'% step':>7s}")
+    rest = dict(profile["stages"])
+    rest["host syncs (beyond the kernels they launch)"] = profile["host_sync_s"]
+    rest["kernel compilation"] = profile["compile_s"]
+    rest["other (Python, tracing, AD bookkeeping)"] = profile["other_s"]
+    for name, seconds in sorted(rest.items(), key=lambda item: -item[1]):
+        print(f"  {name:56s} {1000 * seconds:8.1f} {'':17s} {100 * seconds / wall:6.1f}%")
+    return {"plain_step_ms": round(1000 * plain_step_s, 2), "profiled_step_ms": round(1000 * wall, 2),
+            "samples_per_step": samples, "samples_per_s": round(samples / plain_step_s),
+            "host_gemm_ms": round(1000 * profile["host_gemm_s"], 2),
+            "host_gemm_gflops": round(total_flop / profile["host_gemm_s"], 1) if profile["host_gemm_s"] else None,
+            "gemms": gemm_rows, "rest_ms": {name: round(1000 * seconds, 3) for name, seconds in rest.items()}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--data", help="dataset folder (default: a generated 64 px blocks dataset)")
+    parser.add_argument("--threads", type=int, default=None, help="Dr.Jit (and BLAS) threads; default: all cores")
+    parser.add_argument("--steps", type=int, default=3, help="profiled steps (medians are reported)")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--route", choices=("rule", "host", "drjit"), default="rule",
+                        help="products on the host sgemm by the measured rule, always, or never")
+    arguments = parser.parse_args()
+
+    from mi_nerf import backend
+
+    backend.use("llvm")
+    import drjit as dr
+
+    from mi_nerf import blas, generate, train
+    from mi_nerf import config as configuration
+
+    if arguments.threads:
+        dr.set_thread_count(arguments.threads)
+    config = configuration.resolve(arguments.preset, None, arguments.set)
+    route = {"rule": None, "host": True, "drjit": False}[arguments.route]
+    with tempfile.TemporaryDirectory() as folder, blas.force(route):
+        dataset = arguments.data
+        if dataset is None:
+            dataset = Path(folder) / "blocks"
+            generate.generate(generate.GenerateOptions("blocks", 64, 64, (10, 1, 1), spp=4, progress=False), dataset)
+        trainer = train.Trainer(dataset, Path(folder) / "run", config, progress=False)
+        for _ in range(arguments.warmup):
+            run_step(trainer)
+        plain = []
+        for _ in range(max(3, arguments.steps)):
+            start = time.perf_counter()
+            run_step(trainer)
+            plain.append(time.perf_counter() - start)
+        profile = median_summary(profile_steps(trainer, arguments.steps))
+        samples = sum(trainer.evaluated_samples)
+    print(f"preset {arguments.preset} {' '.join(arguments.set)}; Dr.Jit threads {dr.thread_count()}; "
+          f"route {arguments.route}; {blas.info()['blas']}")
+    record = report(profile, statistics.median(plain), samples)
+    print(json.dumps({"preset": arguments.preset, "overrides": arguments.set, "threads": dr.thread_count(),
+                      "route": arguments.route, **record}))
+
+
+if __name__ == "__main__":
+    main()
