@@ -139,6 +139,12 @@ def _product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = Fal
     columns = b.shape[0] if transpose_b else b.shape[1]
     if host_pays(rows, inner, columns):
         return _host_product(a, b, role, transpose_a, transpose_b)
+    if inner == 1 and _forced is None:
+        # An outer product (the density head's input gradient, w^T g): one multiply per
+        # entry, which Dr.Jit fuses into its consumer; dr.matmul took 1.8x as long alone.
+        left = dr.transpose(a) if transpose_a else a
+        right = dr.transpose(b) if transpose_b else b
+        return left * right
     return dr.matmul(a, b, At=transpose_a, Bt=transpose_b)
 
 

@@ -12,7 +12,8 @@ For each width w and batch N it times, alternating the two routes in every repea
 Dr.Jit's side is ``dr.matmul`` with the same transposes (what its AD runs); the host side is
 ``mi_nerf.blas._host_product``, timed from its call to the evaluated output tensor, so the
 evaluation of the inputs, the host sync, the views and the wrapping of the result are all
-included. Both inputs are evaluated beforehand. ``--thin`` adds the MLP's narrow shapes (the
+included. Both inputs are evaluated beforehand. ``--clock cpu`` times by the process's CPU
+time instead of the wall clock, which other processes on the same core do not inflate. ``--thin`` adds the MLP's narrow shapes (the
 density and colour heads, the encoding inputs, small batches) that decide the route rule.
 GFLOP/s are 2 m k n / time; the FMA ceiling of the development machine is ~310 GFLOP/s
 (PLATFORM.md), and ``peak`` is a 2048^3 sgemm measured in the same run, which shows what the
@@ -36,6 +37,9 @@ def main() -> None:
     parser.add_argument("--columns", default="65536,131072")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--thin", action="store_true", help="also the narrow shapes behind the route rule")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall time, or the process's CPU time (robust when other processes share the "
+                             "core; with one thread, GFLOP/s per CPU-second)")
     arguments = parser.parse_args()
 
     from mi_nerf import backend
@@ -65,12 +69,14 @@ def main() -> None:
     def host_route(role, left, right):
         return blas._host_product(left, right, role, transpose_a=role == "dX", transpose_b=role == "dW")
 
+    clock = time.perf_counter if arguments.clock == "wall" else time.process_time
+
     def seconds(function):
-        start = time.perf_counter()
+        start = clock()
         value = function()
         dr.eval(value)
         dr.sync_thread()
-        return time.perf_counter() - start
+        return clock() - start
 
     def compare(rows, inner, columns, role):
         """Median seconds of both routes for one product, alternating them."""
@@ -96,7 +102,7 @@ def main() -> None:
     square = tensor((2048, 2048))
     peak_times = [seconds(lambda: blas._host_product(square, square, "peak")) for _ in range(3)]
     peak = 2.0 * 2048**3 / statistics.median(peak_times) / 1e9
-    print(f"threads {arguments.threads}; {blas.info()['blas']}; 2048^3 sgemm now: {peak:.0f} GFLOP/s "
+    print(f"threads {arguments.threads}, {arguments.clock} clock; {blas.info()['blas']}; 2048^3 sgemm now: {peak:.0f} GFLOP/s "
           f"(ceiling {CEILING:.0f})")
 
     rows_out = []
@@ -121,7 +127,7 @@ def main() -> None:
             rows_out.append({"role": role, "m": m, "k": k, "n": n, **result})
             print(f"thin {role:8s} m {m:4d} k {k:6d} n {n:6d}: drjit {result['drjit']:6.1f}  host {result['host']:6.1f}"
                   f"  x{result['speedup']:.2f}", flush=True)
-    print(json.dumps({"threads": arguments.threads, "peak_now": round(peak, 1), "ceiling": CEILING,
+    print(json.dumps({"threads": arguments.threads, "clock": arguments.clock, "peak_now": round(peak, 1), "ceiling": CEILING,
                       "blas": blas.info(), "results": [{key: (round(value, 4) if isinstance(value, float) else value)
                                                         for key, value in row.items()} for row in rows_out]}))
 
