@@ -11,16 +11,18 @@ Dr.Jit's own tiled GEMM on the MLP's shapes (``scripts/bench_gemm.py``).
 - on CUDA, on other dtypes or ranks, inside symbolic/frozen regions and for shapes where the
   host route does not pay (:func:`host_pays`, a measured rule) it *is* ``a @ b``;
 - otherwise it is a ``drjit.CustomOp`` whose ``eval`` evaluates both inputs, waits for the
-  Dr.Jit thread pool (one host sync), and writes ``A @ B`` into a fresh numpy array that
-  becomes the output tensor; ``backward`` computes ``dA = G B^T`` and ``dB = A^T G`` the
-  same way (transposes are BLAS flags on views, never copies), only for the inputs that
-  need a gradient; ``forward`` computes ``dA B + A dB``;
+  Dr.Jit thread pool (one host sync), and has numpy's sgemm write ``A @ B`` straight into
+  the memory of a new, Dr.Jit-allocated output tensor (no copy either way); ``backward``
+  computes ``dA = G B^T`` and ``dB = A^T G`` the same way (transposes are BLAS flags on
+  views, never copies), each routed by its own shape and only for the inputs that need a
+  gradient; ``forward`` computes ``dA B + A dB``;
 - without any grad-enabled input (rendering under ``dr.suspend_grad()``), no CustomOp is
   created: the product is computed directly, with no AD bookkeeping.
 
-OpenBLAS's sgemm partitions the output between threads and never splits the inner sum, so
-its result is bitwise identical run to run at a fixed thread count (tested); the thread
-count follows ``drjit.thread_count()`` so ``drjit.set_thread_count`` controls both.
+OpenBLAS's sgemm gives bitwise identical results call after call at a fixed thread count
+(tested at 1 and 2 threads, forward and both gradients), so ``deterministic=true`` training
+stays bitwise reproducible; the thread count follows ``drjit.thread_count()``, so
+``drjit.set_thread_count`` sets both pools.
 Every call can be timed by role and shape (:func:`profile`) for ``scripts/profile_step.py``.
 """
 

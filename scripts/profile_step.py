@@ -64,7 +64,7 @@ class StageRecorder:
         for kernel in dr.kernel_history():
             label = self.stage
             if kernel["type"] == dr.KernelType.BatchedGemm:
-                label = "Dr.Jit GEMM (thin heads)"
+                label = "Dr.Jit GEMMs (BatchedGemm kernels: thin heads, or all with --route drjit)"
             elif self.in_backward and "ir" in kernel and "reduce_add" in kernel["ir"].getvalue():
                 label = "backward: scatter-add (bias gradients, atomics)"
             kernel = {key: value for key, value in kernel.items() if key != "ir"}
@@ -96,7 +96,7 @@ def stage_markers(recorder: StageRecorder, trainer):
             result = function(*args, **kwargs)
             recorder.stage = stage
             dr.eval(result)
-            recorder.flush(after or "between stages")
+            recorder.flush(after or "field kernels (fused, not marked)")
             return result
         return wrapper
 
@@ -111,14 +111,17 @@ def stage_markers(recorder: StageRecorder, trainer):
         if hasattr(module, name):
             originals.append((module, name, getattr(module, name)))
             setattr(module, name, marked(getattr(module, name), stage))
-    table = trainer.table
-    original_gather = table.gather
-    table.gather = marked(original_gather, "ray batch")
-    optimizer = trainer.optimizer
-    original_rate, original_step = optimizer.set_learning_rate, optimizer.step
+    # The ray table and the optimizer are found on the trainer when it has them (names of
+    # today's Trainer); without them the profile still runs, with those stages unmarked.
+    table, optimizer = getattr(trainer, "table", None), getattr(trainer, "optimizer", None)
+    original_gather = getattr(table, "gather", None)
+    if original_gather is not None:
+        table.gather = marked(original_gather, "ray batch")
+    original_rate = getattr(optimizer, "set_learning_rate", None)
+    original_step = getattr(optimizer, "step", None)
 
     def set_learning_rate(*args, **kwargs):  # called right after dr.backward()
-        recorder.flush("between stages")
+        recorder.flush("field kernels (fused, not marked)")
         recorder.in_backward = False
         return original_rate(*args, **kwargs)
 
@@ -129,7 +132,7 @@ def stage_markers(recorder: StageRecorder, trainer):
         recorder.flush("after adam")
         return result
 
-    original_mse = train.colour_mse
+    original_mse = getattr(train, "colour_mse", None)
 
     def loss_then_backward(*args, **kwargs):  # the last loss term is followed by dr.backward()
         result = original_mse(*args, **kwargs)
@@ -137,14 +140,19 @@ def stage_markers(recorder: StageRecorder, trainer):
         recorder.stage = "backward: elementwise adjoints"
         return result
 
-    optimizer.set_learning_rate, optimizer.step = set_learning_rate, step
-    train.colour_mse = loss_then_backward
+    if original_rate is not None and original_step is not None:
+        optimizer.set_learning_rate, optimizer.step = set_learning_rate, step
+    if original_mse is not None:
+        train.colour_mse = loss_then_backward
     try:
         yield
     finally:
-        train.colour_mse = original_mse
-        optimizer.set_learning_rate, optimizer.step = original_rate, original_step
-        table.gather = original_gather
+        if original_mse is not None:
+            train.colour_mse = original_mse
+        if original_rate is not None and original_step is not None:
+            optimizer.set_learning_rate, optimizer.step = original_rate, original_step
+        if original_gather is not None:
+            table.gather = original_gather
         for module, name, function in originals:
             setattr(module, name, function)
 
@@ -174,7 +182,6 @@ def summarise(recorder: StageRecorder, records, wall: float) -> dict:
     """Seconds by group, GEMM rows by (role, shape), compile time and the rest."""
     stages: dict = defaultdict(float)
     compile_seconds, kernel_seconds, kernels = 0.0, 0.0, 0
-    drjit_gemm_flop = 0.0
     for label, kernel in recorder.kernels:
         seconds = kernel.get("execution_time", 0.0) / 1000.0
         stages[label] += seconds
@@ -192,7 +199,6 @@ def summarise(recorder: StageRecorder, records, wall: float) -> dict:
     host_gemm_seconds = sum(entry["seconds"] for entry in gemms.values())
     host_sync = max(0.0, sync_seconds - recorder.sync_kernel_seconds)
     accounted = kernel_seconds + host_gemm_seconds + host_sync + compile_seconds
-    del drjit_gemm_flop
     return {
         "wall_s": wall,
         "kernels": kernels,
@@ -292,7 +298,9 @@ def main() -> None:
             start = time.perf_counter()
             run_step(trainer)
             plain.append(time.perf_counter() - start)
-        profile = median_summary(profile_steps(trainer, arguments.steps))
+        # The stage marks split kernels differently from a plain step: one profiled step
+        # first compiles those kernels, and is left out.
+        profile = median_summary(profile_steps(trainer, arguments.steps + 1)[1:])
         samples = sum(trainer.evaluated_samples)
     print(f"preset {arguments.preset} {' '.join(arguments.set)}; Dr.Jit threads {dr.thread_count()}; "
           f"route {arguments.route}; {blas.info()['blas']}")
