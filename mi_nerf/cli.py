@@ -80,7 +80,7 @@ def _backend_options() -> argparse.ArgumentParser:
 
 
 def _add_generate(commands, parent) -> None:
-    from mi_nerf import scenes
+    from mi_nerf import scenes, surface
 
     command = commands.add_parser(
         "generate", parents=[parent], help="render a Blender-style dataset with exact depth",
@@ -96,6 +96,9 @@ def _add_generate(commands, parent) -> None:
     command.add_argument("--seed", type=int, default=0, help="seed of the camera poses and renders (default 0)")
     command.add_argument("--up", choices=("z", "y"), default="z",
                          help="up axis of the camera hemisphere: z (built-in scenes, Blender; default) or y")
+    command.add_argument("--surface-points", type=int, default=surface.DEFAULT_POINTS, metavar="N",
+                         help="ground-truth surface points for mesh-eval, written to surface.npz "
+                              f"(default {surface.DEFAULT_POINTS}; 0 = none)")
     command.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     command.set_defaults(handler=_run_generate)
 
@@ -105,7 +108,7 @@ def _run_generate(arguments) -> None:
 
     options = generate.GenerateOptions(scene=arguments.scene, width=arguments.res[0], height=arguments.res[1],
                                        views=arguments.views, spp=arguments.spp, seed=arguments.seed,
-                                       up_axis=arguments.up)
+                                       up_axis=arguments.up, surface_points=arguments.surface_points)
     info = generate.generate(options, arguments.out, overwrite=arguments.overwrite)
     views = info["views"]
     print(f"wrote {arguments.out}: scene {info['scene']}, {views['train']}/{views['val']}/{views['test']} "
@@ -122,12 +125,18 @@ def _add_inspect(commands, parent) -> None:
 
 
 def _run_inspect(arguments) -> None:
-    from mi_nerf import data
+    from pathlib import Path
+
+    from mi_nerf import data, surface
 
     info = data.read_info(arguments.data)
     if info is not None:
         print(f"scene {info.get('scene')}: bounding box {info.get('bounding_box')}, "
               f"near {info.get('near'):.3f}, far {info.get('far'):.3f}, spp {info.get('spp')}")
+    surface_path = Path(arguments.data) / surface.SURFACE_FILE
+    if surface_path.exists():
+        samples = surface.read(surface_path)
+        print(f"surface: {len(samples)} points, {100 * samples.seen.mean():.1f}% seen by a training camera")
     for name in data.SPLITS:
         split = data.load_split(arguments.data, name)
         camera = split.intrinsics

@@ -9,6 +9,9 @@ box-filtered and offset by the near-clip plane). A = 1 where that ray hits, else
 Mitsuba's RGB is premultiplied by coverage; the PNGs hold straight alpha in sRGB like
 Blender's: ``srgb(rgb / a)`` (0 where a = 0) and ``a``.
 
+``surface.npz`` holds points sampled uniformly by area on the scene's shapes, their normals
+and whether a training camera sees them (:mod:`mi_nerf.surface`), for scoring meshes.
+
 The dataset is assembled in a hidden temporary folder next to the output and renamed into
 place at the end, so an interrupted run never leaves a complete-looking dataset.
 """
@@ -24,11 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf import backend, cameras, files
+from mi_nerf import backend, cameras, files, surface
 from mi_nerf.errors import UserError
 
 BLENDER_CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF-synthetic datasets' field of view
 DEFAULT_MAX_DEPTH = 8
+SURFACE_STREAM = 1  # the surface samples' generator is seeded by (seed, 1), apart from the poses'
 DEFAULT_ENVIRONMENT = {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}}
 
 
@@ -44,6 +48,9 @@ class GenerateOptions:
     up_axis: 'z' (built-in scenes, Blender) or 'y' (many Mitsuba XML scenes): where the
         camera hemisphere points.
     camera_angle_x: horizontal field of view in radians.
+    surface_points: points sampled uniformly by area on the scene's shapes, with normals and
+        whether a training camera sees them, written to ``surface.npz`` for mesh-eval
+        (:mod:`mi_nerf.surface`); 0 writes none.
     """
 
     scene: str
@@ -54,6 +61,7 @@ class GenerateOptions:
     seed: int = 0
     up_axis: str = "z"
     camera_angle_x: float = BLENDER_CAMERA_ANGLE_X
+    surface_points: int = surface.DEFAULT_POINTS
     progress: bool = True
     timings: dict = field(default_factory=dict)
 
@@ -170,6 +178,8 @@ def _check_options(options: GenerateOptions) -> None:
         raise UserError(f"spp must be positive, got {options.spp}")
     if options.up_axis not in cameras.UP_AXES:
         raise UserError(f"up axis must be one of {', '.join(cameras.UP_AXES)}, got {options.up_axis!r}")
+    if options.surface_points < 0:
+        raise UserError(f"surface points must be 0 (none) or more, got {options.surface_points}")
 
 
 def _prepare_output(out: Path, overwrite: bool) -> Path:
@@ -205,6 +215,10 @@ def generate(options: GenerateOptions, out: str | Path, overwrite: bool = False)
             "val": cameras.hemisphere_poses(options.views[1], centre, distance, options.up_axis, rng),
             "test": cameras.orbit_poses(options.views[2], centre, distance, options.up_axis),
         }
+        if options.surface_points:
+            samples = surface.ground_truth(loaded.scene, options.surface_points, poses["train"], intrinsics,
+                                           np.random.default_rng([options.seed, SURFACE_STREAM]))
+            surface.write(staging / surface.SURFACE_FILE, samples)
         renderer = ViewRenderer(loaded, intrinsics, options.spp, near)
         seconds = []
         with tqdm(total=sum(options.views), desc=f"generate {loaded.name}", unit="view",
@@ -247,6 +261,7 @@ def _dataset_info(options, loaded, near, far, distance, seconds) -> dict:
         "resolution": [options.width, options.height],
         "views": dict(zip(("train", "val", "test"), options.views)),
         "spp": options.spp,
+        "surface_points": options.surface_points,
         "max_depth": loaded.max_depth,
         "seed": options.seed,
         "depth_convention": "Z = z-depth along the camera's viewing axis (scene units) of the first "

@@ -11,12 +11,13 @@ backend.use("llvm")
 
 @pytest.fixture(scope="session")
 def sphere_dataset(tmp_path_factory):
-    """A 24x16 (non-square) dataset of the built-in `sphere` scene: 3 train, 1 val, 2 test views."""
+    """A 24x16 (non-square) dataset of the built-in `sphere` scene: 3 train, 1 val, 2 test views,
+    and 4000 ground-truth surface points."""
     from mi_nerf import generate
 
     out = tmp_path_factory.mktemp("datasets") / "sphere"
     options = generate.GenerateOptions(scene="sphere", width=24, height=16, views=(3, 1, 2), spp=8,
-                                       progress=False)
+                                       surface_points=4000, progress=False)
     generate.generate(options, out)
     return out
 
