@@ -200,7 +200,13 @@ def _add_render(commands, parent) -> None:
     command = commands.add_parser("render", parents=[parent], help="render a split with a trained model",
                                   description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = expected "
                                               "z-depth given a hit, A = accumulated opacity) for every view.")
-    _add_run_arguments(command, "output folder (default RUN/SPLIT)")
+    _add_run_arguments(command, "output folder (default RUN/SPLIT); with --path, the video FILE.mp4")
+    command.add_argument("--path", choices=("orbit", "spiral"),
+                         help="render a video along this camera path instead of the split's views: FILE.mp4, "
+                              "FILE_depth.mp4 and the frames in FILE.frames/ (an interrupted run resumes); the "
+                              "path takes the distance and elevation of the --split cameras")
+    command.add_argument("--frames", type=positive_int, default=120, help="frames of the --path video (default 120)")
+    command.add_argument("--fps", type=positive_int, default=30, help="frames per second of the video (default 30)")
     command.set_defaults(handler=_run_render)
 
 
@@ -209,6 +215,10 @@ def _run_render(arguments) -> None:
 
     from mi_nerf import data, evaluate, train
 
+    if arguments.path is not None:
+        _run_render_path(arguments)
+        return
+
     model, config, dataset = train.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False)
     out = Path(arguments.out or Path(arguments.run) / arguments.split)
@@ -216,6 +226,87 @@ def _run_render(arguments) -> None:
     for _ in evaluate.render_split(model, split, out, arguments.chunk or config.chunk):
         pass
     print(f"wrote {len(split)} views to {out}")
+
+
+def _run_render_path(arguments) -> None:
+    from pathlib import Path
+
+    import numpy as np
+
+    from mi_nerf import camera_path, data, field_callables, train, video
+
+    if arguments.out is None or Path(arguments.out).suffix.lower() != ".mp4":
+        raise UserError("--path needs --out FILE.mp4, the video to write")
+    out = Path(arguments.out)
+    output_folder(out.parent)
+    model, config, dataset = train.load_trained_model(arguments.run)
+    reference = data.load_split(dataset, arguments.split, with_depth=False)
+    centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
+    up_axis = (data.read_info(dataset) or {}).get("up_axis", "z")
+    poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
+    render = field_callables.render_frame_function(model, reference.intrinsics, arguments.chunk or config.chunk)
+    result = video.write_video(out, poses, render, (model.near, model.far), fps=arguments.fps)
+    print(f"wrote {result.video} and {result.depth_video}: {len(poses)} frames ({result.rendered} rendered in "
+          f"{result.render_seconds:.1f} s, {result.reused} reused from {video.frames_folder(out)}), encoded in "
+          f"{result.encode_seconds:.1f} s")
+
+
+def _threshold(text: str):
+    """'auto' or a positive number."""
+    if text == "auto":
+        return text
+    try:
+        return _positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive density, got {text!r}") from None
+
+
+def _add_mesh(commands, parent) -> None:
+    from mi_nerf import mesh
+
+    command = commands.add_parser(
+        "mesh", parents=[parent], help="extract a coloured triangle mesh from a trained model",
+        description="Evaluate the trained density on a lattice over the scene box (skipping cells the "
+                    "occupancy grid marks empty), run marching cubes at the threshold, colour each vertex as "
+                    "seen along its normal, and write a binary PLY.")
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    command.add_argument("--out", required=True, metavar="FILE.ply", help="the mesh to write")
+    command.add_argument("--resolution", type=positive_int, default=mesh.DEFAULT_RESOLUTION,
+                         help=f"lattice points per axis (default {mesh.DEFAULT_RESOLUTION})")
+    command.add_argument("--threshold", type=_threshold, default="auto", metavar="auto|NUMBER",
+                         help="density of the surface; auto (default): the median density where training rays' "
+                              "transmittance falls to 1/2")
+    command.add_argument("--chunk", type=positive_int, default=mesh.DEFAULT_CHUNK,
+                         help=f"points per field evaluation (bounds memory; default {mesh.DEFAULT_CHUNK})")
+    command.set_defaults(handler=_run_mesh)
+
+
+def _run_mesh(arguments) -> None:
+    import time
+    from pathlib import Path
+
+    from mi_nerf import field_callables, mesh, ply, train
+
+    out = Path(arguments.out)
+    if out.suffix.lower() != ".ply":
+        raise UserError(f"{out}: the mesh must be a .ply file")
+    output_folder(out.parent)
+    model, _, dataset = train.load_trained_model(arguments.run)
+    start = time.perf_counter()
+    density = field_callables.density_function(model, arguments.chunk)
+    threshold = arguments.threshold
+    if threshold == "auto":
+        threshold = mesh.auto_threshold(density, field_callables.training_half_transmittance_points(
+            model, dataset, density))
+    result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, arguments.resolution,
+                               field_callables.occupied_function(model, arguments.chunk), arguments.chunk)
+    result.mesh.colours = mesh.vertex_colours(field_callables.colour_function(model, arguments.chunk),
+                                              result.mesh.vertices, result.mesh.normals, arguments.chunk)
+    ply.write(out, result.mesh)
+    print(f"wrote {out}: {len(result.mesh.faces)} faces, {len(result.mesh.vertices)} vertices at threshold "
+          f"{threshold:.4g}, resolution {arguments.resolution}; {time.perf_counter() - start:.1f} s "
+          f"({result.lattice_seconds:.1f} s lattice with {result.evaluated_points} points evaluated, "
+          f"{result.marching_seconds:.1f} s marching cubes)")
 
 
 def _add_eval(commands, parent) -> None:
@@ -328,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(commands, parent)
     _add_render(commands, parent)
     _add_eval(commands, parent)
+    _add_mesh(commands, parent)
     _add_depth_eval(commands)
     _add_mesh_eval(commands)
     return parser

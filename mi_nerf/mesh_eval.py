@@ -173,6 +173,7 @@ def write_picture(path: str | Path, report: dict, samples: np.ndarray, generator
     points, distance = shown[:, :3], shown[:, 3]
     if report["up_axis"] == "y":  # matplotlib's 3-D axes are z-up: turn y-up scenes a quarter about x
         points = np.stack([points[:, 0], -points[:, 2], points[:, 1]], axis=1)
+    size = float(np.clip(0.6 * PICTURE_POINTS / len(points), 0.6, 6.0))  # fewer points, larger dots
     top = TAU_FRACTIONS[-1] * report["diagonal"]
     norm = Normalize(0.0, top)
     figure = Figure(figsize=(11, 5.4), dpi=100, layout="constrained")
@@ -183,7 +184,7 @@ def write_picture(path: str | Path, report: dict, samples: np.ndarray, generator
                     f"(tau {100 * TAU_FRACTIONS[0]:.1f}%) {f_score:.3f}", fontsize=10)
     for index, (elevation, azimuth) in enumerate(VIEWS):
         axes = figure.add_subplot(1, len(VIEWS), index + 1, projection="3d")
-        axes.scatter(*points.T, c=distance, cmap="viridis", norm=norm, s=0.6, linewidths=0)
+        axes.scatter(*points.T, c=distance, cmap="viridis", norm=norm, s=size, linewidths=0)
         axes.view_init(elev=elevation, azim=azimuth)
         axes.set_box_aspect(np.ptp(points, axis=0) + 1e-9)
         axes.set_title(f"seen from elevation {elevation:g}, azimuth {azimuth:g} degrees", fontsize=9)

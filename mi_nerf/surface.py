@@ -26,6 +26,7 @@ unit vectors and ``seen`` (N,) bool. Reading it needs neither Mitsuba nor Dr.Jit
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,14 +67,21 @@ def _shape_areas(shapes) -> np.ndarray:
     return np.asarray(areas, dtype=np.float64)
 
 
+def _shape_key(shape) -> tuple:
+    """Sort key of a shape: its id, then its bounding box (XML shapes often have no id)."""
+    box = shape.bbox()
+    return (shape.id(), *(float(value) for value in (*box.min, *box.max)))
+
+
 def sample_surface(scene, count: int, generator: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """``count`` points uniform by area over the shapes of a Mitsuba ``scene``, and their normals.
 
     Returns (points (count, 3), normals (count, 3)), float32, scene units, grouped by shape
-    (the order of ``scene.shapes()``).
+    in the order of :func:`_shape_key` (``scene.shapes()`` comes in a different order from
+    one load of a scene to the next).
     """
     mi = backend.mitsuba()
-    shapes = list(scene.shapes())
+    shapes = sorted(scene.shapes(), key=_shape_key)
     areas = _shape_areas(shapes)
     total = areas.sum()
     if not (np.isfinite(total) and total > 0):
@@ -166,11 +174,16 @@ def ground_truth(scene, count: int, camera_to_world: np.ndarray, intrinsics: cam
 
 
 def write(path: str | Path, samples: SurfaceSamples) -> None:
-    """Write ``surface.npz`` atomically (uncompressed: random floats do not compress)."""
+    """Write ``surface.npz`` atomically and byte-reproducibly: an uncompressed zip of .npy
+    files (random floats do not compress) with a fixed date, so one seed gives one file."""
+    arrays = {"points": samples.points.astype(np.float32), "normals": samples.normals.astype(np.float32),
+              "seen": samples.seen.astype(bool)}
     with files.atomic_path(path) as temporary:
-        with open(temporary, "wb") as handle:
-            np.savez(handle, points=samples.points.astype(np.float32), normals=samples.normals.astype(np.float32),
-                     seen=samples.seen.astype(bool))
+        with zipfile.ZipFile(temporary, "w") as archive:
+            for key, array in arrays.items():
+                with archive.open(zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0)), "w",
+                                  force_zip64=True) as handle:
+                    np.lib.format.write_array(handle, np.ascontiguousarray(array), allow_pickle=False)
 
 
 def read(path: str | Path) -> SurfaceSamples:

@@ -502,7 +502,7 @@ def test_generate_twice_gives_identical_files(tmp_path):
         info = json.loads((out / "dataset.json").read_text())
         info.pop("seconds_per_view_median")
         digests[-1]["dataset.json"] = info
-    assert len(digests[0]) == 1 + 3 + 4 * 2  # dataset.json, 3 transforms, 4 views x (PNG, EXR)
+    assert len(digests[0]) == 1 + 3 + 4 * 2 + 1  # dataset.json, 3 transforms, 4 views x (PNG, EXR), surface.npz
     assert digests[0] == digests[1]
 
 
