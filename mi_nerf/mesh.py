@@ -30,7 +30,7 @@ from mi_nerf import files
 from mi_nerf.errors import UserError
 
 DEFAULT_RESOLUTION = 256
-DEFAULT_CHUNK = 1 << 18  # lattice points per call of the density function
+DEFAULT_CHUNK = 1 << 16  # lattice points per call of the density function (2^16 ran 15-20% faster than 2^18)
 HALF = math.log(2.0)  # optical depth at which the transmittance is 1/2
 
 DensityFunction = Callable[[np.ndarray], np.ndarray]

@@ -47,14 +47,16 @@ def triangle_areas(mesh: Mesh) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
 
 
-def sample_mesh(mesh: Mesh, count: int, generator: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_mesh(mesh: Mesh, count: int, generator: np.random.Generator,
+                areas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``count`` points uniform by area on the mesh and their faces' unit normals.
 
     A face is drawn with probability area / total area, a point in it with barycentric
     weights (1 - sqrt(r1), sqrt(r1) (1 - r2), sqrt(r1) r2), r1, r2 uniform on [0, 1) (uniform
-    on the triangle). Returns (count, 3) float64 points and normals.
+    on the triangle). ``areas``: :func:`triangle_areas` of the mesh, if the caller has them.
+    Returns (count, 3) float64 points and normals.
     """
-    areas = triangle_areas(mesh)
+    areas = triangle_areas(mesh) if areas is None else areas
     total = areas.sum()
     if not total > 0:
         raise ValueError("the mesh has no area")
@@ -102,10 +104,12 @@ def point_metrics(predicted: np.ndarray, predicted_normals: np.ndarray, truth: n
 
 
 def _read_inputs(ply_path, dataset_path):
-    """(mesh, ground truth, diagonal, up axis) with one-line errors for every bad input."""
+    """(mesh, its face areas, ground truth, diagonal, up axis), with one-line errors for every
+    bad input."""
     dataset_path = Path(dataset_path)
     mesh = ply.read(ply_path)
-    if not len(mesh.faces) or not triangle_areas(mesh).sum() > 0:
+    areas = triangle_areas(mesh)
+    if not areas.sum() > 0:
         raise UserError(f"{ply_path}: the mesh is empty ({len(mesh.faces)} faces, no area); nothing to score")
     info = data.read_info(dataset_path) if dataset_path.is_dir() else None
     if info is None or "bounding_box" not in info:
@@ -116,7 +120,7 @@ def _read_inputs(ply_path, dataset_path):
         raise UserError(f"{dataset_path / surface.SURFACE_FILE}: no point is seen by a training camera; "
                         "completeness is undefined")
     box = np.asarray(info["bounding_box"], dtype=np.float64)
-    return mesh, truth, float(np.linalg.norm(box[1] - box[0])), info.get("up_axis", "z")
+    return mesh, areas, truth, float(np.linalg.norm(box[1] - box[0])), info.get("up_axis", "z")
 
 
 def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0) -> tuple[dict, np.ndarray]:
@@ -126,15 +130,15 @@ def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0) 
     (the JSON-ready report, the (samples, 3) mesh points with their distance to the truth
     as a 4th column, for :func:`write_picture`).
     """
-    mesh, truth, diagonal, up_axis = _read_inputs(ply_path, dataset_path)
+    mesh, areas, truth, diagonal, up_axis = _read_inputs(ply_path, dataset_path)
     count = len(truth) if samples is None else samples
-    points, normals = sample_mesh(mesh, count, np.random.default_rng(seed))
+    points, normals = sample_mesh(mesh, count, np.random.default_rng(seed), areas)
     metrics, distances = point_metrics(points, normals, truth.points.astype(np.float64),
                                        truth.normals.astype(np.float64), truth.seen, diagonal)
     report = {
         "mesh": str(ply_path), "dataset": str(dataset_path),
         "mesh_vertices": len(mesh.vertices), "mesh_faces": len(mesh.faces),
-        "mesh_area": float(triangle_areas(mesh).sum()),
+        "mesh_area": float(areas.sum()),
         "mesh_samples": count, "seed": seed,
         "ground_truth_points": len(truth), "ground_truth_seen": int(truth.seen.sum()),
         "diagonal": diagonal, "up_axis": up_axis,

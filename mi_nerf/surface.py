@@ -56,6 +56,7 @@ class SurfaceSamples:
 
 
 def _shape_areas(shapes) -> np.ndarray:
+    """(K,) float64 surface areas of the shapes, scene units squared."""
     areas = []
     for shape in shapes:
         try:

@@ -72,6 +72,14 @@ def test_shapes_and_triangles_are_chosen_in_proportion_to_their_area():
     assert stats.chisquare(area_categories(np.concatenate(equal)), EXPECTED_FRACTIONS * count).pvalue < 1e-6
 
 
+def test_two_loads_of_a_scene_give_the_same_samples():
+    """Mitsuba lists the shapes of `blocks` in a different order from one load to the next."""
+    first, second = (surface.sample_surface(generate.load_scene("blocks").scene, 2000, np.random.default_rng(8))
+                     for _ in range(2))
+    np.testing.assert_array_equal(first[0], second[0])
+    np.testing.assert_array_equal(first[1], second[1])
+
+
 def test_a_user_xml_scene_is_sampled_on_all_its_shapes():
     loaded = generate.load_scene("scenes/example_scene.xml")
     points, _ = surface.sample_surface(loaded.scene, 10_000, np.random.default_rng(4))

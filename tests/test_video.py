@@ -163,3 +163,20 @@ def test_depth_pictures_map_the_fixed_range_and_blend_over_white():
     np.testing.assert_allclose(picture[0, 1], turbo(0.5)[:3])
     np.testing.assert_allclose(picture[0, 2], 0.5 * np.array(turbo(1.0)[:3]) + 0.5)
     np.testing.assert_allclose(picture[0, 3], [1.0, 1.0, 1.0])
+
+
+@pytest.mark.benchmark
+def test_benchmark_a_120_frame_200_pixel_orbit(tmp_path):
+    """Writing the frames and encoding both videos for a constructed renderer (-m benchmark -s)."""
+    size = 200
+    rows, columns = np.mgrid[0:size, 0:size] / size
+
+    def render(pose):
+        rgb = np.stack([columns, rows, np.full_like(rows, 0.5 + 0.5 * math.sin(pose[0, 3]))], axis=-1)
+        return rgb, 2.0 + 2.0 * columns, ((rows - 0.5) ** 2 + (columns - 0.5) ** 2 < 0.16).astype(float)
+
+    poses = np.tile(np.eye(4), (120, 1, 1))
+    poses[:, 0, 3] = np.linspace(0.0, 6.0, 120)
+    result = video.write_video(tmp_path / "orbit.mp4", poses, render, (2.0, 4.0), progress=False)
+    print(f"\n120 frames at {size} px: {result.render_seconds:.2f} s rendering and writing PNGs, "
+          f"{result.encode_seconds:.2f} s encoding both videos")
