@@ -75,7 +75,7 @@ def _backend_options(suppress: bool) -> argparse.ArgumentParser:
 
 
 def _add_generate(commands, parent) -> None:
-    from mi_nerf import scenes
+    from mi_nerf import scenes, surface
 
     command = commands.add_parser(
         "generate", parents=[parent], help="render a Blender-style dataset with exact depth",
@@ -91,6 +91,9 @@ def _add_generate(commands, parent) -> None:
     command.add_argument("--seed", type=int, default=0, help="seed of the camera poses and renders (default 0)")
     command.add_argument("--up", choices=("z", "y"), default="z",
                          help="up axis of the camera hemisphere: z (built-in scenes, Blender; default) or y")
+    command.add_argument("--surface-points", type=int, default=surface.DEFAULT_POINTS, metavar="N",
+                         help="ground-truth surface points for mesh-eval, written to surface.npz "
+                              f"(default {surface.DEFAULT_POINTS}; 0 = none)")
     command.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     command.set_defaults(handler=_run_generate)
 
@@ -100,7 +103,7 @@ def _run_generate(arguments) -> None:
 
     options = generate.GenerateOptions(scene=arguments.scene, width=arguments.res[0], height=arguments.res[1],
                                        views=arguments.views, spp=arguments.spp, seed=arguments.seed,
-                                       up_axis=arguments.up)
+                                       up_axis=arguments.up, surface_points=arguments.surface_points)
     info = generate.generate(options, arguments.out, overwrite=arguments.overwrite)
     views = info["views"]
     print(f"wrote {arguments.out}: scene {info['scene']}, {views['train']}/{views['val']}/{views['test']} "
@@ -117,12 +120,18 @@ def _add_inspect(commands, parent) -> None:
 
 
 def _run_inspect(arguments) -> None:
-    from mi_nerf import data
+    from pathlib import Path
+
+    from mi_nerf import data, surface
 
     info = data.read_info(arguments.data)
     if info is not None:
         print(f"scene {info.get('scene')}: bounding box {info.get('bounding_box')}, "
               f"near {info.get('near'):.3f}, far {info.get('far'):.3f}, spp {info.get('spp')}")
+    surface_path = Path(arguments.data) / surface.SURFACE_FILE
+    if surface_path.exists():
+        samples = surface.read(surface_path)
+        print(f"surface: {len(samples)} points, {100 * samples.seen.mean():.1f}% seen by a training camera")
     for name in data.SPLITS:
         split = data.load_split(arguments.data, name)
         camera = split.intrinsics
@@ -186,7 +195,13 @@ def _add_render(commands, parent) -> None:
     command = commands.add_parser("render", parents=[parent], help="render a split with a trained model",
                                   description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = expected "
                                               "z-depth given a hit, A = accumulated opacity) for every view.")
-    _add_run_arguments(command, "output folder (default RUN/SPLIT)")
+    _add_run_arguments(command, "output folder (default RUN/SPLIT); with --path, the video FILE.mp4")
+    command.add_argument("--path", choices=("orbit", "spiral"),
+                         help="render a video along this camera path instead of the split's views: FILE.mp4, "
+                              "FILE_depth.mp4 and the frames in FILE.frames/ (an interrupted run resumes); the "
+                              "path takes the distance and elevation of the --split cameras")
+    command.add_argument("--frames", type=positive_int, default=120, help="frames of the --path video (default 120)")
+    command.add_argument("--fps", type=positive_int, default=30, help="frames per second of the video (default 30)")
     command.set_defaults(handler=_run_render)
 
 
@@ -195,12 +210,98 @@ def _run_render(arguments) -> None:
 
     from mi_nerf import checkpoint, data, evaluate, files, memory
 
+    if arguments.path is not None:
+        _run_render_path(arguments)
+        return
+
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
     for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config)):
         pass
     print(f"wrote {len(split)} views to {out}")
+
+
+def _run_render_path(arguments) -> None:
+    from pathlib import Path
+
+    import numpy as np
+
+    from mi_nerf import camera_path, checkpoint, data, field_callables, files, memory, video
+
+    if arguments.out is None or Path(arguments.out).suffix.lower() != ".mp4":
+        raise UserError("--path needs --out FILE.mp4, the video to write")
+    out = Path(arguments.out)
+    files.make_output_folder(out.parent)
+    model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    reference = data.load_split(dataset, arguments.split, with_depth=False)
+    centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
+    up_axis = (data.read_info(dataset) or {}).get("up_axis", "z")
+    poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
+    render = field_callables.render_frame_function(model, reference.intrinsics,
+                                                     arguments.chunk or memory.render_chunk(config))
+    result = video.write_video(out, poses, render, (model.near, model.far), fps=arguments.fps)
+    print(f"wrote {result.video} and {result.depth_video}: {len(poses)} frames ({result.rendered} rendered in "
+          f"{result.render_seconds:.1f} s, {result.reused} reused from {video.frames_folder(out)}), encoded in "
+          f"{result.encode_seconds:.1f} s")
+
+
+def _threshold(text: str):
+    """'auto' or a positive number."""
+    if text == "auto":
+        return text
+    try:
+        return _positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a positive density, got {text!r}") from None
+
+
+def _add_mesh(commands, parent) -> None:
+    from mi_nerf import mesh
+
+    command = commands.add_parser(
+        "mesh", parents=[parent], help="extract a coloured triangle mesh from a trained model",
+        description="Evaluate the trained density on a lattice over the scene box (skipping cells the "
+                    "occupancy grid marks empty), run marching cubes at the threshold, colour each vertex as "
+                    "seen along its normal, and write a binary PLY.")
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    command.add_argument("--out", required=True, metavar="FILE.ply", help="the mesh to write")
+    command.add_argument("--resolution", type=positive_int, default=mesh.DEFAULT_RESOLUTION,
+                         help=f"lattice points per axis (default {mesh.DEFAULT_RESOLUTION})")
+    command.add_argument("--threshold", type=_threshold, default="auto", metavar="auto|NUMBER",
+                         help="density of the surface; auto (default): the median density where training rays' "
+                              "transmittance falls to 1/2")
+    command.add_argument("--chunk", type=positive_int, default=mesh.DEFAULT_CHUNK,
+                         help=f"points per field evaluation (bounds memory; default {mesh.DEFAULT_CHUNK})")
+    command.set_defaults(handler=_run_mesh)
+
+
+def _run_mesh(arguments) -> None:
+    import time
+    from pathlib import Path
+
+    from mi_nerf import checkpoint, field_callables, files, mesh, ply
+
+    out = Path(arguments.out)
+    if out.suffix.lower() != ".ply":
+        raise UserError(f"{out}: the mesh must be a .ply file")
+    files.make_output_folder(out.parent)
+    model, _, dataset = checkpoint.load_trained_model(arguments.run)
+    start = time.perf_counter()
+    density = field_callables.density_function(model, arguments.chunk)
+    threshold = arguments.threshold
+    if threshold == "auto":
+        threshold = mesh.auto_threshold(density, field_callables.training_half_transmittance_points(
+            model, dataset, density))
+    result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, arguments.resolution,
+                               field_callables.occupied_function(model, arguments.chunk), arguments.chunk)
+    result.mesh.colours = mesh.vertex_colours(field_callables.colour_function(model, arguments.chunk),
+                                              result.mesh.vertices, result.mesh.normals, arguments.chunk)
+    ply.write(out, result.mesh)
+    print(f"wrote {out}: {len(result.mesh.faces)} faces, {len(result.mesh.vertices)} vertices at threshold "
+          f"{threshold:.4g}, resolution {arguments.resolution}; {time.perf_counter() - start:.1f} s "
+          f"({result.lattice_seconds:.1f} s lattice with {result.evaluated_points} points evaluated, "
+          f"{result.marching_seconds:.1f} s marching cubes)")
 
 
 def _add_eval(commands, parent) -> None:
@@ -277,6 +378,31 @@ def _run_depth_eval(arguments) -> None:
         print(f"wrote {arguments.json}")
 
 
+def _add_mesh_eval(commands) -> None:
+    command = commands.add_parser(
+        "mesh-eval", help="score a mesh against a dataset's ground-truth surface",
+        description="Accuracy, completeness, Chamfer-L1, precision/recall/F-score at 0.5%% and 1%% of the box "
+                    "diagonal and normal consistency of a PLY mesh against DATA/surface.npz (written by "
+                    "mi-nerf generate), on points sampled uniformly by area on the mesh.")
+    command.add_argument("mesh", metavar="FILE.ply", help="triangle mesh (PLY, e.g. from mi-nerf mesh)")
+    command.add_argument("data", metavar="DATA", help="dataset folder with dataset.json and surface.npz")
+    command.add_argument("--json", metavar="OUT", required=True, help="write the metrics to this JSON file")
+    command.add_argument("--picture", metavar="PNG", help="draw the mesh coloured by its distance to the truth")
+    command.add_argument("--samples", type=positive_int, metavar="N",
+                         help="points sampled on the mesh (default: as many as the ground truth has)")
+    command.add_argument("--seed", type=int, default=0, help="seed of the mesh samples (default 0)")
+    command.set_defaults(handler=_run_mesh_eval, uses_drjit=False)  # files only: Dr.Jit is not loaded
+
+
+def _run_mesh_eval(arguments) -> None:
+    from mi_nerf import mesh_eval
+
+    report = mesh_eval.run(arguments.mesh, arguments.data, json_path=arguments.json, picture=arguments.picture,
+                           samples=arguments.samples, seed=arguments.seed)
+    print(mesh_eval.format_summary(report))
+    print(f"wrote {arguments.json}" + (f" and {arguments.picture}" if arguments.picture else ""))
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.", parents=[_backend_options(False)])
@@ -288,7 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(commands, parent)
     _add_render(commands, parent)
     _add_eval(commands, parent)
+    _add_mesh(commands, parent)
     _add_depth_eval(commands)
+    _add_mesh_eval(commands)
     return parser
 
 

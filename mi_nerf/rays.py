@@ -35,7 +35,8 @@ class RayBatch:
     z_scale: backend.Float
     """dot(direction, camera forward): distance along the ray times z_scale is z-depth."""
     target: backend.Array3f
-    """Linear RGB the rendered colour is compared with (on white unless ``background``)."""
+    """RGB the rendered colour is compared with, in the images' own (sRGB-encoded) values as
+    NeRF trains on them; on white unless ``background``."""
     alpha: backend.Float
     """Alpha of the target pixel in [0, 1]."""
     background: backend.Array3f | None = None
@@ -53,7 +54,7 @@ class RayBatch:
         return RayBatch(*(None if value is None else dr.gather(type(value), value, index) for value in values))
 
     def with_background(self, background: np.ndarray) -> "RayBatch":
-        """The batch with its targets on per-ray backgrounds b ((R, 3) linear RGB in [0, 1])
+        """The batch with its targets on per-ray backgrounds b ((R, 3) RGB in [0, 1])
         instead of white: target_b = c a + (1 - a) b = target_white + (1 - a)(b - 1)."""
         Float, _, _, _ = backend.array_types()
         Array3f = backend.array3f_type()

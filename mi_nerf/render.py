@@ -175,7 +175,7 @@ def over_background(colour, opacity, background):
     Args:
         colour: TensorXf (3, R), composited on white (``RenderedRays.colour``).
         opacity: Float (R).
-        background: Array3f (R), linear RGB.
+        background: Array3f (R), RGB in [0, 1].
 
     Returns:
         TensorXf (3, R). Differentiable in ``colour`` and ``opacity``.
