@@ -184,17 +184,20 @@ def _run_train(arguments) -> None:
 
 
 def _add_run_arguments(command, out_help: str) -> None:
-    """The arguments of the commands that use a trained run: RUN, --split, --out, --chunk."""
+    """The arguments of the commands that use a trained run: RUN, --split, --out, --chunk, --depth."""
     command.add_argument("run", help="run folder written by mi-nerf train")
     command.add_argument("--split", default="test", choices=("train", "val", "test"))
     command.add_argument("--out", help=out_help)
-    command.add_argument("--chunk", type=positive_int, help="rays per chunk (bounds memory)")
+    command.add_argument("--chunk", type=positive_int, help="rays per chunk (default: what the memory budget allows)")
+    command.add_argument("--depth", choices=("expected", "median"), default="expected",
+                         help="depth estimator of the EXRs' Z: expected (sum w z / sum w) or median (where the "
+                              "transmittance crosses 1/2); recorded in render.json and metrics.json")
 
 
 def _add_render(commands, parent) -> None:
     command = commands.add_parser("render", parents=[parent], help="render a split with a trained model",
-                                  description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = expected "
-                                              "z-depth given a hit, A = accumulated opacity) for every view.")
+                                  description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = z-depth of the --depth "
+                                              "estimator, A = accumulated opacity) for every view, and render.json.")
     _add_run_arguments(command, "output folder (default RUN/SPLIT); with --path, the video FILE.mp4")
     command.add_argument("--path", choices=("orbit", "spiral"),
                          help="render a video along this camera path instead of the split's views: FILE.mp4, "
@@ -217,7 +220,8 @@ def _run_render(arguments) -> None:
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
-    for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config)):
+    for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config),
+                                   depth=arguments.depth):
         pass
     print(f"wrote {len(split)} views to {out}")
 
@@ -323,7 +327,8 @@ def _run_eval(arguments) -> None:
     if arguments.views:
         split = data.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
-    result = evaluate.score_split(model, split, out, arguments.chunk or memory.render_chunk(config))
+    result = evaluate.score_split(model, split, out, arguments.chunk or memory.render_chunk(config),
+                                  depth=arguments.depth)
     print(evaluate.format_summary(result))
     print(f"wrote {out / 'metrics.json'}")
 

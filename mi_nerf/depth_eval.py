@@ -24,7 +24,8 @@ import numpy as np
 
 from mi_nerf import files, plots
 from mi_nerf.errors import UserError
-from mi_nerf.metrics import (COUNT_KEYS, METRIC_KEYS, Sums, check_mask_mode, relative_error_map, view_sums)
+from mi_nerf.metrics import (COUNT_KEYS, METRIC_KEYS, OPACITY_KEYS, Sums, check_mask_mode, relative_error_map,
+                             view_sums)
 
 CHANNELS = ("Z", "A")
 FILE_PATTERN = re.compile(r"r_(\d+)_depth\.exr")
@@ -138,16 +139,21 @@ def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt")
     scored = [view for view in views if view["valid_pixels"] > 0]
     mean = {key: float(np.mean([view[key] for view in scored])) if scored else math.nan for key in METRIC_KEYS}
     mean["mask_iou"] = float(np.mean([view["mask_iou"] for view in views]))
+    for key in OPACITY_KEYS:  # over the views that have such pixels
+        values = [view[key] for view in views if math.isfinite(view[key])]
+        mean[key] = float(np.mean(values)) if values else math.nan
     mean.update({key: int(sum(view[key] for view in views)) for key in COUNT_KEYS})
     mean.update(views=len(views), views_scored=len(scored))
     pooled = total.metrics()
     report = {
         "prediction": str(prediction), "ground_truth": str(ground_truth), "mask": mask,
         "mean": mean,
-        "pooled": {key: pooled[key] for key in (*METRIC_KEYS, "mask_iou")},
+        "pooled": {key: pooled[key] for key in (*METRIC_KEYS, "mask_iou", *OPACITY_KEYS)},
         "empty_views": empty,
         "notes": ("mean: mean over views of the per-view metrics, leaving out the views without valid "
-                  "pixels (empty_views); mask_iou over all views; counts are totals. pooled: all valid "
+                  "pixels (empty_views); mask_iou over all views; opacity_in_mask (mean predicted A on the "
+                  "ground-truth mask) and opacity_outside (off it) over the views that have such pixels; "
+                  "counts are totals. pooled: all valid "
                   "pixels of all views as one set. Invalid pixels (NaN, inf or <= 0 depth in the mask) "
                   "are counted and excluded, never averaged."),
         "views": views,
@@ -159,7 +165,8 @@ def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt")
 
 _COLUMNS = (("AbsRel", "abs_rel", "{:.4f}"), ("SqRel", "sq_rel", "{:.4f}"), ("RMSE", "rmse", "{:.4f}"),
             ("RMSElog", "rmse_log", "{:.4f}"), ("MAE", "mae", "{:.4f}"), ("d<1.01", "delta_1.01", "{:.3f}"),
-            ("d<1.05", "delta_1.05", "{:.3f}"), ("d<1.25", "delta_1.25", "{:.3f}"), ("IoU", "mask_iou", "{:.3f}"))
+            ("d<1.05", "delta_1.05", "{:.3f}"), ("d<1.25", "delta_1.25", "{:.3f}"), ("IoU", "mask_iou", "{:.3f}"),
+            ("A mask", "opacity_in_mask", "{:.3f}"), ("A off", "opacity_outside", "{:.3f}"))
 
 
 def _row(name: str, width: int, values: dict, counts: bool = True) -> str:

@@ -21,6 +21,9 @@ true z-depth:
   and delta_t = fraction of pixels with max(p / g, g / p) < t for t = 1.01, 1.05, 1.25.
 - ``mask_iou`` = |P and G| / |P or G| over all pixels, with P = predicted ``A`` > 0.5 and
   G = ground-truth ``A`` > 0.5 (1 when both are empty: they agree).
+- Translucency: ``opacity_in_mask`` = mean predicted ``A`` over G (1 for an opaque
+  surface; a fog that fills the silhouette reads lower), ``opacity_outside`` = mean
+  predicted ``A`` off G (floaters); NaN without such pixels. A non-finite ``A`` counts as 0.
 - A view without valid pixels (empty mask, or every mask pixel invalid) gets NaN depth
   metrics.
 
@@ -62,6 +65,7 @@ def ssim(prediction: np.ndarray, target: np.ndarray) -> float:
 DELTA_THRESHOLDS = (1.01, 1.05, 1.25)
 DELTA_KEYS = tuple(f"delta_{threshold}" for threshold in DELTA_THRESHOLDS)
 METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "mae", *DELTA_KEYS)
+OPACITY_KEYS = ("opacity_in_mask", "opacity_outside")
 COUNT_KEYS = ("mask_pixels", "valid_pixels", "invalid_prediction", "invalid_ground_truth", "invalid_alpha")
 MASK_MODES = ("gt", "both")
 
@@ -83,6 +87,10 @@ class Sums:
     invalid_prediction: int = 0
     invalid_ground_truth: int = 0
     invalid_alpha: int = 0
+    opacity_inside: float = 0.0
+    hit_pixels: int = 0
+    opacity_outside: float = 0.0
+    miss_pixels: int = 0
 
     def __add__(self, other: Sums) -> Sums:
         values = {}
@@ -102,6 +110,8 @@ class Sums:
                       "rmse_log": math.sqrt(self.squared_log / n), "mae": self.absolute / n}
             result.update({key: count / n for key, count in zip(DELTA_KEYS, self.deltas)})
         result["mask_iou"] = self.intersection / self.union if self.union else 1.0
+        result["opacity_in_mask"] = self.opacity_inside / self.hit_pixels if self.hit_pixels else math.nan
+        result["opacity_outside"] = self.opacity_outside / self.miss_pixels if self.miss_pixels else math.nan
         result.update(mask_pixels=self.mask_pixels, valid_pixels=n, invalid_prediction=self.invalid_prediction,
                       invalid_ground_truth=self.invalid_ground_truth, invalid_alpha=self.invalid_alpha)
         return result
@@ -152,6 +162,7 @@ def view_sums(pred_z, pred_a, gt_z, gt_a, mask: str = "gt") -> Sums:
     p, g = pred_z[masks.valid], gt_z[masks.valid]
     error = p - g
     ratio = np.maximum(p / g, g / p)
+    opacity = np.where(np.isfinite(pred_a), pred_a, 0.0)
     return Sums(valid=int(p.size), abs_rel=float(np.sum(np.abs(error) / g)), sq_rel=float(np.sum(error**2 / g)),
                 squared=float(np.sum(error**2)), squared_log=float(np.sum((np.log(p) - np.log(g)) ** 2)),
                 absolute=float(np.sum(np.abs(error))),
@@ -159,7 +170,9 @@ def view_sums(pred_z, pred_a, gt_z, gt_a, mask: str = "gt") -> Sums:
                 intersection=int((masks.predicted_hit & masks.true_hit).sum()),
                 union=int((masks.predicted_hit | masks.true_hit).sum()),
                 mask_pixels=int(masks.region.sum()), invalid_prediction=masks.invalid_prediction,
-                invalid_ground_truth=masks.invalid_ground_truth, invalid_alpha=masks.invalid_alpha)
+                invalid_ground_truth=masks.invalid_ground_truth, invalid_alpha=masks.invalid_alpha,
+                opacity_inside=float(opacity[masks.true_hit].sum()), hit_pixels=int(masks.true_hit.sum()),
+                opacity_outside=float(opacity[~masks.true_hit].sum()), miss_pixels=int((~masks.true_hit).sum()))
 
 
 def view_metrics(pred_z, pred_a, gt_z, gt_a, mask: str = "gt") -> dict:

@@ -8,7 +8,8 @@ import pytest
 
 from mi_nerf import cli, depth_eval, files, metrics
 
-METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou"]
+METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou",
+           "opacity_in_mask", "opacity_outside"]
 COUNTS = ["mask_pixels", "valid_pixels", "invalid_prediction", "invalid_ground_truth", "invalid_alpha"]
 
 
@@ -78,7 +79,7 @@ def test_invalid_predictions_are_counted_and_excluded():
     # everything invalid: NaN metrics, still counted
     result = metrics.view_metrics(np.full((2, 3), np.nan), a, g, a)
     assert result["valid_pixels"] == 0 and result["invalid_prediction"] == 6
-    assert all(math.isnan(result[key]) for key in METRICS[:-1])
+    assert all(math.isnan(result[key]) for key in METRICS[:8])
 
 
 def test_invalid_ground_truth_is_counted_and_excluded():
@@ -103,6 +104,17 @@ def test_mask_iou_of_half_overlap():
     result = metrics.view_metrics(g, predicted_hit, g, true_hit)
     assert result["mask_iou"] == pytest.approx(4 / 12)
     assert metrics.view_metrics(g, np.zeros((4, 4)), g, np.zeros((4, 4)))["mask_iou"] == 1.0
+
+
+def test_opacity_in_and_outside_the_mask_by_hand():
+    g = np.full((2, 4), 2.0)
+    true_hit = np.array([[1, 1, 0, 0], [1, 1, 0, 0]], dtype=float)
+    opacity = np.array([[1.0, 0.5, 0.1, 0.0], [0.9, np.nan, 0.3, 0.2]])  # NaN counts as 0
+    result = metrics.view_metrics(g, opacity, g, true_hit)
+    assert result["opacity_in_mask"] == pytest.approx((1.0 + 0.5 + 0.9 + 0.0) / 4)
+    assert result["opacity_outside"] == pytest.approx((0.1 + 0.0 + 0.3 + 0.2) / 4)
+    empty = metrics.view_metrics(g, opacity, g, np.zeros((2, 4)))
+    assert math.isnan(empty["opacity_in_mask"]) and empty["opacity_outside"] == pytest.approx(3.0 / 8)
 
 
 def test_mask_both_differs_from_gt(tmp_path, capsys):

@@ -57,7 +57,24 @@ def test_eval_scores_the_test_split_above_a_bound(trained_run, capsys):
 def test_render_writes_every_view(trained_run, tmp_path):
     out = tmp_path / "val"
     assert cli.main(["render", str(trained_run), "--split", "val", "--out", str(out), "--chunk", "300"]) == 0
-    assert sorted(path.name for path in out.iterdir()) == ["r_0.png", "r_0_depth.exr", "r_1.png", "r_1_depth.exr"]
+    assert sorted(path.name for path in out.iterdir()) == ["r_0.png", "r_0_depth.exr", "r_1.png", "r_1_depth.exr",
+                                                           "render.json"]
+    assert json.loads((out / "render.json").read_text())["depth"] == "expected"
+
+
+def test_median_depth_is_the_surface_where_the_expected_depth_is_not(trained_run, tmp_path):
+    # Both estimators through eval; the choice is recorded, and on this briefly trained
+    # sphere the median (where transmittance crosses 1/2) is no worse than the mean.
+    scores = {}
+    for depth in ("expected", "median"):
+        out = tmp_path / depth
+        assert cli.main(["eval", str(trained_run), "--split", "test", "--out", str(out), "--depth", depth]) == 0
+        result = json.loads((out / "metrics.json").read_text())
+        assert result["depth"] == depth and json.loads((out / "render.json").read_text())["depth"] == depth
+        scores[depth] = result["mean"]
+    assert scores["median"]["psnr"] == scores["expected"]["psnr"]  # colour does not depend on the estimator
+    assert scores["median"]["abs_rel"] <= scores["expected"]["abs_rel"] * 1.05
+    assert 0.5 < scores["median"]["opacity_in_mask"] <= 1.0
 
 
 def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
@@ -135,3 +152,33 @@ def test_step_schedule_values():
     assert config.learning_rate_at(settings, 999) == pytest.approx(5e-4)
     assert config.learning_rate_at(settings, 1000) == pytest.approx(4.5e-4)
     assert config.learning_rate_at(settings, 2500) == pytest.approx(5e-4 * 0.81)
+
+
+def test_a_dataset_without_val_views_trains_and_says_so_once(dataset_without_val, tmp_path, capsys):
+    assert cli.main(["train", str(dataset_without_val), "--out", str(tmp_path / "run"), "--preset", "tiny",
+                     "--iters", "4", "--set", "logging.validate_every=2"]) == 0
+    error = capsys.readouterr().err
+    assert error.count("warning: no validation") == 1 and "transforms_val.json" in error
+
+
+@pytest.fixture
+def dataset_without_val(training_dataset, tmp_path):
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(training_dataset, copy)
+    (copy / "transforms_val.json").unlink()
+    return copy
+
+
+def test_threads_are_set_through_drjit_before_or_after_the_command(training_dataset):
+    import drjit as dr
+
+    threads = dr.thread_count()
+    try:
+        assert cli.main(["--threads", "1", "inspect", str(training_dataset)]) == 0
+        assert dr.thread_count() == 1
+        assert cli.main(["inspect", str(training_dataset), "--threads", "2"]) == 0
+        assert dr.thread_count() == 2
+    finally:
+        dr.set_thread_count(threads)
