@@ -31,14 +31,6 @@ from mi_nerf.rays import composite_on_white
 DEPTH_ERROR_SCALE = 0.1  # relative depth error shown at full colour
 
 
-def ensure_dataset(scene: str, resolution: int, root: Path) -> Path:
-    """The dataset of a built-in scene at ``resolution`` px, generated when missing."""
-    path = root / f"{scene}{resolution}"
-    if not (path / "dataset.json").exists():
-        generate.generate(generate.GenerateOptions(scene, resolution, resolution), path)
-    return path
-
-
 def validation_curve(run: Path) -> tuple[list[int], list[float]]:
     """(steps, val PSNR) logged by a run."""
     points = [(record["step"], record["val_psnr"]) for record in train.read_metrics(run) if "val_psnr" in record]
@@ -109,7 +101,7 @@ def run(out: Path, scenes: list[str], resolution: int, scale: str, views: int, v
     extra = [f"logging.validate_every={validate_every}", "logging.validation_views=1", *overrides]
     results, sections = {}, []
     for scene in scenes:
-        dataset = ensure_dataset(scene, resolution, data_root)
+        dataset = generate.ensure(scene, resolution, data_root)
         runs = out / "runs" / scene
         ablations = pipeline.run_ablations(dataset, runs, scale, extra, views)
         stages = pipeline.run(dataset, runs, scale, extra, views)

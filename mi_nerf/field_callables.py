@@ -104,5 +104,5 @@ def training_half_transmittance_points(model, dataset: str | Path, density, rays
     batch = table.gather(chosen.astype(np.uint32))
     t_start, t_end, _ = sampling.clip_to_box(batch.origins, batch.directions, model.box_min, model.box_max,
                                              model.near, model.far)
-    return mesh.half_transmittance_points(density, table.origins[chosen], table.directions[chosen],
-                                          t_start.numpy(), t_end.numpy(), samples)
+    origins, directions, _ = table.rays(chosen)
+    return mesh.half_transmittance_points(density, origins, directions, t_start.numpy(), t_end.numpy(), samples)

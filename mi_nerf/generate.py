@@ -272,3 +272,11 @@ def _dataset_info(options, loaded, near, far, distance, seconds) -> dict:
         "backend": backend.active(),
         "seconds_per_view_median": float(np.median(seconds)) if seconds else None,
     }
+
+
+def ensure(scene: str, resolution: int, root: str | Path, views=(100, 100, 200), spp: int = 64) -> Path:
+    """The dataset ``root/<scene><resolution>`` of a built-in scene, generated when missing."""
+    path = Path(root) / f"{scene}{resolution}"
+    if not (path / "dataset.json").exists():
+        generate(GenerateOptions(scene, resolution, resolution, tuple(views), spp=spp), path)
+    return path

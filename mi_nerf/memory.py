@@ -21,9 +21,9 @@ but keeps several evaluated layer outputs of both passes alive: about FORWARD_FA
 fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a margin; culled
 samples (occupancy grid, box clipping) only make the true peak smaller.
 
-The fixed part is the training data in memory: the images (16 bytes a pixel) and the ray
-table on the host and on the device (mi_nerf.rays), plus the hash table with its gradient
-and Adam moments.
+The fixed part is the training data in memory: the images (16 bytes a pixel; mi_nerf.rays
+computes the rays of a batch on demand), plus the hash table with its gradient and Adam
+moments.
 """
 
 from __future__ import annotations
@@ -83,8 +83,9 @@ def render_bytes_per_ray(config: TrainConfig) -> float:
 
 def data_bytes(pixels: int) -> float:
     """Bytes the training data of ``pixels`` pixels holds in memory: the float32 RGBA images
-    and the ray table (origins, directions, z-scale, target, alpha) on host and device."""
-    return pixels * (4 * BYTES_PER_FLOAT + 2 * 11 * BYTES_PER_FLOAT)
+    (the ray table computes rays on demand, mi_nerf.rays) and, for foreground-weighted
+    sampling, a 4-byte index a pixel."""
+    return pixels * (4 + 1) * BYTES_PER_FLOAT
 
 
 def parameter_bytes(config: TrainConfig) -> float:

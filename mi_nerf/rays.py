@@ -1,10 +1,14 @@
 """All pixel-centre rays of a split, and the random batches drawn from them for training.
 
-A :class:`RayTable` holds, for every pixel of every image of a split (P = views x H x W),
-the ray origin and unit direction, the factor that turns distance along the ray into
-z-depth, the target colour composited on white and the alpha. Batches are drawn on the
-host with an explicit ``numpy.random.Generator`` (its state goes into checkpoints, so a
-resumed run draws the same pixels) and gathered on the device.
+A :class:`RayTable` stands for every pixel of every image of a split (P = views x H x W,
+flattened view-major then row-major) but stores only the split's cameras and its RGBA
+images (16 bytes a pixel, shared with the split, no copy): the rays of a batch (origin,
+unit direction, the factor that turns distance along the ray into z-depth) and their
+targets (colour on white, alpha) are computed on the host for just the indices asked for,
+with the same pinhole as :func:`mi_nerf.cameras.pixel_rays`, and uploaded. So 100 views of
+800 x 800 px cost their images' 1 GB, not the 6 GB a table of every ray's values on host
+and device would. Batches are drawn with an explicit ``numpy.random.Generator``
+(mi_nerf.randomness).
 
 Foreground-weighted sampling (the reference's data augmentation): with weight k, every
 pixel with alpha > 0 is k times as likely to be drawn as a background pixel. A batch
@@ -70,61 +74,79 @@ def composite_on_white(images: np.ndarray) -> np.ndarray:
 
 
 class RayTable:
-    """Every pixel-centre ray of a split, flattened view-major then row-major (P rays).
-
-    origins, directions: (P, 3) float32; z_scale, alpha: (P,); target: (P, 3) RGB on white.
-    """
+    """Every pixel-centre ray of a split (P rays), computed on demand (module docstring)."""
 
     def __init__(self, split: Split):
-        origins, directions, z_scales = [], [], []
-        for matrix in split.camera_to_world:
-            origin, direction, z_scale = cameras.pixel_rays(matrix, split.intrinsics)
-            origins.append(origin.reshape(-1, 3))
-            directions.append(direction.reshape(-1, 3))
-            z_scales.append(z_scale.reshape(-1))
-        self.origins = np.concatenate(origins).astype(np.float32)
-        self.directions = np.concatenate(directions).astype(np.float32)
-        self.z_scale = np.concatenate(z_scales).astype(np.float32)
-        self.target = composite_on_white(split.images).reshape(-1, 3).astype(np.float32)
-        self.alpha = split.images[..., 3].reshape(-1).astype(np.float32)
-        self.foreground = np.flatnonzero(self.alpha > 0)
-        self.background = np.flatnonzero(self.alpha <= 0)
-        self._device = None
+        self.camera_to_world = np.asarray(split.camera_to_world, dtype=np.float64)
+        self.intrinsics = split.intrinsics
+        self.pixels_per_view = split.intrinsics.width * split.intrinsics.height
+        self.rgba = split.images.reshape(-1, 4)  # a view of the split's images
+        self._groups: tuple[np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
-        return len(self.z_scale)
+        return len(self.rgba)
+
+    @property
+    def alpha(self) -> np.ndarray:
+        """(P,) alpha of every pixel (a view)."""
+        return self.rgba[:, 3]
+
+    def _foreground_and_background(self) -> tuple[np.ndarray, np.ndarray]:
+        """uint32 indices of the pixels with alpha > 0 and of the others (built on first use)."""
+        if self._groups is None:
+            hit = self.alpha > 0
+            self._groups = (np.flatnonzero(hit).astype(np.uint32), np.flatnonzero(~hit).astype(np.uint32))
+        return self._groups
 
     def draw(self, count: int, generator: np.random.Generator, foreground_weight: float = 1.0) -> np.ndarray:
         """``count`` pixel indices (uint32), foreground pixels ``foreground_weight`` times as likely."""
-        if foreground_weight == 1.0 or len(self.foreground) == 0 or len(self.background) == 0:
+        if foreground_weight == 1.0:
             return generator.integers(0, len(self), count).astype(np.uint32)
-        weighted = foreground_weight * len(self.foreground)
-        from_foreground = generator.random(count) < weighted / (weighted + len(self.background))
-        foreground = self.foreground[generator.integers(0, len(self.foreground), count)]
-        background = self.background[generator.integers(0, len(self.background), count)]
-        return np.where(from_foreground, foreground, background).astype(np.uint32)
+        foreground, background = self._foreground_and_background()
+        if len(foreground) == 0 or len(background) == 0:
+            return generator.integers(0, len(self), count).astype(np.uint32)
+        weighted = foreground_weight * len(foreground)
+        from_foreground = generator.random(count) < weighted / (weighted + len(background))
+        chosen_foreground = foreground[generator.integers(0, len(foreground), count)]
+        chosen_background = background[generator.integers(0, len(background), count)]
+        return np.where(from_foreground, chosen_foreground, chosen_background).astype(np.uint32)
 
-    def _on_device(self):
-        if self._device is None:
-            Float, _, _, _ = backend.array_types()
-            Array3f = backend.array3f_type()
-            self._device = RayBatch(Array3f(*(Float(column) for column in self.origins.T)),
-                                    Array3f(*(Float(column) for column in self.directions.T)),
-                                    Float(self.z_scale), Array3f(*(Float(column) for column in self.target.T)),
-                                    Float(self.alpha))
-        return self._device
+    def rays(self, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(origins (R, 3), unit directions (R, 3), z_scale (R,)) float32 of the pixels ``indices``:
+        through pixel centres, direction = R (x, y, -1) / |.| with x = (column + 1/2 - cx) / fx,
+        y = -(row + 1/2 - cy) / fy; z_scale = 1 / |(x, y, -1)| = dot(direction, forward)."""
+        intrinsics = self.intrinsics
+        indices = np.asarray(indices, dtype=np.int64)
+        view, pixel = np.divmod(indices, self.pixels_per_view)
+        row, column = np.divmod(pixel, intrinsics.width)
+        local = np.stack([(column + 0.5 - intrinsics.cx) / intrinsics.fx, -(row + 0.5 - intrinsics.cy) / intrinsics.fy,
+                          -np.ones(len(indices))], axis=-1)
+        length = np.linalg.norm(local, axis=-1)
+        matrices = self.camera_to_world[view]
+        directions = np.einsum("rij,rj->ri", matrices[:, :3, :3], local / length[:, None])
+        directions /= np.linalg.norm(directions, axis=-1, keepdims=True)
+        return (matrices[:, :3, 3].astype(np.float32), directions.astype(np.float32),
+                (1.0 / length).astype(np.float32))
+
+    def targets(self, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(RGB on white (R, 3), alpha (R,)) float32 of the pixels ``indices``."""
+        rgba = self.rgba[np.asarray(indices, dtype=np.int64)]
+        return composite_on_white(rgba).astype(np.float32), rgba[:, 3].astype(np.float32)
 
     def gather(self, indices: np.ndarray) -> RayBatch:
-        """The rays at ``indices`` (uint32 array of length R), as device arrays."""
-        _, UInt32, _, _ = backend.array_types()
-        index = UInt32(np.ascontiguousarray(indices, dtype=np.uint32))
-        table = self._on_device()
+        """The rays at ``indices`` (an integer array of length R), as device arrays."""
+        Float, _, _, _ = backend.array_types()
         Array3f = backend.array3f_type()
-        return RayBatch(*(dr.gather(Array3f if isinstance(field, Array3f) else type(field), field, index)
-                          for field in (table.origins, table.directions, table.z_scale, table.target, table.alpha)))
+        origins, directions, z_scale = self.rays(indices)
+        target, alpha = self.targets(indices)
+
+        def vectors(values):
+            return Array3f(*(Float(np.ascontiguousarray(column)) for column in values.T))
+
+        return RayBatch(vectors(origins), vectors(directions), Float(z_scale), vectors(target), Float(alpha))
 
     def target_image(self, view_index: int, intrinsics: cameras.Intrinsics) -> np.ndarray:
         """The (H, W, 3) target colour (on white) of image ``view_index``."""
-        pixels = intrinsics.height * intrinsics.width
-        return self.target[view_index * pixels:(view_index + 1) * pixels].reshape(intrinsics.height,
-                                                                                   intrinsics.width, 3)
+        first = view_index * self.pixels_per_view
+        rgba = self.rgba[first:first + self.pixels_per_view]
+        return composite_on_white(rgba).reshape(intrinsics.height, intrinsics.width, 3)

@@ -103,3 +103,32 @@ def test_camera_poses_lie_on_the_upper_hemisphere_and_look_at_the_centre(up_axis
     heights = (poses[:, :3, 3] - centre) @ up / 4.0
     assert abs(heights.mean() - 0.5 * (1 + math.sin(math.radians(5)))) < 0.06
     np.testing.assert_allclose((orbit[:, :3, 3] - centre) @ up / 4.0, 0.5, atol=1e-9)
+
+
+def test_the_ray_table_computes_the_pinhole_rays_of_any_pixel():
+    # The table stores no rays: those of a batch are computed on demand and must equal
+    # cameras.pixel_rays on every view, on a non-square image with an off-centre principal point.
+    from mi_nerf.data import Split
+    from mi_nerf.rays import RayTable
+
+    generator = np.random.default_rng(3)
+    intrinsics = cameras.Intrinsics(24, 16, 30.0, 31.0, 11.5, 8.5)
+    matrices = np.stack([cameras.look_at(generator.normal(size=3) * 4, [0, 0, 0], [0, 0, 1]) for _ in range(3)])
+    images = generator.random((3, 16, 24, 4)).astype(np.float32)
+    table = RayTable(Split("test", images, matrices, intrinsics, ["a", "b", "c"]))
+    assert len(table) == 3 * 16 * 24
+    indices = generator.integers(0, len(table), 200)
+    origins, directions, z_scale = table.rays(indices)
+    expected = [cameras.pixel_rays(matrix, intrinsics) for matrix in matrices]
+    view, pixel = np.divmod(indices, 16 * 24)
+    row, column = np.divmod(pixel, 24)
+    for got, position in ((origins, 0), (directions, 1)):
+        reference = np.stack([expected[v][position][r, c] for v, r, c in zip(view, row, column)])
+        np.testing.assert_allclose(got, reference, atol=2e-6)
+    np.testing.assert_allclose(z_scale, [expected[v][2][r, c] for v, r, c in zip(view, row, column)], atol=1e-6)
+    target, alpha = table.targets(indices)
+    rgba = images.reshape(-1, 4)[indices]
+    np.testing.assert_allclose(target, rgba[:, :3] * rgba[:, 3:] + 1 - rgba[:, 3:], atol=1e-6)
+    np.testing.assert_array_equal(alpha, rgba[:, 3])
+    pixel = images[2, 5, 7]
+    np.testing.assert_allclose(table.target_image(2, intrinsics)[5, 7], pixel[:3] * pixel[3] + 1 - pixel[3], atol=1e-6)

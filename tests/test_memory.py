@@ -81,7 +81,7 @@ def test_plan_refuses_what_cannot_fit():
     with pytest.raises(UserError, match="more than the memory budget of 0.0 GB"):
         memory.plan_for(config.resolve("cpu", None, ["optimisation.memory_budget_gb=0.001"]), 100, 24e9)
     with pytest.raises(UserError, match="this machine has 24.0 GB; train on fewer or smaller images"):
-        memory.plan_for(config.resolve("fast"), pixels=800 * 800 * 400, machine_bytes=24e9)
+        memory.plan_for(config.resolve("fast"), pixels=800 * 800 * 2000, machine_bytes=24e9)
     auto = config.resolve("fast")
     assert memory.budget(auto) == pytest.approx(0.5 * memory.physical_memory())
 

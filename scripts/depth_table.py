@@ -1,0 +1,56 @@
+"""The depth table: built-in scenes, presets, PSNR against depth accuracy and opacity.
+
+    .venv/bin/python scripts/depth_table.py --out REPORT_DIR [--scenes sphere,blocks,...] [--presets fast,cpu]
+        [--res 100] [--views 100,2,8] [--spp 64] [--data-root data] [--set group.key=value ...]
+        [--existing RUNS_DIR] [--threads N]
+
+Trains every (scene, preset) in REPORT_DIR/<scene>-<preset> (resumed or skipped when done),
+scores all test views with the expected and the median depth, and writes REPORT_DIR/table.md
+(one table per estimator) and table.json. ``--existing`` scores run folders trained
+elsewhere (RUNS_DIR/<scene>-<preset>, e.g. by an earlier mi_nerf) instead of training.
+What is in a row: mi_nerf/depth_report.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--scenes", default="sphere,blocks,plant,glossy,glass,wires,checker")
+    parser.add_argument("--presets", default="fast,cpu")
+    parser.add_argument("--res", type=int, default=100)
+    parser.add_argument("--views", default="100,2,8")
+    parser.add_argument("--spp", type=int, default=64)
+    parser.add_argument("--data-root", default="data")
+    parser.add_argument("--set", action="append", default=[], help="config override for every run")
+    parser.add_argument("--existing", help="score the run folders in this folder instead of training")
+    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
+    arguments = parser.parse_args()
+
+    from mi_nerf import backend
+
+    backend.use(arguments.backend, arguments.threads)
+    from mi_nerf import depth_report, files
+
+    out = Path(arguments.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = depth_report.run(arguments.scenes.split(","), arguments.presets.split(","), out, Path(arguments.data_root),
+                            arguments.res, [int(value) for value in arguments.views.split(",")], arguments.spp,
+                            arguments.set, Path(arguments.existing) if arguments.existing else None,
+                            log=lambda entry: print(json.dumps(entry), flush=True))
+    command = " ".join(["scripts/depth_table.py", *sys.argv[1:]])
+    tables = "\n\n".join(f"{depth} depth:\n\n{depth_report.markdown(rows, depth)}" for depth in ("expected", "median"))
+    files.write_text(out / "table.md", f"Command: `{command}`\n\n{tables}\n")
+    files.write_json(out / "table.json", {"command": command, "rows": rows})
+    print(tables)
+
+
+if __name__ == "__main__":
+    main()
