@@ -43,6 +43,13 @@ class Intrinsics:
         """Horizontal field of view in radians."""
         return 2.0 * math.atan(0.5 * self.width / self.fx)
 
+    def downscaled(self, factor: int) -> "Intrinsics":
+        """The intrinsics of images whose ``factor`` x ``factor`` pixel blocks became one pixel
+        (the right and bottom remainders cropped): sizes floor(W / factor), focal lengths and
+        principal point divided by ``factor`` (pixel-centre rays go through block centres)."""
+        return Intrinsics(self.width // factor, self.height // factor, self.fx / factor, self.fy / factor,
+                          self.cx / factor, self.cy / factor)
+
     def is_centred_square(self, tolerance: float = 1e-6) -> bool:
         """Whether Mitsuba's perspective sensor (square pixels, centred) can represent these."""
         return (

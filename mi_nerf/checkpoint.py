@@ -158,14 +158,25 @@ def open_run(run: str | Path) -> tuple[TrainConfig, Path]:
     if stored is None or not (run / CHECKPOINT).exists():
         raise UserError(f"{run}: not a training run (needs {CONFIG} and {CHECKPOINT}); train one with mi-nerf train")
     dataset = stored.pop("dataset", None)
+    stored.pop("downscale", None)
     if not isinstance(dataset, str):
         raise UserError(f"{run / CONFIG}: no 'dataset' path; is this a run folder written by mi-nerf train?")
     return configuration.from_dict(stored, str(run / CONFIG)), Path(dataset)
 
 
-def write_config(run: Path, config: TrainConfig, dataset: Path) -> None:
-    """Write the run's config.json (the dataset path first, then the nested config)."""
-    files.write_json(run / CONFIG, {"dataset": str(Path(dataset).resolve()), **configuration.as_dict(config)})
+def trained_downscale(run: str | Path) -> int:
+    """The downscale factor the run's images were trained at (1 for runs that do not say)."""
+    value = files.read_json(Path(run) / CONFIG).get("downscale", 1)
+    if not isinstance(value, int) or value < 1:
+        raise UserError(f"{Path(run) / CONFIG}: downscale must be a positive integer, got {value!r}")
+    return value
+
+
+def write_config(run: Path, config: TrainConfig, dataset: Path, downscale: int = 1) -> None:
+    """Write the run's config.json: the dataset path and the downscale factor its images were
+    trained at, then the nested config."""
+    files.write_json(run / CONFIG, {"dataset": str(Path(dataset).resolve()), "downscale": downscale,
+                                    **configuration.as_dict(config)})
 
 
 def load_trained_model(run: str | Path) -> tuple[NeRFModel, TrainConfig, Path]:

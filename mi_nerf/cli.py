@@ -158,6 +158,9 @@ def _add_train(commands, parent) -> None:
                          help="override one config key, e.g. sampling.rays_per_step=512 (repeatable; applied last)")
     command.add_argument("--iters", type=positive_int, help="shorthand for --set optimisation.iterations=N")
     command.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    command.add_argument("--downscale", type=positive_int, metavar="N",
+                         help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "
+                              "run keeps its own)")
     command.set_defaults(handler=_run_train)
 
 
@@ -169,16 +172,19 @@ def _run_train(arguments) -> None:
 
     out = Path(arguments.out)
     overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
+    downscale = arguments.downscale or 1
     if arguments.resume:
         stored, _ = checkpoint.open_run(out)
-        if arguments.preset or arguments.config:
-            raise UserError("--resume continues the stored configuration; drop --preset and --config")
+        if arguments.preset or arguments.config or arguments.downscale:
+            raise UserError("--resume continues the stored configuration; drop --preset, --config and --downscale")
         config = configuration.resolve(None, None, overrides, base=stored)
+        downscale = checkpoint.trained_downscale(out)
     else:
         if (out / checkpoint.CHECKPOINT).exists():
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
         config = configuration.resolve(arguments.preset or configuration.DEFAULT_PRESET, arguments.config, overrides)
-    run, last = train.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print)
+    run, last = train.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
+                                      downscale=downscale)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
@@ -192,6 +198,8 @@ def _add_run_arguments(command, out_help: str) -> None:
     command.add_argument("--depth", choices=("expected", "median"), default="expected",
                          help="depth estimator of the EXRs' Z: expected (sum w z / sum w) or median (where the "
                               "transmittance crosses 1/2); recorded in render.json and metrics.json")
+    command.add_argument("--downscale", type=positive_int, metavar="N",
+                         help="render (and score) at 1/N of the dataset's resolution (default: the run's own)")
 
 
 def _add_render(commands, parent) -> None:
@@ -218,7 +226,8 @@ def _run_render(arguments) -> None:
         return
 
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
-    split = data.load_split(dataset, arguments.split, with_depth=False)
+    downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
+    split = data.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
     for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config),
                                    depth=arguments.depth):
@@ -238,7 +247,8 @@ def _run_render_path(arguments) -> None:
     out = Path(arguments.out)
     files.make_output_folder(out.parent)
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
-    reference = data.load_split(dataset, arguments.split, with_depth=False)
+    reference = data.load_split(dataset, arguments.split, with_depth=False,
+                                downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
     up_axis = (data.read_info(dataset) or {}).get("up_axis", "z")
     poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
@@ -323,7 +333,8 @@ def _run_eval(arguments) -> None:
     from mi_nerf import checkpoint, data, evaluate, files, memory
 
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
-    split = data.load_split(dataset, arguments.split)
+    split = data.load_split(dataset, arguments.split,
+                            downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
     if arguments.views:
         split = data.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)

@@ -163,15 +163,20 @@ class SamplingConfig:
     grid_decay: float = 0.95
     """Decay of each cell's running maximum density at every refresh."""
     termination_threshold: float = 0.0
-    """Transmittance below which a ray counts as opaque: fine samples behind the point where
-    the coarse pass reaches it are not evaluated (0 = off)."""
+    """Transmittance below which a ray counts as opaque and stops (0 = off): a coarse + fine
+    model skips the fine samples behind the point where the coarse pass reaches it; a
+    single-field model marches its samples in segments of segment_samples and stops
+    evaluating a ray once its transmittance is below the threshold."""
+    segment_samples: int = 16
+    """Samples per ray evaluated per segment of the single-pass march (termination_threshold)."""
     size_to_scene: bool = False
-    """Replace field.position_frequencies, samples_coarse, samples_fine (when > 0) and
-    field.finest_resolution by the values mi_nerf.sizing derives from the scene box and
-    the pixel footprint (the finest detail the images can resolve)."""
+    """Replace field.position_frequencies (MLP) or field.finest_resolution and
+    field.table_size_log2 (hash), samples_coarse and samples_fine (when > 0) by the values
+    mi_nerf.sizing derives from the scene box and the pixel footprint (the finest detail the
+    images can resolve)."""
 
     def __post_init__(self):
-        _positive("sampling", self, "rays_per_step", "samples_coarse", "grid_update_every")
+        _positive("sampling", self, "rays_per_step", "samples_coarse", "grid_update_every", "segment_samples")
         _non_negative("sampling", self, "samples_fine", "grid_resolution", "grid_warmup")
         _check(self.foreground_weight >= 1, "sampling.foreground_weight", "be >= 1", self.foreground_weight)
         _check(0 <= self.grid_threshold < 1, "sampling.grid_threshold", "be in [0, 1)", self.grid_threshold)

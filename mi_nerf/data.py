@@ -166,13 +166,16 @@ def _image_path(root: Path, file_path: str) -> Path:
     return path if path.suffix else path.with_name(path.name + ".png")
 
 
-def load_split(root: str | Path, split: str, with_depth: bool = True) -> Split:
+def load_split(root: str | Path, split: str, with_depth: bool = True, downscale: int = 1) -> Split:
     """Load one split: images, cameras, intrinsics, and ground-truth depth when present.
 
     Depth is required for mi_nerf datasets (``dataset.json`` names a depth convention) and
     read for others when the first frame's ``<image stem>_depth.exr`` exists; when read,
-    every frame must have one, with channels Z and A of the image's size.
+    every frame must have one, with channels Z and A of the image's size. ``downscale``:
+    see :func:`downscale_split`.
     """
+    if downscale < 1:
+        raise UserError(f"downscale must be a positive integer, got {downscale}")
     root = Path(root)
     path, selection = _transforms_file(root, split)
     transforms = files.read_json(path)
@@ -199,7 +202,46 @@ def load_split(root: str | Path, split: str, with_depth: bool = True) -> Split:
         info = read_info(root)
         if (info is not None and "depth_convention" in info) or depth_path(image_paths[0]).exists():
             _attach_depth(split_data, image_paths)
+    if downscale > 1:
+        if width < downscale or height < downscale:
+            raise UserError(f"{path}: images of {width}x{height} cannot be downscaled by {downscale}")
+        split_data = downscale_split(split_data, downscale)
     return split_data
+
+
+def _blocks(values: np.ndarray, factor: int) -> np.ndarray:
+    """(N, H, W, ...) -> (N, H // f, W // f, f * f, ...): each output pixel's f x f block
+    (the right and bottom remainders cropped)."""
+    count, height, width = values.shape[:3]
+    rows, columns = height // factor, width // factor
+    cropped = values[:, :rows * factor, :columns * factor]
+    blocks = cropped.reshape(count, rows, factor, columns, factor, *values.shape[3:])
+    return np.moveaxis(blocks, 3, 2).reshape(count, rows, columns, factor * factor, *values.shape[3:])
+
+
+def downscale_split(split: Split, factor: int) -> Split:
+    """The split at 1 / ``factor`` of its resolution (nerfstudio's downscale factor,
+    nerf-pytorch's half_res), with the intrinsics scaled to match
+    (:meth:`mi_nerf.cameras.Intrinsics.downscaled`).
+
+    Colour is box-filtered in linear light with premultiplied alpha, as a camera with
+    larger pixels would see it: a = mean a_i, c = srgb(mean(linear(c_i) a_i) / a) (0 where
+    a = 0). Depth cannot be averaged across an edge, so a block counts as a hit (A = 1) only
+    where all of its pixel-centre rays hit, with Z the mean of their z-depths; blocks on an
+    object's outline are left out of depth scoring (A = 0, Z = 0).
+    """
+    images = _blocks(split.images, factor)
+    alpha = images[..., 3].mean(axis=-1)
+    premultiplied = (files.linear_from_srgb(images[..., :3]) * images[..., 3:]).mean(axis=-2)
+    colour = np.divide(premultiplied, alpha[..., None], out=np.zeros_like(premultiplied), where=alpha[..., None] > 0)
+    downscaled = np.concatenate([files.srgb_from_linear(colour), alpha[..., None]], axis=-1).astype(np.float32)
+    depth = mask = None
+    if split.depth is not None:
+        hit = _blocks(split.depth_mask, factor).min(axis=-1) > 0.5
+        mask = hit.astype(np.float32)
+        depth = np.where(hit, _blocks(split.depth, factor).mean(axis=-1), 0.0).astype(np.float32)
+    return Split(split.name, downscaled, split.camera_to_world, split.intrinsics.downscaled(factor), split.file_paths,
+                 depth, mask, split.has_alpha)
 
 
 def depth_path(image_path: Path) -> Path:

@@ -5,9 +5,10 @@
             coarse edges into Nc + Nf intervals -> fine field -> composite
 
 With an occupancy grid (``sampling.grid_resolution > 0``) samples in empty cells are
-removed before a field runs, and with ``sampling.termination_threshold > 0`` the fine field
-skips samples behind the point where the coarse pass's transmittance fell below the
-threshold. The fields are :class:`~mi_nerf.mlp_field.MLPField` MLPs (``field.kind =
+removed before a field runs, and with ``sampling.termination_threshold > 0`` rays stop once
+they are opaque: the fine field skips samples behind the point where the coarse pass's
+transmittance fell below the threshold, and a single-field model marches its samples in
+segments, evaluating each segment only on the rays still transparent enough. The fields are :class:`~mi_nerf.mlp_field.MLPField` MLPs (``field.kind =
 'mlp'``) or :class:`~mi_nerf.hash_field.HashGridField` (``'hash'``).
 
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
@@ -17,6 +18,7 @@ DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import drjit as dr
@@ -107,12 +109,14 @@ class NeRFModel:
     def _field_at(self, field: RadianceField, points, directions):
         return field.evaluate(normalize_to_box(points, self.box_min, self.box_max), directions)
 
-    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None) -> tuple[render.RenderedRays, int]:
+    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, march: bool = False
+                  ) -> tuple[render.RenderedRays, int]:
         """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
 
-        Without a grid and without ``stop`` every sample is evaluated. Otherwise only the
+        Without a grid, ``stop`` or ``march`` every sample is evaluated. Otherwise only the
         samples of non-empty intervals in occupied grid cells (with a grid) whose midpoint
-        lies before the ray's ``stop`` distance (Float (R), early termination) are; the
+        lies before the ray's ``stop`` distance (Float (R), early termination from an earlier
+        pass) are, and with ``march`` only those of rays not yet opaque (:meth:`_march`); the
         others count as empty space (density 0).
         """
         _, _, TensorXf, _ = backend.array_types()
@@ -120,7 +124,7 @@ class NeRFModel:
         midpoints = sampling.interval_midpoints(edges)
         points = sampling.sample_positions(rays.origins, rays.directions, midpoints)
         directions = sampling.sample_directions(rays.directions, samples)
-        if self.grid is None and stop is None:
+        if self.grid is None and stop is None and not march:
             sigma, colour = self._field_at(field, points, directions)
             return render.composite_rays(sigma, colour, edges, rays.z_scale), dr.width(midpoints.array)
         keep = dr.detach(sampling.interval_lengths(edges).array) > 0
@@ -128,15 +132,52 @@ class NeRFModel:
             keep &= self.grid.query(points)
         if stop is not None:
             keep &= midpoints.array <= dr.repeat(stop, samples)
+        if march:
+            sigma, colour, kept = self._march(field, points, directions, keep, edges)
+        else:
+            sigma, colour, kept = self._evaluate_kept(field, points, directions, keep)
+        return render.composite_rays(sigma, colour, edges, rays.z_scale), kept
+
+    def _evaluate_kept(self, field: RadianceField, points, directions, keep):
+        """(sigma (1, N), colour (3, N), kept count): ``field`` run on the columns of
+        ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.culling)."""
+        _, _, TensorXf, _ = backend.array_types()
         index, inverse, kept = culling.compact(keep)
         if kept == 0:
-            sigma, colour = dr.zeros(TensorXf, (dr.width(keep),)), dr.zeros(TensorXf, (3, dr.width(keep)))
-        else:
-            sigma, colour = self._field_at(field, culling.select_columns(points, index),
-                                           culling.select_columns(directions, index))
-            sigma = culling.expand_columns(dr.reshape(TensorXf, sigma, (1, dr.width(index))), inverse, keep)
-            colour = culling.expand_columns(colour, inverse, keep)
-        return render.composite_rays(sigma, colour, edges, rays.z_scale), kept
+            return dr.zeros(TensorXf, (1, dr.width(keep))), dr.zeros(TensorXf, (3, dr.width(keep))), 0
+        sigma, colour = self._field_at(field, culling.select_columns(points, index),
+                                       culling.select_columns(directions, index))
+        sigma = culling.expand_columns(dr.reshape(TensorXf, sigma, (1, dr.width(index))), inverse, keep)
+        return sigma, culling.expand_columns(colour, inverse, keep), kept
+
+    def _march(self, field: RadianceField, points, directions, keep, edges):
+        """Early termination in a single pass (instant-ngp, nerfacc): evaluate each ray's kept
+        samples in order, in segments of ``sampling.segment_samples``, then twice, four times
+        as many (each segment costs a fixed amount of tracing, so they grow), each segment only
+        on the rays whose transmittance before it, exp(-sum sigma delta) over the samples
+        evaluated so far, is still at least ``sampling.termination_threshold``; the live
+        rays' samples are compacted, so the field runs only on them. A skipped sample would
+        have had weight below the threshold. Returns (sigma (1, N), colour (3, N), kept count)."""
+        Float, UInt32, TensorXf, _ = backend.array_types()
+        ray_count, samples = edges.shape[0], edges.shape[1] - 1
+        limit = -math.log(self.config.sampling.termination_threshold)
+        segment = self.config.sampling.segment_samples
+        lengths = dr.detach(sampling.interval_lengths(edges).array)
+        rank = UInt32(dr.block_prefix_sum(Float(keep), samples, exclusive=True))  # among the ray's kept samples
+        optical_depth = dr.zeros(Float, ray_count)
+        sigma = dr.zeros(TensorXf, (1, ray_count * samples))
+        colour = dr.zeros(TensorXf, (3, ray_count * samples))
+        kept_total, first = 0, 0
+        while first < samples:
+            alive = dr.repeat(optical_depth < limit, samples)
+            part_sigma, part_colour, kept = self._evaluate_kept(
+                field, points, directions, keep & alive & (rank >= first) & (rank < first + segment))
+            if kept == 0:  # every live ray has run out of kept samples (or none is live)
+                break
+            sigma, colour, kept_total = sigma + part_sigma, colour + part_colour, kept_total + kept
+            optical_depth += dr.block_sum(dr.detach(part_sigma.array) * lengths, samples)
+            first, segment = first + segment, 2 * segment
+        return sigma, colour, kept_total
 
     def __call__(self, rays: RayBatch, rng=None) -> ModelOutput:
         """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None."""
@@ -144,12 +185,13 @@ class NeRFModel:
         t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
                                                  self.near, self.far)
         edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
-        coarse, coarse_count = self._evaluate(self.coarse, rays, edges)
+        terminate = sampling_config.termination_threshold > 0
+        coarse, coarse_count = self._evaluate(self.coarse, rays, edges, march=terminate and self.fine is None)
         if self.fine is None:
             return ModelOutput(coarse, None, coarse_count, 0, edges)
         fine_t = sampling.importance_samples(edges, coarse.weights, sampling_config.samples_fine, rng)
         stop = None
-        if sampling_config.termination_threshold > 0:
+        if terminate:
             stop = culling.stop_distance(edges, coarse.weights, sampling_config.termination_threshold)
         fine_edges = sampling.merge_sorted(edges, fine_t)
         fine, fine_count = self._evaluate(self.fine, rays, fine_edges, stop)

@@ -12,11 +12,16 @@ p = d / f (d: mean camera distance to the box centre, f: focal length in pixels)
 - Samples per ray. One sample per pixel footprint along the longest chord, the box
   diagonal D:  N = ceil(D / p). A coarse + fine model takes N / 4 stratified samples
   (rounded up to a multiple of 8) and twice as many importance samples.
-- Hash grid. Its finest level resolves one pixel footprint: ceil(E / p) cells per side.
+- Hash grid. Its finest level resolves one pixel footprint: R = ceil(E / p) cells per side.
+  A surface through an R^3 lattice touches on the order of R^2 vertices per level (the
+  box's six faces hold 6 R^2), so the table holds 2^ceil(log2(6 R^2)) entries per level,
+  clamped to 2^15..2^19 (instant-ngp's 2^19; more would make the CPU's dense table gradient
+  the cost of a step).
 
 Example: the `blocks` box (E = 2.04, D = 3.31) at 100 px, seen from 5.1 units with
-f = 139 px, has p = 0.037, so L = 5, N = 90 -> (Nc, Nf) = (24, 48), finest level 56; at
-200 px p = 0.018: L = 6, (Nc, Nf) = (48, 96), finest level 111.
+f = 139 px, has p = 0.037, so L = 5, N = 90 -> (Nc, Nf) = (24, 48), finest level 56 with a
+2^15 table; at 200 px p = 0.018: L = 6, (Nc, Nf) = (48, 96), finest level 111, 2^17; at
+800 px: finest level 444, 2^19.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ def pixel_footprint(box: np.ndarray, camera_to_world: np.ndarray, intrinsics: In
 def scene_sized_settings(box: np.ndarray, camera_to_world: np.ndarray, intrinsics: Intrinsics,
                          double: bool) -> dict:
     """Config values sized to the scene (see the module docstring): position_frequencies,
-    samples_coarse, samples_fine (0 unless ``double``) and hash_finest_resolution."""
+    samples_coarse, samples_fine (0 unless ``double``), hash_finest_resolution and
+    hash_table_log2."""
     footprint = pixel_footprint(box, camera_to_world, intrinsics)
     extent = float(np.max(box[1] - box[0]))
     diagonal = float(np.linalg.norm(box[1] - box[0]))
@@ -49,5 +55,7 @@ def scene_sized_settings(box: np.ndarray, camera_to_world: np.ndarray, intrinsic
         fine = 2 * coarse
     else:
         coarse, fine = 8 * math.ceil(samples / 8), 0
+    finest = max(16, math.ceil(extent / footprint))
+    table = int(np.clip(math.ceil(math.log2(6 * finest**2)), 15, 19))
     return {"position_frequencies": frequencies, "samples_coarse": coarse, "samples_fine": fine,
-            "hash_finest_resolution": max(16, math.ceil(extent / footprint))}
+            "hash_finest_resolution": finest, "hash_table_log2": table}

@@ -113,22 +113,24 @@ class TrainingData:
 
     dataset: Path
     split: data.Split
+    """The train split (at the training resolution)."""
     bounds: data.SceneBounds
     table: RayTable
     validation: data.Split | None = None
     validation_table: RayTable | None = None
 
 
-def load_training_data(dataset: str | Path, validation_views: int = 0) -> TrainingData:
+def load_training_data(dataset: str | Path, validation_views: int = 0, downscale: int = 1) -> TrainingData:
     """The train split of ``dataset`` as rays, and its first ``validation_views`` val views
-    (none when 0). A dataset without a val split trains without validation, said once on
-    stderr."""
+    (none when 0), at 1 / ``downscale`` of their resolution (mi_nerf.data.downscale_split).
+    A dataset without a val split trains without validation, said once on stderr."""
     dataset = Path(dataset)
-    split = data.load_split(dataset, "train", with_depth=False)
+    split = data.load_split(dataset, "train", with_depth=False, downscale=downscale)
     training = TrainingData(dataset, split, data.scene_bounds(dataset, split), RayTable(split))
     if validation_views > 0:
         try:
-            validation = data.first_views(data.load_split(dataset, "val", with_depth=False), validation_views)
+            validation = data.first_views(data.load_split(dataset, "val", with_depth=False, downscale=downscale),
+                                          validation_views)
         except UserError as error:
             print(f"warning: no validation ({error})", file=sys.stderr)
         else:
@@ -142,8 +144,8 @@ def sized_config(config: TrainConfig, training: TrainingData) -> TrainConfig:
         return config
     split = training.split
     sized = sizing.scene_sized_settings(training.bounds.box, split.camera_to_world, split.intrinsics, config.double)
-    field_changes = ({"finest_resolution": sized["hash_finest_resolution"]} if config.field.kind == "hash"
-                     else {"position_frequencies": sized["position_frequencies"]})
+    field_changes = ({"finest_resolution": sized["hash_finest_resolution"], "table_size_log2": sized["hash_table_log2"]}
+                     if config.field.kind == "hash" else {"position_frequencies": sized["position_frequencies"]})
     return configuration.replace(config, field=field_changes,
                                  sampling={"samples_coarse": sized["samples_coarse"],
                                            "samples_fine": sized["samples_fine"]})
@@ -379,13 +381,15 @@ def _remove_stale_temporaries(folder: Path) -> None:
 
 def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
                     initialise: str | Path | None = None, progress: bool = True,
-                    announce: Callable[[str], None] | None = None) -> tuple[TrainingRun, dict]:
+                    announce: Callable[[str], None] | None = None, downscale: int = 1) -> tuple[TrainingRun, dict]:
     """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
     (metrics log, validation, checkpoints): a new run, the folder's own run resumed
-    (``resume_run``), or a new run from another run's parameters (``initialise``).
-    ``announce`` receives the one-line memory estimate. Returns the run and its last log record."""
+    (``resume_run``), or a new run from another run's parameters (``initialise``), on the
+    dataset's images at 1 / ``downscale`` of their resolution. ``announce`` receives the
+    one-line memory estimate. Returns the run and its last log record."""
     folder = Path(folder)
-    training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0)
+    training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,
+                                  downscale)
     run = start(training, config, initialise)
     if resume_run:
         resume(run, folder / checkpoint.CHECKPOINT)
@@ -395,7 +399,7 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     _remove_stale_temporaries(folder)
     if resume_run:
         _truncate_metrics(folder, run.step)
-    checkpoint.write_config(folder, run.config, training.dataset)
+    checkpoint.write_config(folder, run.config, training.dataset, downscale)
     log = MetricsLog(folder / checkpoint.METRICS)
     validation = Validation(folder / checkpoint.METRICS)
     hooks = [log, validation, Checkpoints(folder / checkpoint.CHECKPOINT)]

@@ -16,9 +16,13 @@ def test_the_documented_example():
     box, poses, intrinsics = blocks_like(100)
     assert abs(sizing.pixel_footprint(box, poses, intrinsics) - 5.1157 / intrinsics.fx) < 1e-9
     assert sizing.scene_sized_settings(box, poses, intrinsics, double=True) == {
-        "position_frequencies": 5, "samples_coarse": 24, "samples_fine": 48, "hash_finest_resolution": 56}
+        "position_frequencies": 5, "samples_coarse": 24, "samples_fine": 48, "hash_finest_resolution": 56,
+        "hash_table_log2": 15}
     assert sizing.scene_sized_settings(*blocks_like(200), double=True) == {
-        "position_frequencies": 6, "samples_coarse": 48, "samples_fine": 96, "hash_finest_resolution": 111}
+        "position_frequencies": 6, "samples_coarse": 48, "samples_fine": 96, "hash_finest_resolution": 111,
+        "hash_table_log2": 17}
+    at_800 = sizing.scene_sized_settings(*blocks_like(800), double=False)
+    assert (at_800["hash_finest_resolution"], at_800["hash_table_log2"]) == (444, 19)
 
 
 def test_finest_band_spans_at_least_two_pixels_and_the_next_would_not():
