@@ -294,7 +294,7 @@ def _run_mesh(arguments) -> None:
     import time
     from pathlib import Path
 
-    from mi_nerf import checkpoint, field_callables, files, mesh, ply
+    from mi_nerf import checkpoint, field_callables, files, ply
 
     out = Path(arguments.out)
     if out.suffix.lower() != ".ply":
@@ -302,15 +302,8 @@ def _run_mesh(arguments) -> None:
     files.make_output_folder(out.parent)
     model, _, dataset = checkpoint.load_trained_model(arguments.run)
     start = time.perf_counter()
-    density = field_callables.density_function(model, arguments.chunk)
-    threshold = arguments.threshold
-    if threshold == "auto":
-        threshold = mesh.auto_threshold(density, field_callables.training_half_transmittance_points(
-            model, dataset, density))
-    result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, arguments.resolution,
-                               field_callables.occupied_function(model, arguments.chunk), arguments.chunk)
-    result.mesh.colours = mesh.vertex_colours(field_callables.colour_function(model, arguments.chunk),
-                                              result.mesh.vertices, result.mesh.normals, arguments.chunk)
+    result, threshold = field_callables.model_mesh(model, dataset, arguments.resolution, arguments.threshold,
+                                                   arguments.chunk)
     ply.write(out, result.mesh)
     print(f"wrote {out}: {len(result.mesh.faces)} faces, {len(result.mesh.vertices)} vertices at threshold "
           f"{threshold:.4g}, resolution {arguments.resolution}; {time.perf_counter() - start:.1f} s "

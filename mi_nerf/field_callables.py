@@ -106,3 +106,18 @@ def training_half_transmittance_points(model, dataset: str | Path, density, rays
                                              model.near, model.far)
     origins, directions, _ = table.rays(chosen)
     return mesh.half_transmittance_points(density, origins, directions, t_start.numpy(), t_end.numpy(), samples)
+
+
+def model_mesh(model, dataset: str | Path, resolution: int, threshold: float | str = "auto",
+               chunk: int = mesh.DEFAULT_CHUNK) -> tuple[mesh.Extraction, float]:
+    """The coloured mesh of a trained model (what ``mi-nerf mesh`` writes) and its density
+    threshold: ``threshold`` as given, or 'auto' (:func:`mi_nerf.mesh.auto_threshold` at the
+    training rays' transmittance-1/2 points)."""
+    density = density_function(model, chunk)
+    if threshold == "auto":
+        threshold = mesh.auto_threshold(density, training_half_transmittance_points(model, dataset, density))
+    result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, resolution,
+                               occupied_function(model, chunk), chunk)
+    result.mesh.colours = mesh.vertex_colours(colour_function(model, chunk), result.mesh.vertices,
+                                              result.mesh.normals, chunk)
+    return result, float(threshold)

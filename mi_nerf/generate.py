@@ -274,9 +274,11 @@ def _dataset_info(options, loaded, near, far, distance, seconds) -> dict:
     }
 
 
-def ensure(scene: str, resolution: int, root: str | Path, views=(100, 100, 200), spp: int = 64) -> Path:
+def ensure(scene: str, resolution: int, root: str | Path, views=(100, 100, 200), spp: int = 64,
+           surface_points: int = GenerateOptions.surface_points) -> Path:
     """The dataset ``root/<scene><resolution>`` of a built-in scene, generated when missing."""
     path = Path(root) / f"{scene}{resolution}"
     if not (path / "dataset.json").exists():
-        generate(GenerateOptions(scene, resolution, resolution, tuple(views), spp=spp), path)
+        generate(GenerateOptions(scene, resolution, resolution, tuple(views), spp=spp, surface_points=surface_points),
+                 path)
     return path

@@ -114,7 +114,7 @@ def trained(tmp_path_factory):
     from mi_nerf import generate
 
     folder = tmp_path_factory.mktemp("culling")
-    generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, progress=False), folder / "data")
+    generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, surface_points=0, progress=False), folder / "data")
     settings = config.resolve("tiny", None, ["optimisation.iterations=120", "logging.validate_every=0", "sampling.samples_coarse=32"])
     run, _ = train.train_in_folder(folder / "data", folder / "run", settings, progress=False)
     run.sync_model()

@@ -288,7 +288,7 @@ def test_render_and_eval_refuse_bad_options(trained_run, capsys, arguments, mess
 def small_dataset(tmp_path_factory):
     """16 px `sphere`, 6 train views: the data of the fault and determinism runs."""
     out = tmp_path_factory.mktemp("faults") / "sphere16"
-    generate.generate(generate.GenerateOptions("sphere", 16, 16, (6, 1, 1), spp=4, progress=False), out)
+    generate.generate(generate.GenerateOptions("sphere", 16, 16, (6, 1, 1), spp=4, surface_points=0, progress=False), out)
     return out
 
 
@@ -513,7 +513,7 @@ def test_generate_twice_gives_identical_files(tmp_path):
 @pytest.mark.parametrize("scene", ["glass", "wires", "plant"])
 def test_short_training_on_hard_scenes_stays_finite(tmp_path, scene):
     dataset = tmp_path / scene
-    generate.generate(generate.GenerateOptions(scene, 16, 16, (6, 1, 1), spp=4, progress=False), dataset)
+    generate.generate(generate.GenerateOptions(scene, 16, 16, (6, 1, 1), spp=4, surface_points=0, progress=False), dataset)
     settings = config.resolve("tiny", None, ["optimisation.iterations=20", "logging.log_every=5", "logging.validate_every=10", "sampling.samples_fine=8"])
     train.train_in_folder(dataset, tmp_path / "run", settings, progress=False)
     records = read_metrics(tmp_path / "run")

@@ -15,7 +15,7 @@ def training_dataset(tmp_path_factory):
     from mi_nerf import generate
 
     out = tmp_path_factory.mktemp("train") / "sphere32"
-    generate.generate(generate.GenerateOptions("sphere", 32, 32, (24, 2, 2), spp=16, progress=False), out)
+    generate.generate(generate.GenerateOptions("sphere", 32, 32, (24, 2, 2), spp=16, surface_points=0, progress=False), out)
     return out
 
 

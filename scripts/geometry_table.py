@@ -1,0 +1,56 @@
+"""The geometry table: meshes of trained fields scored against the scenes' exact surfaces.
+
+    .venv/bin/python scripts/geometry_table.py --out REPORT_DIR [--scenes blocks,plant,wires,sphere]
+        [--preset fast] [--res 200] [--views 100,100,200] [--spp 64] [--resolution 256] [--surface-points N]
+        [--data-root data] [--set group.key=value ...] [--threads N]
+
+Trains each scene (REPORT_DIR/<scene>-<preset>, resumed or skipped when done), extracts a
+mesh at --resolution^3 with the automatic threshold, scores it with mesh-eval and writes
+REPORT_DIR/table.md and table.json. What is in a row: mi_nerf/geometry_report.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--scenes", default="blocks,plant,wires,sphere")
+    parser.add_argument("--preset", default="fast")
+    parser.add_argument("--res", type=int, default=200, help="image size of the generated datasets")
+    parser.add_argument("--views", default="100,100,200")
+    parser.add_argument("--spp", type=int, default=64)
+    parser.add_argument("--resolution", type=int, default=256, help="lattice points per axis of the mesh")
+    parser.add_argument("--surface-points", type=int, default=1_000_000,
+                        help="ground-truth surface points of the datasets it generates")
+    parser.add_argument("--data-root", default="data")
+    parser.add_argument("--set", action="append", default=[], help="config override for every run")
+    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
+    arguments = parser.parse_args()
+
+    from mi_nerf import backend
+
+    backend.use(arguments.backend, arguments.threads)
+    from mi_nerf import files, geometry_report
+
+    out = Path(arguments.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = geometry_report.run(arguments.scenes.split(","), arguments.preset, out, Path(arguments.data_root),
+                               arguments.resolution, arguments.res, [int(v) for v in arguments.views.split(",")],
+                               arguments.spp, arguments.set, arguments.surface_points,
+                               log=lambda entry: print(json.dumps(entry), flush=True))
+    command = " ".join(["scripts/geometry_table.py", *sys.argv[1:]])
+    table = geometry_report.markdown(rows)
+    files.write_text(out / "table.md", f"Command: `{command}`\n\n{table}\n")
+    files.write_json(out / "table.json", {"command": command, "rows": rows})
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,52 @@
+"""The depth and geometry tables end to end at a tiny scale: datasets made, runs trained,
+scored with both depth estimators and meshed, the tables hold every row, and reruns reuse
+what is done."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+TINY = ["--set", "optimisation.iterations=6", "--set", "logging.validate_every=0"]
+
+
+def run_script(name, *arguments):
+    completed = subprocess.run([sys.executable, str(SCRIPTS / name), *map(str, arguments)], capture_output=True,
+                               text=True, timeout=600)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    return completed
+
+
+def test_depth_table(tmp_path):
+    out = tmp_path / "depth"
+    arguments = ["--out", out, "--scenes", "sphere", "--presets", "tiny", "--res", "16", "--views", "4,1,2",
+                 "--spp", "4", "--data-root", tmp_path / "data", *TINY]
+    run_script("depth_table.py", *arguments)
+    rows = json.loads((out / "table.json").read_text())["rows"]
+    assert [(row["scene"], row["preset"]) for row in rows] == [("sphere", "tiny")]
+    for depth in ("expected", "median"):
+        scores = rows[0][depth]
+        assert np.isfinite(scores["psnr"]) and 0 <= scores["opacity_in_mask"] <= 1 and "delta_1.01" in scores
+        assert json.loads((out / "sphere-tiny" / f"test-{depth}" / "render.json").read_text())["depth"] == depth
+    table = (out / "table.md").read_text()
+    assert table.count("| sphere | tiny |") == 2 and "expected depth" in table and "median depth" in table
+    # A rerun trains and renders nothing again.
+    stamp = (out / "sphere-tiny" / "checkpoint.npz").stat().st_mtime_ns
+    run_script("depth_table.py", *arguments)
+    assert (out / "sphere-tiny" / "checkpoint.npz").stat().st_mtime_ns == stamp
+
+
+def test_geometry_table(tmp_path):
+    out = tmp_path / "geometry"
+    run_script("geometry_table.py", "--out", out, "--scenes", "sphere", "--preset", "tiny", "--res", "16",
+               "--views", "6,1,1", "--spp", "4", "--resolution", "32", "--surface-points", "20000",
+               "--data-root", tmp_path / "data",
+               "--set", "optimisation.iterations=60", "--set", "logging.validate_every=0")
+    rows = json.loads((out / "table.json").read_text())["rows"]
+    assert len(rows) == 1 and rows[0]["extraction"]["faces"] > 0 and rows[0]["extraction"]["resolution"] == 32
+    assert 0 < rows[0]["distance_over_diagonal"]["chamfer_l1"] < 0.2
+    assert (out / "sphere-tiny" / "mesh.ply").exists() and (out / "sphere-tiny" / "mesh.png").exists()
+    assert "| sphere |" in (out / "table.md").read_text()
