@@ -236,10 +236,15 @@ class LossConfig:
     against the target alpha."""
     distortion_weight: float = 0.0
     """Weight of mip-NeRF 360's distortion loss of the final pass's weights, with t
-    normalised by the scene box's diagonal (mi_nerf.losses.distortion)."""
+    normalised by the scene box's diagonal (mi_nerf.losses.distortion), at the first step."""
+    distortion_decay: float = 1.0
+    """Factor the distortion weight is multiplied by over the whole run, decaying
+    exponentially: weight x distortion_decay^(step / iterations) (1 = constant). A strong
+    weight early pulls the field into a surface; a weak one late lets the colour fit."""
 
     def __post_init__(self):
         _non_negative("loss", self, "coarse_weight", "opacity_weight", "distortion_weight")
+        _check(0 < self.distortion_decay <= 1, "loss.distortion_decay", "be in (0, 1]", self.distortion_decay)
 
 
 @dataclass(frozen=True)

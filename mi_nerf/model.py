@@ -228,8 +228,9 @@ class NeRFModel:
         return float(np.linalg.norm(np.subtract(self.box_max, self.box_min)))
 
 
-def loss_weights(config: LossConfig) -> dict[str, float]:
-    """The weight of each term of :meth:`NeRFModel.get_loss_dict` (a term without a weight
-    here is an error, so a new term cannot be silently left out of the loss)."""
+def loss_weights(config: LossConfig, progress: float = 0.0) -> dict[str, float]:
+    """The weight of each term of :meth:`NeRFModel.get_loss_dict` at ``progress`` = step /
+    iterations in [0, 1] (a term without a weight here is an error, so a new term cannot be
+    silently left out of the loss)."""
     return {"colour": 1.0, "coarse_colour": config.coarse_weight, "opacity": config.opacity_weight,
-            "distortion": config.distortion_weight}
+            "distortion": config.distortion_weight * config.distortion_decay**progress}

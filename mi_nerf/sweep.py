@@ -61,7 +61,8 @@ def evaluate_views(model, split: data.Split, table: RayTable, chunk: int) -> dic
 
 
 class StretchSchedule:
-    """Re-fits an exponential schedule's decay_steps to the steps the remaining budget allows:
+    """Re-fits an exponential schedule's decay_steps, and the run's expected total steps (over
+    which the loss weights' schedules run), to the steps the remaining budget allows:
     expected = steps so far + remaining seconds / median recent step time."""
 
     def __init__(self, budget_seconds: float):
@@ -72,13 +73,14 @@ class StretchSchedule:
     def after_step(self, run: train.TrainingRun) -> None:
         self.durations.append(run.trained_seconds - self.previous)
         self.previous = run.trained_seconds
-        optimisation = run.config.optimisation
-        if run.step % RECENT_STEPS or optimisation.schedule != "exponential":
+        if run.step % RECENT_STEPS:
             return
         remaining = self.budget - run.trained_seconds
-        expected = run.step + int(remaining / statistics.median(self.durations[-RECENT_STEPS:]))
-        stretched = configuration.replace(run.config, optimisation={"decay_steps": max(expected, 1)}).optimisation
-        run.learning_rate = lambda step: learning_rate_at(stretched, step)
+        expected = max(run.step + int(remaining / statistics.median(self.durations[-RECENT_STEPS:])), 1)
+        run.total_steps = expected
+        if run.config.optimisation.schedule == "exponential":
+            stretched = configuration.replace(run.config, optimisation={"decay_steps": expected}).optimisation
+            run.learning_rate = lambda step: learning_rate_at(stretched, step)
 
 
 class EvaluateAt:

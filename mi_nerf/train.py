@@ -63,10 +63,11 @@ class StepStats:
 
 
 def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config: TrainConfig, rng,
-               micro_batch_rays: int | None = None) -> StepStats:
+               micro_batch_rays: int | None = None, progress: float = 0.0) -> StepStats:
     """One optimisation step on ``batch``; returns its :class:`StepStats`.
 
-    loss = sum over terms of weight * term, each term a mean over the batch's rays. With
+    loss = sum over terms of weight * term, each term a mean over the batch's rays, with the
+    weights of :func:`mi_nerf.model.loss_weights` at ``progress`` (step / iterations). With
     ``micro_batch_rays`` smaller than the batch, the batch is rendered and back-propagated in
     consecutive slices of that many rays, each slice's loss scaled by its share of the rays,
     so the summed gradient is the whole batch's. ``rng``: the step's ``drjit.rng`` generator.
@@ -75,7 +76,7 @@ def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config
     rays = len(batch)
     size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
     parts = [(start, min(size, rays - start)) for start in range(0, rays, size)]
-    weights = loss_weights(config.loss)
+    weights = loss_weights(config.loss, progress)
     shared = randomness.SlicedGenerator(rng, rays) if len(parts) > 1 and rng is not None else None
     model.load_parameters(optimizer)
     totals: dict = {}
@@ -165,11 +166,16 @@ class TrainingRun:
     """Time spent in steps (grid refreshes included; hooks excluded), over every fit of the run."""
     learning_rate: Callable[[int], float] | None = None
     """Step -> learning rate; the config's schedule unless a hook replaced it."""
+    total_steps: int | None = None
+    """The steps the run expects to take in all (the loss weights' schedules run over them);
+    optimisation.iterations unless a hook re-estimated it (time budgets)."""
     last: StepStats | None = None
 
     def __post_init__(self):
         if self.learning_rate is None:
             self.learning_rate = lambda step: learning_rate_at(self.config.optimisation, step)
+        if self.total_steps is None:
+            self.total_steps = self.config.optimisation.iterations
 
     def sync_model(self) -> NeRFModel:
         """The model holding the optimizer's current parameters (for rendering)."""
@@ -243,7 +249,8 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
             batch = draw_batch(run, run.step)
             run.optimizer.set_learning_rate(run.learning_rate(run.step))
             run.last = train_step(run.model, run.optimizer, batch, run.config,
-                                  randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays)
+                                  randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
+                                  min(1.0, run.step / run.total_steps))
             run.step += 1
             update_grid(run)
             dr.sync_thread()  # LLVM kernels run asynchronously: the time must include them

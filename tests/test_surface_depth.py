@@ -229,3 +229,14 @@ def test_random_backgrounds_make_a_pale_sphere_opaque(pale_sphere):
         with_opacity, with_error = opacity_and_depth_error(pale_sphere, seed, True)
         assert with_opacity > without_opacity + 0.03, (seed, without_opacity, with_opacity)
         assert with_opacity > 0.9 and with_error < without_error, (seed, without_error, with_error)
+
+
+def test_the_distortion_weight_decays_exponentially_over_the_run():
+    from mi_nerf import config
+    from mi_nerf.model import loss_weights
+
+    settings = config.resolve("fast", None, ["loss.distortion_weight=0.1", "loss.distortion_decay=0.01"]).loss
+    assert loss_weights(settings, 0.0)["distortion"] == pytest.approx(0.1)
+    assert loss_weights(settings, 0.5)["distortion"] == pytest.approx(0.01)
+    assert loss_weights(settings, 1.0)["distortion"] == pytest.approx(0.001)
+    assert loss_weights(config.resolve("fast").loss, 0.7)["distortion"] == 0.0
