@@ -47,17 +47,26 @@ THRESHOLDS = (25.0, 28.0, 30.0)
 RECENT_STEPS = 50
 
 
-def evaluate_views(model, split: data.Split, table: RayTable, chunk: int) -> dict:
-    """Render the kept test views; mean PSNR, SSIM, depth AbsRel and median seconds per image."""
+def peak_memory_gb() -> float:
+    """The process's peak resident memory so far (VmHWM), in GB."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+def evaluate_views(model, split: data.Split, table: RayTable, chunk: int, depth: str = "expected") -> dict:
+    """Render the kept test views; mean PSNR, SSIM, depth AbsRel, delta < 1.01 and opacity in
+    the ground-truth mask (``depth``: the estimator), median seconds per image, and the
+    process's peak memory."""
     scores, seconds = [], []
     for index in range(len(split)):
         start = time.perf_counter()
-        image = render_view(model, table, index, split.intrinsics, chunk)
+        image = render_view(model, table, index, split.intrinsics, chunk, depth)
         seconds.append(time.perf_counter() - start)
         scores.append(score_view(image, split, table, index))
-    return {"psnr": float(np.mean([s["psnr"] for s in scores])), "ssim": float(np.mean([s["ssim"] for s in scores])),
-            "abs_rel": float(np.nanmean([s["abs_rel"] for s in scores])),
-            "render_seconds": float(np.median(seconds))}
+    means = {key: float(np.nanmean([s[key] for s in scores]))
+             for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "opacity_in_mask")}
+    return {**means, "render_seconds": float(np.median(seconds)), "peak_memory_gb": peak_memory_gb()}
 
 
 class StretchSchedule:
@@ -87,10 +96,11 @@ class EvaluateAt:
     """Scores the model when the training time first passes each of ``times`` (seconds);
     ``done`` once the last one is passed."""
 
-    def __init__(self, name: str, times: list[float], split: data.Split, chunk: int, log=print):
+    def __init__(self, name: str, times: list[float], split: data.Split, chunk: int, log=print,
+                 depth: str = "expected"):
         self.name, self.times, self.split = name, sorted(times), split
         self.table = RayTable(split)
-        self.chunk, self.log = chunk, log
+        self.chunk, self.log, self.depth = chunk, log, depth
         self.points: list[dict] = []
         self.samples: list[float] = []
 
@@ -105,24 +115,25 @@ class EvaluateAt:
         recent = self.samples[-RECENT_STEPS:]
         point = {"variant": self.name, "step": run.step, "train_seconds": run.trained_seconds,
                  "samples_per_ray": sum(recent) / len(recent),
-                 **evaluate_views(run.sync_model(), self.split, self.table, self.chunk)}
+                 **evaluate_views(run.sync_model(), self.split, self.table, self.chunk, self.depth)}
         self.points.append(point)
         self.log(point)
 
 
 def run_variant(name: str, dataset: str | Path, minutes: float, eval_at: list[float], eval_views: int,
-                overrides: list[str] = (), log=print) -> dict:
+                overrides: list[str] = (), log=print, depth: str = "expected") -> dict:
     """Train variant ``name`` of :data:`VARIANTS` for ``minutes`` of training time on
-    ``dataset``, scoring it at the minutes of ``eval_at`` (the budget is always one of them)."""
+    ``dataset``, scoring it at the minutes of ``eval_at`` (the budget is always one of them)
+    with the ``depth`` estimator."""
     preset, own = VARIANTS[name]
     config = configuration.resolve(preset, None, [*own, *overrides, "optimisation.iterations=100000000",
                                                   "logging.validate_every=0"])
     run = train.start(train.load_training_data(dataset), config)
     split = data.first_views(data.load_split(dataset, "test"), eval_views)
     times = sorted({60.0 * value for value in eval_at if value < minutes} | {60.0 * minutes})
-    evaluation = EvaluateAt(name, times, split, run.plan.render_chunk, log)
+    evaluation = EvaluateAt(name, times, split, run.plan.render_chunk, log, depth)
     train.fit(run, [StretchSchedule(60.0 * minutes), evaluation], until=evaluation.done)
-    return {"variant": name, "preset": preset, "overrides": own, "points": evaluation.points}
+    return {"variant": name, "preset": preset, "overrides": own, "depth": depth, "points": evaluation.points}
 
 
 def time_to(points: list[dict], threshold: float) -> float | None:
@@ -152,9 +163,27 @@ def markdown_table(results: list[dict], minutes: float, eval_views: int, eval_at
     return "\n".join(lines)
 
 
+def curve_table(results: list[dict]) -> str:
+    """Every evaluation point: training minutes, steps, PSNR, SSIM, depth AbsRel, delta < 1.01,
+    opacity in the mask, render seconds per image and peak memory ('-' where a point of an
+    older results.json lacks a value)."""
+    columns = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "abs_rel", "{:.2%}"),
+               ("δ<1.01", "delta_1.01", "{:.1%}"), ("A in mask", "opacity_in_mask", "{:.3f}"),
+               ("render s", "render_seconds", "{:.2f}"), ("peak GB", "peak_memory_gb", "{:.1f}"))
+    header = "| variant | training min | steps | " + " | ".join(label for label, _, _ in columns) + " |"
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for result in results:
+        for point in result["points"]:
+            cells = ["-" if point.get(key) is None else template.format(point[key]) for _, key, template in columns]
+            lines.append(f"| {result['variant']} | {point['train_seconds'] / 60:.1f} | {point['step']} | "
+                         + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_report(results: list[dict], out: Path, minutes: float, eval_views: int, eval_at: str) -> str:
-    """results.md (the table), psnr_vs_time.png and the two Pareto plots in ``out``."""
-    table = markdown_table(results, minutes, eval_views, eval_at)
+    """results.md (the summary table and every evaluation point), psnr_vs_time.png and the two
+    Pareto plots in ``out``."""
+    table = markdown_table(results, minutes, eval_views, eval_at) + "\n\nEvery evaluation:\n\n" + curve_table(results)
     files.write_text(out / "results.md", table + "\n")
     plots.psnr_against_time(results, out / "psnr_vs_time.png")
     plots.pareto_plots(results, "train_seconds", "training time (min)", out / "error_vs_training_time.png")

@@ -29,6 +29,7 @@ def main() -> None:
     parser.add_argument("--eval-views", type=int, default=2)
     parser.add_argument("--eval-at", default="1,2,4,6,8,10")
     parser.add_argument("--set", action="append", default=[], help="config override for every variant")
+    parser.add_argument("--depth", choices=("expected", "median"), default="expected", help="depth estimator scored")
     parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
     parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     parser.add_argument("--plot-only", action="store_true",
@@ -57,7 +58,8 @@ def main() -> None:
     results = []
     for name in names:
         results.append(sweep.run_variant(name, arguments.data, arguments.minutes, eval_at, arguments.eval_views,
-                                         arguments.set, log=lambda point: print(json.dumps(point), flush=True)))
+                                         arguments.set, log=lambda point: print(json.dumps(point), flush=True),
+                                         depth=arguments.depth))
         files.write_json(out / "results.json", {"data": str(arguments.data), "minutes": arguments.minutes,
                                                 "eval_views": arguments.eval_views, "eval_at": arguments.eval_at,
                                                 "results": results})

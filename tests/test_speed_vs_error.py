@@ -36,6 +36,9 @@ def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
         assert all(np.isfinite(point["psnr"]) and point["render_seconds"] > 0 for point in result["points"])
     table = (out / "results.md").read_text()
     assert "| classic |" in table and "| fast |" in table
+    assert table.count("| fast | ") == 3 and "peak GB" in table  # the summary row and two evaluation points
+    assert all(0 < point["peak_memory_gb"] < 24 and 0 <= point["opacity_in_mask"] <= 1
+               for result in results["results"] for point in result["points"])
     names = ("psnr_vs_time.png", "error_vs_training_time.png", "error_vs_render_time.png")
     stamps = {name: (out / name).stat().st_mtime_ns for name in names}
     # --plot-only rewrites the report from results.json without training.
