@@ -50,6 +50,23 @@ def positive_int(text: str) -> int:
     return value
 
 
+def script_parser(doc: str, set_help: str = "config override for every run") -> argparse.ArgumentParser:
+    """The argument parser of a script in scripts/: its docstring's first line as the
+    description, and the options every script shares: --set, --backend, --threads."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--set", action="append", default=[], metavar="GROUP.KEY=VALUE", help=set_help)
+    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
+    parser.add_argument("--threads", type=positive_int, help="Dr.Jit worker threads (default: one per core)")
+    return parser
+
+
+def use_backend(arguments) -> None:
+    """Start the backend a script's --backend and --threads ask for."""
+    from mi_nerf import backend
+
+    backend.use(arguments.backend, arguments.threads)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but a bad argument is reported like every other mistake: one line starting
     with ``error:`` and exit status 2 (instead of the usage text and ``prog: error:``)."""

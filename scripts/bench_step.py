@@ -18,7 +18,6 @@ object.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import tempfile
@@ -28,18 +27,15 @@ WARM_UP = 3
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from mi_nerf import cli
+
+    parser = cli.script_parser(__doc__, "config override")
     parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--set", action="append", default=[], metavar="GROUP.KEY=VALUE")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--data", help="dataset folder (default: a generated 64 px blocks dataset)")
-    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
-    parser.add_argument("--threads", type=int, help="Dr.Jit (and BLAS) worker threads (default: one per core)")
     arguments = parser.parse_args()
 
-    from mi_nerf import backend
-
-    backend.use(arguments.backend, arguments.threads)
+    cli.use_backend(arguments)
     import drjit as dr
 
     from mi_nerf import blas, generate, train

@@ -13,14 +13,15 @@ What is in a row: mi_nerf/depth_report.py.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from mi_nerf import cli
+
+    parser = cli.script_parser(__doc__, "config override for every run")
     parser.add_argument("--out", required=True)
     parser.add_argument("--scenes", default="sphere,blocks,plant,glossy,glass,wires,checker")
     parser.add_argument("--presets", default="fast,cpu")
@@ -28,15 +29,10 @@ def main() -> None:
     parser.add_argument("--views", default="100,2,8")
     parser.add_argument("--spp", type=int, default=64)
     parser.add_argument("--data-root", default="data")
-    parser.add_argument("--set", action="append", default=[], help="config override for every run")
     parser.add_argument("--existing", help="score the run folders in this folder instead of training")
-    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
-    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     arguments = parser.parse_args()
 
-    from mi_nerf import backend
-
-    backend.use(arguments.backend, arguments.threads)
+    cli.use_backend(arguments)
     from mi_nerf import depth_report, files
 
     out = Path(arguments.out)

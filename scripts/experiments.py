@@ -9,13 +9,14 @@ What runs and what is written: mi_nerf/experiments.py.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from mi_nerf import cli
+
+    parser = cli.script_parser(__doc__, "config override for every run")
     parser.add_argument("--out", required=True)
     parser.add_argument("--scenes", default="plant,blocks,wires")
     parser.add_argument("--res", type=int, default=64)
@@ -23,14 +24,9 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=10, help="val views scored per model")
     parser.add_argument("--validate-every", type=int, default=50)
     parser.add_argument("--data-root", default="data")
-    parser.add_argument("--set", action="append", default=[], help="config override for every run")
-    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
-    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     arguments = parser.parse_args()
 
-    from mi_nerf import backend
-
-    backend.use(arguments.backend, arguments.threads)
+    cli.use_backend(arguments)
     from mi_nerf import experiments
 
     report = experiments.run(Path(arguments.out), arguments.scenes.split(","), arguments.res, arguments.scale,

@@ -11,14 +11,15 @@ REPORT_DIR/table.md and table.json. What is in a row: mi_nerf/geometry_report.py
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from mi_nerf import cli
+
+    parser = cli.script_parser(__doc__, "config override for every run")
     parser.add_argument("--out", required=True)
     parser.add_argument("--scenes", default="blocks,plant,wires,sphere")
     parser.add_argument("--preset", default="fast")
@@ -29,14 +30,9 @@ def main() -> None:
     parser.add_argument("--surface-points", type=int, default=1_000_000,
                         help="ground-truth surface points of the datasets it generates")
     parser.add_argument("--data-root", default="data")
-    parser.add_argument("--set", action="append", default=[], help="config override for every run")
-    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
-    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     arguments = parser.parse_args()
 
-    from mi_nerf import backend
-
-    backend.use(arguments.backend, arguments.threads)
+    cli.use_backend(arguments)
     from mi_nerf import files, geometry_report
 
     out = Path(arguments.out)

@@ -11,24 +11,20 @@ DIR/<stage>; rerunning skips finished stages. Writes DIR/pipeline.md and DIR/pip
 
 from __future__ import annotations
 
-import argparse
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from mi_nerf import cli
+
+    parser = cli.script_parser(__doc__, "config override for every stage")
     parser.add_argument("data")
     parser.add_argument("--out", required=True)
     parser.add_argument("--scale", default="cpu", choices=("cpu", "seed", "tiny"))
     parser.add_argument("--ablations", action="store_true", help="also train the two ablations")
-    parser.add_argument("--set", action="append", default=[], help="config override for every stage")
     parser.add_argument("--views", type=int, help="score only the first N val views")
-    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
-    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     arguments = parser.parse_args()
 
-    from mi_nerf import backend
-
-    backend.use(arguments.backend, arguments.threads)
+    cli.use_backend(arguments)
     from pathlib import Path
 
     from mi_nerf import files, pipeline

@@ -14,24 +14,22 @@ minutes to 25 / 28 / 30 dB, final PSNR, SSIM, AbsRel, render seconds per image),
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from mi_nerf import cli
+
+    parser = cli.script_parser(__doc__, "config override for every variant")
     parser.add_argument("data")
     parser.add_argument("--out", required=True)
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--variants", default="classic,classic+grid,fast")
     parser.add_argument("--eval-views", type=int, default=2)
     parser.add_argument("--eval-at", default="1,2,4,6,8,10")
-    parser.add_argument("--set", action="append", default=[], help="config override for every variant")
     parser.add_argument("--depth", choices=("expected", "median"), default="expected", help="depth estimator scored")
-    parser.add_argument("--backend", default="llvm", choices=("llvm", "cuda"))
-    parser.add_argument("--threads", type=int, help="Dr.Jit worker threads (default: one per core)")
     parser.add_argument("--plot-only", action="store_true",
                         help="train nothing: rewrite the table and plots from REPORT_DIR/results.json")
     arguments = parser.parse_args()
@@ -44,9 +42,7 @@ def main() -> None:
                                  stored.get("eval_views", arguments.eval_views), stored.get("eval_at", arguments.eval_at)))
         return
 
-    from mi_nerf import backend
-
-    backend.use(arguments.backend, arguments.threads)
+    cli.use_backend(arguments)
     from mi_nerf import files, sweep
 
     names = arguments.variants.split(",")
