@@ -224,6 +224,7 @@ def _add_render(commands, parent) -> None:
                                   description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = z-depth of the --depth "
                                               "estimator, A = accumulated opacity) for every view, and render.json.")
     _add_run_arguments(command, "output folder (default RUN/SPLIT); with --path, the video FILE.mp4")
+    command.add_argument("--views", type=positive_int, help="render only the first N views")
     command.add_argument("--path", choices=("orbit", "spiral"),
                          help="render a video along this camera path instead of the split's views: FILE.mp4, "
                               "FILE_depth.mp4 and the frames in FILE.frames/ (an interrupted run resumes); the "
@@ -234,6 +235,7 @@ def _add_render(commands, parent) -> None:
 
 
 def _run_render(arguments) -> None:
+    import time
     from pathlib import Path
 
     from mi_nerf import checkpoint, data, evaluate, files, memory
@@ -245,11 +247,15 @@ def _run_render(arguments) -> None:
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
     downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
+    if arguments.views:
+        split = data.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
+    start = time.perf_counter()
     for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config),
                                    depth=arguments.depth):
         pass
-    print(f"wrote {len(split)} views to {out}")
+    print(f"wrote {len(split)} views of {split.intrinsics.width}x{split.intrinsics.height} to {out} in "
+          f"{time.perf_counter() - start:.1f} s; peak memory {memory.peak_resident_gb():.1f} GB")
 
 
 def _run_render_path(arguments) -> None:
@@ -351,6 +357,7 @@ def _run_eval(arguments) -> None:
     result = evaluate.score_split(model, split, out, arguments.chunk or memory.render_chunk(config),
                                   depth=arguments.depth)
     print(evaluate.format_summary(result))
+    print(f"peak memory {memory.peak_resident_gb():.1f} GB")
     print(f"wrote {out / 'metrics.json'}")
 
 

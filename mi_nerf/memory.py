@@ -46,6 +46,13 @@ MINIMUM_MICRO_BATCH = 32
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
 
 
+def peak_resident_gb() -> float:
+    """This process's peak resident memory so far (the kernel's VmHWM), in GB."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / GB
+
+
 def physical_memory() -> float:
     """Bytes of physical memory of this machine."""
     return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))

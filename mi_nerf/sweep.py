@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from mi_nerf import config as configuration
-from mi_nerf import data, files, plots, train
+from mi_nerf import data, files, memory, plots, train
 from mi_nerf.config import learning_rate_at
 from mi_nerf.evaluate import render_view, score_view
 from mi_nerf.rays import RayTable
@@ -34,6 +34,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
                                    "sampling.termination_threshold=1e-4", "sampling.size_to_scene=true"]),
     "fast": ("fast", []),
     "fast+sized": ("fast", ["sampling.size_to_scene=true"]),
+    "fast+terminate": ("fast", ["sampling.termination_threshold=1e-4"]),
+    "fast+sized+terminate": ("fast", ["sampling.size_to_scene=true", "sampling.termination_threshold=1e-4"]),
     "classic-single": ("cpu", ["sampling.samples_fine=0", "sampling.samples_coarse=96"]),
     "classic-no-encoding": ("cpu", ["field.position_frequencies=0", "field.direction_frequencies=0"]),
     "classic-narrow": ("cpu", ["field.width=64", "field.direction_width=32"]),
@@ -45,13 +47,6 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
 }
 THRESHOLDS = (25.0, 28.0, 30.0)
 RECENT_STEPS = 50
-
-
-def peak_memory_gb() -> float:
-    """The process's peak resident memory so far (VmHWM), in GB."""
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
 def evaluate_views(model, split: data.Split, table: RayTable, chunk: int, depth: str = "expected") -> dict:
@@ -66,7 +61,7 @@ def evaluate_views(model, split: data.Split, table: RayTable, chunk: int, depth:
         scores.append(score_view(image, split, table, index))
     means = {key: float(np.nanmean([s[key] for s in scores]))
              for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "opacity_in_mask")}
-    return {**means, "render_seconds": float(np.median(seconds)), "peak_memory_gb": peak_memory_gb()}
+    return {**means, "render_seconds": float(np.median(seconds)), "peak_memory_gb": memory.peak_resident_gb()}
 
 
 class StretchSchedule:

@@ -60,6 +60,8 @@ def test_render_writes_every_view(trained_run, tmp_path):
     assert sorted(path.name for path in out.iterdir()) == ["r_0.png", "r_0_depth.exr", "r_1.png", "r_1_depth.exr",
                                                            "render.json"]
     assert json.loads((out / "render.json").read_text())["depth"] == "expected"
+    assert cli.main(["render", str(trained_run), "--split", "val", "--views", "1", "--out", str(tmp_path / "one")]) == 0
+    assert sorted(path.name for path in (tmp_path / "one").iterdir()) == ["r_0.png", "r_0_depth.exr", "render.json"]
 
 
 def test_median_depth_is_the_surface_where_the_expected_depth_is_not(trained_run, tmp_path):
