@@ -239,4 +239,4 @@ def test_the_distortion_weight_decays_exponentially_over_the_run():
     assert loss_weights(settings, 0.0)["distortion"] == pytest.approx(0.1)
     assert loss_weights(settings, 0.5)["distortion"] == pytest.approx(0.01)
     assert loss_weights(settings, 1.0)["distortion"] == pytest.approx(0.001)
-    assert loss_weights(config.resolve("fast").loss, 0.7)["distortion"] == 0.0
+    assert loss_weights(config.resolve("tiny").loss, 0.7)["distortion"] == 0.0
