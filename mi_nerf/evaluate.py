@@ -32,12 +32,14 @@ DEPTH_ESTIMATORS = ("expected", "median")
 
 @dataclass
 class RenderedImage:
-    """colour (H, W, 3) on white in [0, 1]; opacity, z_depth, distance (H, W) float32."""
+    """colour (H, W, 3) on white in [0, 1]; opacity, z_depth, distance (H, W) float32; the
+    samples the fields were evaluated at per rendered ray (the last chunk's padding included)."""
 
     colour: np.ndarray
     opacity: np.ndarray
     z_depth: np.ndarray
     distance: np.ndarray
+    samples_per_ray: float = 0.0
 
 
 def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: cameras.Intrinsics,
@@ -50,13 +52,16 @@ def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: 
     chunk = min(chunk, pixels)
     first = view_index * pixels
     parts = {"colour": [], "opacity": [], "z_depth": [], "distance": []}
+    samples = 0
     for start in range(0, pixels, chunk):
         count = min(chunk, pixels - start)
         indices = np.arange(first + start, first + start + chunk, dtype=np.uint32)
         indices[count:] = first + start + count - 1  # pad: same kernel for every chunk
         with dr.suspend_grad():
             batch = table.gather(indices)
-            output = model(batch, rng=None).final
+            rendered = model(batch, rng=None)
+            samples += rendered.coarse_samples + rendered.fine_samples
+            output = rendered.final
             z_depth = output.z_depth if depth == "expected" else output.median_distance * batch.z_scale
             dr.eval(output.colour, output.opacity, z_depth, output.distance)  # one launch, not four
             parts["colour"].append(output.colour.numpy()[:, :count].T)
@@ -66,7 +71,8 @@ def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: 
     shape = (intrinsics.height, intrinsics.width)
     return RenderedImage(np.clip(np.concatenate(parts["colour"]), 0.0, 1.0).reshape(*shape, 3),
                          *(np.concatenate(parts[key]).reshape(shape).astype(np.float32)
-                           for key in ("opacity", "z_depth", "distance")))
+                           for key in ("opacity", "z_depth", "distance")),
+                         samples / (chunk * len(range(0, pixels, chunk))))
 
 
 def render_split(model: NeRFModel, split: data.Split, out: str | Path, chunk: int, progress: bool = True,
