@@ -317,7 +317,7 @@ PRESETS: dict[str, dict] = {
                               grid_warmup=100, grid_update_every=16),
              "optimisation": dict(iterations=3000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
                                   decay_steps=3000),
-             "loss": dict(distortion_weight=0.1, distortion_decay=0.3),
+             "loss": dict(distortion_weight=0.01),
              "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)},
     "tiny": {"field": dict(kind="mlp", mlp_depth=2, width=32, skip_layer=0, direction_width=16,
                            position_frequencies=4, direction_frequencies=2),
@@ -329,8 +329,8 @@ PRESETS: dict[str, dict] = {
 DEFAULT_PRESET = "fast"
 PRESET_DESCRIPTIONS = {
     "fast": "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
-            "random backgrounds and a decaying distortion loss; about 3 minutes on 2 CPU cores, the best images "
-            "and depth per minute",
+            "random backgrounds and a distortion loss; about 3 minutes on 2 CPU cores, the best images and depth "
+            "per minute",
     "cpu": "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs, (32, 64) samples, 512 rays, "
            "random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
     "seed-single": "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from mi_nerf import config as configuration
-from mi_nerf import data, files, memory, plots, train
+from mi_nerf import checkpoint, data, files, memory, plots, train
 from mi_nerf.config import learning_rate_at
 from mi_nerf.evaluate import render_view, score_view
 from mi_nerf.rays import RayTable
@@ -116,10 +116,11 @@ class EvaluateAt:
 
 
 def run_variant(name: str, dataset: str | Path, minutes: float, eval_at: list[float], eval_views: int,
-                overrides: list[str] = (), log=print, depth: str = "expected") -> dict:
+                overrides: list[str] = (), log=print, depth: str = "expected", keep: Path | None = None) -> dict:
     """Train variant ``name`` of :data:`VARIANTS` for ``minutes`` of training time on
     ``dataset``, scoring it at the minutes of ``eval_at`` (the budget is always one of them)
-    with the ``depth`` estimator."""
+    with the ``depth`` estimator; with ``keep``, the trained run is saved there as a run
+    folder (config.json and checkpoint.npz, for render, eval, mesh)."""
     preset, own = VARIANTS[name]
     config = configuration.resolve(preset, None, [*own, *overrides, "optimisation.iterations=100000000",
                                                   "logging.validate_every=0"])
@@ -128,6 +129,10 @@ def run_variant(name: str, dataset: str | Path, minutes: float, eval_at: list[fl
     times = sorted({60.0 * value for value in eval_at if value < minutes} | {60.0 * minutes})
     evaluation = EvaluateAt(name, times, split, run.plan.render_chunk, log, depth)
     train.fit(run, [StretchSchedule(60.0 * minutes), evaluation], until=evaluation.done)
+    if keep is not None:
+        files.make_output_folder(keep)
+        checkpoint.write_config(keep, run.config, Path(dataset))
+        checkpoint.save(keep / checkpoint.CHECKPOINT, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
     return {"variant": name, "preset": preset, "overrides": own, "depth": depth, "points": evaluation.points}
 
 

@@ -30,6 +30,8 @@ def main() -> None:
     parser.add_argument("--eval-views", type=int, default=2)
     parser.add_argument("--eval-at", default="1,2,4,6,8,10")
     parser.add_argument("--depth", choices=("expected", "median"), default="expected", help="depth estimator scored")
+    parser.add_argument("--keep", action="store_true",
+                        help="save each trained variant as a run folder REPORT_DIR/runs/<variant>")
     parser.add_argument("--plot-only", action="store_true",
                         help="train nothing: rewrite the table and plots from REPORT_DIR/results.json")
     arguments = parser.parse_args()
@@ -55,7 +57,7 @@ def main() -> None:
     for name in names:
         results.append(sweep.run_variant(name, arguments.data, arguments.minutes, eval_at, arguments.eval_views,
                                          arguments.set, log=lambda point: print(json.dumps(point), flush=True),
-                                         depth=arguments.depth))
+                                         depth=arguments.depth, keep=out / "runs" / name if arguments.keep else None))
         files.write_json(out / "results.json", {"data": str(arguments.data), "minutes": arguments.minutes,
                                                 "eval_views": arguments.eval_views, "eval_at": arguments.eval_at,
                                                 "results": results})

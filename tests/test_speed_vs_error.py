@@ -25,7 +25,7 @@ def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     out = tmp_path / "sweep"
     command = [sys.executable, str(SCRIPT), str(sphere_dataset), "--out", str(out), "--variants", "classic,fast",
                "--minutes", "0.05", "--eval-at", "0.02,0.05", "--eval-views", "1",
-               "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16"]
+               "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16", "--keep"]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert completed.returncode == 0, completed.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())
@@ -36,6 +36,7 @@ def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
         assert all(np.isfinite(point["psnr"]) and point["render_seconds"] > 0 for point in result["points"])
     table = (out / "results.md").read_text()
     assert "| classic |" in table and "| fast |" in table
+    assert all((out / "runs" / name / "checkpoint.npz").exists() for name in ("classic", "fast"))
     assert table.count("| fast | ") == 3 and "peak GB" in table  # the summary row and two evaluation points
     assert all(0 < point["peak_memory_gb"] < 24 and 0 <= point["opacity_in_mask"] <= 1
                for result in results["results"] for point in result["points"])
