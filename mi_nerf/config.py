@@ -306,7 +306,7 @@ PRESETS: dict[str, dict] = {
                     "optimisation": dict(iterations=50000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
                                          decay_steps=1000)},
     "cpu": {"field": dict(kind="mlp", mlp_depth=4, width=128, skip_layer=2, direction_width=64,
-                          position_frequencies=8, direction_frequencies=4),
+                          position_frequencies=8, direction_frequencies=4, density_activation="softplus"),
             "sampling": dict(rays_per_step=512, samples_coarse=32, samples_fine=64),
             "optimisation": dict(iterations=900, learning_rate=2e-3, schedule="exponential", lr_decay=0.1,
                                  decay_steps=900),
@@ -331,8 +331,8 @@ PRESET_DESCRIPTIONS = {
     "fast": "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
             "random backgrounds and a distortion loss; about 3 minutes on 2 CPU cores, the best images and depth "
             "per minute",
-    "cpu": "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs, (32, 64) samples, 512 rays, "
-           "random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
+    "cpu": "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
+           "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
     "seed-single": "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",
     "seed-double": "the reference DoubleNeRF: 8x256, (Nc, Nf) = (96, 128), 4096 rays, lr 5e-4, StepLR 0.9 / 1000 "
                    "(a GPU)",
