@@ -13,6 +13,10 @@ The lattice has ``resolution`` points per axis with the box's corners as its fir
 points: x_i = box_min + i (box_max - box_min) / (resolution - 1), i = 0 .. resolution - 1,
 in both other axes likewise; marching cubes (``skimage.measure.marching_cubes``, Lewiner)
 places the surface {density = threshold} by linear interpolation between lattice points.
+Cavities, regions below the threshold that no path through below-threshold lattice points
+connects to the box's boundary, are filled first (they take the lattice's largest density):
+no camera outside the object can see them, and a trained field leaves its unconstrained
+interior full of them (on a `fast` sphere model, 54% of the vertices lay inside the sphere).
 A field whose lattice never crosses the threshold has no surface: that is a UserError naming
 the density range, never an empty mesh.
 """
@@ -85,6 +89,21 @@ def _evaluate_lattice(density_function, box, resolution, occupied_function, chun
     return density.reshape(resolution, resolution, resolution), evaluated
 
 
+def fill_cavities(density: np.ndarray, threshold: float) -> np.ndarray:
+    """``density`` (R, R, R) with every below-``threshold`` lattice point that is not connected
+    to the lattice's faces through below-threshold points (6-neighbours) raised to the
+    lattice's largest density; a copy when anything changes."""
+    from scipy import ndimage
+
+    inside = density > threshold
+    cavities = ndimage.binary_fill_holes(inside) & ~inside
+    if not cavities.any():
+        return density
+    filled = density.copy()
+    filled[cavities] = density.max()
+    return filled
+
+
 def extract_mesh(density_function: DensityFunction, box, threshold: float, resolution: int = DEFAULT_RESOLUTION,
                  occupied_function=None, chunk: int = DEFAULT_CHUNK) -> Extraction:
     """The surface {density = threshold} of a field over ``box`` ((2, 3): min and max corner).
@@ -93,7 +112,8 @@ def extract_mesh(density_function: DensityFunction, box, threshold: float, resol
     lattice plus one chunk); lattice points where ``occupied_function`` is False count as
     density 0 and are never passed to ``density_function``. Vertices are in scene units,
     normals point towards decreasing density (outward for a solid object) and faces wind
-    counter-clockwise seen from that side. Vertices lie within one lattice spacing
+    counter-clockwise seen from that side. Enclosed cavities are filled (:func:`fill_cavities`),
+    so the mesh is the surface seen from outside. Vertices lie within one lattice spacing
     (box size / (R - 1)) of the true surface for a smooth field.
 
     Raises UserError if the density is not finite somewhere, or never crosses ``threshold``.
@@ -115,6 +135,7 @@ def extract_mesh(density_function: DensityFunction, box, threshold: float, resol
         raise UserError(f"no surface at threshold {threshold:g}: the density over the box lies in "
                         f"[{low:g}, {high:g}]; choose a threshold inside that range")
     start = time.perf_counter()
+    density = fill_cavities(density, threshold)
     spacing = tuple((box[1] - box[0]) / (resolution - 1))
     vertices, faces, normals, _ = measure.marching_cubes(density, level=threshold, spacing=spacing)
     marching_seconds = time.perf_counter() - start

@@ -76,7 +76,10 @@ def test_the_adapters_pad_every_field_call_to_one_size(tiny_run):
     density = field_callables.density_function(model, chunk=1024)(points)
     assert sizes == [1024, 1024, 1024] and density.shape == (2500,)
     field.density_at = original
-    np.testing.assert_allclose(density, field_callables.density_function(model, chunk=4096)(points), rtol=1e-5)
+    # Other chunk sizes sum the float32 products in another order (BLAS blocking, the route rule):
+    # equal to rounding, relative to the largest density.
+    np.testing.assert_allclose(density, field_callables.density_function(model, chunk=4096)(points), rtol=1e-5,
+                               atol=1e-5 * float(density.max()))
     occupied = field_callables.occupied_function(model, chunk=1024)(points)
     assert occupied.dtype == bool and occupied.shape == (2500,)
     colours = field_callables.colour_function(model, chunk=1024)(points, np.tile([0.0, 0.0, -1.0], (2500, 1)))

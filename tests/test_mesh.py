@@ -34,6 +34,34 @@ def test_marching_cubes_on_a_sphere_density_gives_the_unit_sphere_with_outward_n
     assert result.evaluated_points == RESOLUTION**3
 
 
+def shell_density(points):
+    """10 in the shell 0.5 < |p| < 1 (a hollow ball), 0 in its cavity and outside."""
+    radius = np.linalg.norm(points, axis=1)
+    return np.where((radius > 0.5) & (radius < 1.0), 10.0, 0.0)
+
+
+def test_an_enclosed_cavity_is_filled_so_only_the_outer_surface_is_meshed():
+    vertices = mesh.extract_mesh(shell_density, BOX, threshold=5.0, resolution=RESOLUTION).mesh.vertices
+    radius = np.linalg.norm(vertices, axis=1)
+    assert np.abs(radius - 1.0).max() < SPACING, "no vertex on the cavity's wall at radius 0.5"
+    lattice = shell_density(mesh.lattice_points(BOX, RESOLUTION, 0, RESOLUTION**3)).reshape((RESOLUTION,) * 3)
+    filled = mesh.fill_cavities(lattice, 5.0)
+    assert np.all(filled[lattice > 5.0] == 10.0) and np.all(filled[lattice <= 5.0] >= 0.0)
+    centre = RESOLUTION // 2
+    assert filled[centre, centre, centre] == 10.0 and filled[0, 0, 0] == 0.0
+
+
+def test_a_cavity_open_to_the_box_boundary_is_not_filled():
+    def open_shell(points):  # the shell cut open by the half-space x > 0.2, through the cavity to the box's face
+        return np.where(points[:, 0] > 0.2, 0.0, shell_density(points))
+
+    lattice = open_shell(mesh.lattice_points(BOX, RESOLUTION, 0, RESOLUTION**3)).reshape((RESOLUTION,) * 3)
+    assert np.array_equal(mesh.fill_cavities(lattice, 5.0), lattice)
+    radius = np.linalg.norm(mesh.extract_mesh(open_shell, BOX, threshold=5.0, resolution=RESOLUTION).mesh.vertices,
+                            axis=1)
+    assert radius.min() < 0.5 + SPACING, "the inner wall is visible through the opening and meshed"
+
+
 def test_the_lattice_includes_the_box_corners():
     points = mesh.lattice_points(BOX, 4, 0, 64)
     np.testing.assert_array_equal(points[0], BOX[0])
