@@ -15,8 +15,8 @@ in both other axes likewise; marching cubes (``skimage.measure.marching_cubes``,
 places the surface {density = threshold} by linear interpolation between lattice points.
 Cavities, regions below the threshold that no path through below-threshold lattice points
 connects to the box's boundary, are filled first (they take the lattice's largest density):
-no camera outside the object can see them, and a trained field leaves its unconstrained
-interior full of them (on a `fast` sphere model, 54% of the vertices lay inside the sphere).
+no camera outside the object can see them. Interior surfaces that a gap in the outer
+surface connects to the outside stay.
 A field whose lattice never crosses the threshold has no surface: that is a UserError naming
 the density range, never an empty mesh.
 """
