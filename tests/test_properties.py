@@ -21,7 +21,8 @@ from mi_nerf import render, sampling  # noqa: E402
 SETTINGS = settings(max_examples=30, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
-DENSITY = st.one_of(st.just(0.0), st.sampled_from([1e-6, 1.0, 1e3, 1e6]),
+# The sampled values are float32 numbers (hypothesis refuses a float64 like 1e-6 that float32 rounds).
+DENSITY = st.one_of(st.just(0.0), st.sampled_from([float(np.float32(value)) for value in (1e-6, 1.0, 1e3, 1e6)]),
                     st.floats(0.0, 1e6, width=32, allow_nan=False, allow_infinity=False))
 # Distances are 0 or normal floats: Dr.Jit's LLVM kernels flush subnormals (< 1.2e-38) to 0.
 INCREMENT = st.one_of(st.just(0.0), st.floats(2.0**-20, 2.0, width=32))
