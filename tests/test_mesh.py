@@ -44,9 +44,12 @@ def test_an_enclosed_cavity_is_filled_so_only_the_outer_surface_is_meshed():
     vertices = mesh.extract_mesh(shell_density, BOX, threshold=5.0, resolution=RESOLUTION).mesh.vertices
     radius = np.linalg.norm(vertices, axis=1)
     assert np.abs(radius - 1.0).max() < SPACING, "no vertex on the cavity's wall at radius 0.5"
-    lattice = shell_density(mesh.lattice_points(BOX, RESOLUTION, 0, RESOLUTION**3)).reshape((RESOLUTION,) * 3)
+    points = mesh.lattice_points(BOX, RESOLUTION, 0, RESOLUTION**3)
+    lattice = shell_density(points).reshape((RESOLUTION,) * 3)
     filled = mesh.fill_cavities(lattice, 5.0)
-    assert np.all(filled[lattice > 5.0] == 10.0) and np.all(filled[lattice <= 5.0] >= 0.0)
+    radius = np.linalg.norm(points, axis=1).reshape((RESOLUTION,) * 3)
+    assert np.all(filled[radius < 1.0] == 10.0), "the shell kept, its cavity raised to the largest density"
+    assert np.all(filled[radius >= 1.0] == 0.0), "nothing outside the shell changes"
     centre = RESOLUTION // 2
     assert filled[centre, centre, centre] == 10.0 and filled[0, 0, 0] == 0.0
 
