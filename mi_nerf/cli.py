@@ -411,12 +411,13 @@ def _run_depth_eval(arguments) -> None:
         print(f"wrote {arguments.json}")
 
 
-def _add_mesh_eval(commands) -> None:
+def _add_mesh_eval(commands, parent) -> None:
     command = commands.add_parser(
-        "mesh-eval", help="score a mesh against a dataset's ground-truth surface",
+        "mesh-eval", parents=[parent], help="score a mesh against a dataset's ground-truth surface",
         description="Accuracy, completeness, Chamfer-L1, precision/recall/F-score at 0.5%% and 1%% of the box "
                     "diagonal and normal consistency of a PLY mesh against DATA/surface.npz (written by "
-                    "mi-nerf generate), on points sampled uniformly by area on the mesh.")
+                    "mi-nerf generate), on points sampled uniformly by area on the mesh; by default only the "
+                    "samples a training camera sees (the mesh occluding) are scored.")
     command.add_argument("mesh", metavar="FILE.ply", help="triangle mesh (PLY, e.g. from mi-nerf mesh)")
     command.add_argument("data", metavar="DATA", help="dataset folder with dataset.json and surface.npz")
     command.add_argument("--json", metavar="OUT", required=True, help="write the metrics to this JSON file")
@@ -424,14 +425,16 @@ def _add_mesh_eval(commands) -> None:
     command.add_argument("--samples", type=positive_int, metavar="N",
                          help="points sampled on the mesh (default: as many as the ground truth has)")
     command.add_argument("--seed", type=int, default=0, help="seed of the mesh samples (default 0)")
-    command.set_defaults(handler=_run_mesh_eval, uses_drjit=False)  # files only: Dr.Jit is not loaded
+    command.add_argument("--no-cull", action="store_true",
+                         help="score every mesh sample, also those no training camera sees (interior sheets)")
+    command.set_defaults(handler=_run_mesh_eval)
 
 
 def _run_mesh_eval(arguments) -> None:
     from mi_nerf import mesh_eval
 
     report = mesh_eval.run(arguments.mesh, arguments.data, json_path=arguments.json, picture=arguments.picture,
-                           samples=arguments.samples, seed=arguments.seed)
+                           samples=arguments.samples, seed=arguments.seed, cull=not arguments.no_cull)
     print(mesh_eval.format_summary(report))
     print(f"wrote {arguments.json}" + (f" and {arguments.picture}" if arguments.picture else ""))
 
@@ -449,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval(commands, parent)
     _add_mesh(commands, parent)
     _add_depth_eval(commands)
-    _add_mesh_eval(commands)
+    _add_mesh_eval(commands, parent)
     return parser
 
 

@@ -166,6 +166,29 @@ def _image_path(root: Path, file_path: str) -> Path:
     return path if path.suffix else path.with_name(path.name + ".png")
 
 
+def _read_frames(root: Path, split: str) -> tuple[Path, dict, list, list[np.ndarray], list[Path]]:
+    """(transforms file, its contents, the split's frames, their (4, 4) camera-to-world
+    matrices, their image paths), checked, with one-line errors naming the file."""
+    path, selection = _transforms_file(root, split)
+    transforms = files.read_json(path)
+    frames = transforms.get("frames")
+    if not isinstance(frames, list):
+        raise UserError(f"{path}: missing key 'frames' (a list)")
+    frames = _select_frames(frames, selection)
+    if not frames:
+        raise UserError(f"{path}: split '{split}' has no frames")
+    matrices = [_frame_matrix(frame, path, index) for index, frame in enumerate(frames)]
+    return path, transforms, frames, matrices, [_image_path(root, str(frame["file_path"])) for frame in frames]
+
+
+def load_cameras(root: str | Path, split: str) -> tuple[np.ndarray, Intrinsics]:
+    """A split's cameras without its images: (N, 4, 4) float64 Blender camera-to-world
+    matrices and the intrinsics (the image size read from the first frame)."""
+    path, transforms, _, matrices, image_paths = _read_frames(Path(root), split)
+    height, width = files.read_png(image_paths[0]).shape[:2]
+    return np.stack(matrices), _intrinsics(transforms, path, width, height)
+
+
 def load_split(root: str | Path, split: str, with_depth: bool = True, downscale: int = 1) -> Split:
     """Load one split: images, cameras, intrinsics, and ground-truth depth when present.
 
@@ -177,16 +200,7 @@ def load_split(root: str | Path, split: str, with_depth: bool = True, downscale:
     if downscale < 1:
         raise UserError(f"downscale must be a positive integer, got {downscale}")
     root = Path(root)
-    path, selection = _transforms_file(root, split)
-    transforms = files.read_json(path)
-    frames = transforms.get("frames")
-    if not isinstance(frames, list):
-        raise UserError(f"{path}: missing key 'frames' (a list)")
-    frames = _select_frames(frames, selection)
-    if not frames:
-        raise UserError(f"{path}: split '{split}' has no frames")
-    matrices = [_frame_matrix(frame, path, index) for index, frame in enumerate(frames)]
-    image_paths = [_image_path(root, str(frame["file_path"])) for frame in frames]
+    path, transforms, frames, matrices, image_paths = _read_frames(root, split)
     images = []
     for index, image_path in enumerate(image_paths):
         image = files.read_png(image_path)

@@ -6,7 +6,8 @@ missing; the run trains in ``OUT/<scene>-<preset>`` (mi_nerf.depth_report.train_
 mesh is extracted at ``resolution``^3 with the automatic threshold (``mesh.ply``) and scored
 with mesh-eval (``mesh.json``, ``mesh.png``). A row holds Chamfer-L1, accuracy and
 completeness over the box diagonal, precision, recall and F-score at 1%, normal
-consistency, the face count and the seconds of the extraction.
+consistency, the share of mesh samples a training camera sees (the scored ones), the face
+count and the seconds of the extraction.
 """
 
 from __future__ import annotations
@@ -36,9 +37,10 @@ def row(scene: str, preset: str, run: Path, dataset: Path, resolution: int) -> d
 
 def markdown(rows: list[dict]) -> str:
     """The table: Chamfer-L1, accuracy, completeness (% of the diagonal), F-score at 1% with
-    its precision and recall, normal consistency, faces, extraction seconds."""
-    header = ("| scene | Chamfer-L1 | accuracy | completeness | F@1% (P / R) | F@0.5% | normal consistency | faces "
-              "| mesh s |")
+    its precision and recall, normal consistency, the scored (seen) share of the mesh
+    samples, faces, extraction seconds."""
+    header = ("| scene | Chamfer-L1 | accuracy | completeness | F@1% (P / R) | F@0.5% | normal consistency | seen "
+              "| faces | mesh s |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for entry in rows:
         over = entry["distance_over_diagonal"]
@@ -47,7 +49,8 @@ def markdown(rows: list[dict]) -> str:
         lines.append(f"| {entry['scene']} | {over['chamfer_l1']:.2%} | {over['accuracy']:.2%} | "
                      f"{over['completeness']:.2%} | {at_1['f_score']:.3f} ({at_1['precision']:.3f} / "
                      f"{at_1['recall']:.3f}) | {at_half['f_score']:.3f} | {entry['normal_consistency']:.3f} | "
-                     f"{extraction['faces']:,} | {extraction['seconds']:.1f} |")
+                     f"{entry['mesh_samples_scored'] / entry['mesh_samples']:.0%} | {extraction['faces']:,} | "
+                     f"{extraction['seconds']:.1f} |")
     return "\n".join(lines)
 
 

@@ -6,17 +6,23 @@ compared with ``surface.npz`` (:mod:`mi_nerf.surface`) through nearest neighbour
 (``scipy.spatial.cKDTree``). With P the mesh samples, G all ground-truth points and
 G_seen those a training camera sees, d(x, Y) = min_y |x - y|:
 
-- accuracy     = mean_(p in P) d(p, G): how far the mesh is from the true surface. Against
-  all of G, seen or not: the true surface is known everywhere, and a mesh that closes an
-  object's unseen underside correctly is not wrong there; geometry far from every true
-  surface (floaters, fog) counts in full.
+- accuracy     = mean_(p in P_seen) d(p, G): how far the mesh is from the true surface.
+  P_seen are the mesh samples a training camera sees, with the mesh itself as the occluder
+  (:func:`seen_samples`, the test ``surface.npz`` uses for G_seen): the visibility culling
+  of MonoSDF and Neuralangelo. A field is never told what lies behind its surfaces or
+  where no camera looks, and marching cubes turns that unconstrained density into interior
+  sheets, which a gap in an unseen underside (a sphere's bottom) connects to the outside;
+  culling leaves them out, and ``cull=False`` (``--no-cull``) scores every sample.
+  Against all of G, seen or not: the true surface is known everywhere, and a mesh that
+  closes an object's unseen underside correctly is not wrong there; geometry far from
+  every true surface (floaters, fog) that a camera sees counts in full.
 - completeness = mean_(g in G_seen) d(g, P): how much of the surface that could be
   reconstructed is. Only the seen points: a camera never saw the rest.
 - chamfer_l1   = (accuracy + completeness) / 2.
-- precision(tau) = share of P with d(p, G) < tau, recall(tau) = share of G_seen with
+- precision(tau) = share of P_seen with d(p, G) < tau, recall(tau) = share of G_seen with
   d(g, P) < tau, f_score = 2 precision recall / (precision + recall) (0 when both are 0),
   at tau = 0.5% and 1% of the dataset box's diagonal (``bounding_box`` in dataset.json).
-- normal_consistency = (mean_P |n_p . n_g(p)| + mean_(G_seen) |n_g . n_p(g)|) / 2, with
+- normal_consistency = (mean_(P_seen) |n_p . n_g(p)| + mean_(G_seen) |n_g . n_p(g)|) / 2, with
   n_g(p) the normal of p's nearest ground-truth point and vice versa; the absolute value
   ignores orientation (open surfaces have none). Mesh samples carry their face's normal.
 
@@ -32,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf import data, files, ply, surface
+from mi_nerf import backend, data, files, ply, surface
 from mi_nerf.errors import UserError
 from mi_nerf.mesh import Mesh
 
@@ -123,27 +129,54 @@ def _read_inputs(ply_path, dataset_path):
     return mesh, areas, truth, float(np.linalg.norm(box[1] - box[0])), info.get("up_axis", "z")
 
 
-def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0) -> tuple[dict, np.ndarray]:
+def mesh_scene(mesh: Mesh):
+    """A Mitsuba scene whose one shape is ``mesh`` (for ray casts against it)."""
+    mi = backend.mitsuba()
+    shape = mi.Mesh("mesh", len(mesh.vertices), len(mesh.faces))
+    parameters = mi.traverse(shape)
+    parameters["vertex_positions"] = mi.Float(np.ascontiguousarray(mesh.vertices, dtype=np.float32).reshape(-1))
+    parameters["faces"] = mi.UInt32(np.ascontiguousarray(mesh.faces, dtype=np.uint32).reshape(-1))
+    parameters.update()
+    return mi.load_dict({"type": "scene", "mesh": shape})
+
+
+def seen_samples(mesh: Mesh, points: np.ndarray, dataset_path) -> np.ndarray:
+    """Bool (N,): which of the (N, 3) points on ``mesh`` one of the dataset's training cameras
+    sees, the mesh occluding (:func:`mi_nerf.surface.seen_by_cameras`)."""
+    camera_to_world, intrinsics = data.load_cameras(dataset_path, "train")
+    return surface.seen_by_cameras(mesh_scene(mesh), points, camera_to_world, intrinsics)
+
+
+def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0,
+             cull: bool = True) -> tuple[dict, np.ndarray]:
     """Score the mesh in ``ply_path`` against ``dataset_path``'s surface.npz.
 
-    ``samples``: mesh points to draw (default: as many as the ground truth holds). Returns
-    (the JSON-ready report, the (samples, 3) mesh points with their distance to the truth
-    as a 4th column, for :func:`write_picture`).
+    ``samples``: mesh points to draw (default: as many as the ground truth holds); ``cull``:
+    score only those a training camera sees (:func:`seen_samples`). Returns (the JSON-ready
+    report, the scored (M, 3) mesh points with their distance to the truth as a 4th column,
+    for :func:`write_picture`).
     """
     mesh, areas, truth, diagonal, up_axis = _read_inputs(ply_path, dataset_path)
     count = len(truth) if samples is None else samples
     points, normals = sample_mesh(mesh, count, np.random.default_rng(seed), areas)
+    if cull:
+        seen = seen_samples(mesh, points, dataset_path)
+        if not seen.any():
+            raise UserError(f"{ply_path}: no training camera of {dataset_path} sees the mesh; is it in the "
+                            "dataset's scene frame? (--no-cull scores it anyway)")
+        points, normals = points[seen], normals[seen]
     metrics, distances = point_metrics(points, normals, truth.points.astype(np.float64),
                                        truth.normals.astype(np.float64), truth.seen, diagonal)
     report = {
         "mesh": str(ply_path), "dataset": str(dataset_path),
         "mesh_vertices": len(mesh.vertices), "mesh_faces": len(mesh.faces),
         "mesh_area": float(areas.sum()),
-        "mesh_samples": count, "seed": seed,
+        "mesh_samples": count, "seed": seed, "culled": cull, "mesh_samples_scored": len(points),
         "ground_truth_points": len(truth), "ground_truth_seen": int(truth.seen.sum()),
         "diagonal": diagonal, "up_axis": up_axis,
         **metrics,
-        "notes": ("accuracy: mean distance of the mesh samples to all ground-truth points; completeness: mean "
+        "notes": ("accuracy: mean distance of the scored mesh samples (culled: those a training camera sees, "
+                  "the mesh occluding) to all ground-truth points; completeness: mean "
                   "distance of the seen ground-truth points to the mesh samples; chamfer_l1 their mean; "
                   "precision/recall/f_score at tau = fraction x diagonal; normal_consistency: mean |n . n'| of "
                   "nearest neighbours, both directions averaged."),
@@ -154,7 +187,9 @@ def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0) 
 def format_summary(report: dict) -> str:
     """A few lines: the distances in scene units and % of the diagonal, F-scores, normals."""
     distance, relative = report["distance"], report["distance_over_diagonal"]
-    lines = [f"mesh {report['mesh']}: {report['mesh_faces']} faces, {report['mesh_samples']} samples; ground truth "
+    scored = (f" ({report['mesh_samples_scored']} seen by a training camera)" if report["culled"] else "")
+    lines = [f"mesh {report['mesh']}: {report['mesh_faces']} faces, {report['mesh_samples']} samples{scored}; "
+             f"ground truth "
              f"{report['ground_truth_points']} points, {report['ground_truth_seen']} seen; diagonal "
              f"{report['diagonal']:.4f}"]
     for key in ("accuracy", "completeness", "chamfer_l1"):
@@ -167,7 +202,7 @@ def format_summary(report: dict) -> str:
 
 
 def write_picture(path: str | Path, report: dict, samples: np.ndarray, generator: np.random.Generator) -> None:
-    """A PNG of (up to PICTURE_POINTS of) the mesh samples coloured by their distance to the
+    """A PNG of (up to PICTURE_POINTS of) the scored mesh samples coloured by their distance to the
     ground truth, from two views, with a colour bar from 0 to 1% of the diagonal."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -201,14 +236,15 @@ def write_picture(path: str | Path, report: dict, samples: np.ndarray, generator
         figure.savefig(temporary, format="png")
 
 
-def run(ply_path, dataset_path, json_path=None, picture=None, samples: int | None = None, seed: int = 0) -> dict:
+def run(ply_path, dataset_path, json_path=None, picture=None, samples: int | None = None, seed: int = 0,
+        cull: bool = True) -> dict:
     """Evaluate, then (only once everything was read) write the picture and the JSON file."""
     for path, flag in ((json_path, "--json"), (picture, "--picture")):
         if path is not None and Path(path).is_dir():
             raise UserError(f"{path}: is a folder; {flag} needs a file name")
     if samples is not None and samples <= 0:
         raise UserError(f"mesh samples must be positive, got {samples}")
-    report, mesh_samples = evaluate(ply_path, dataset_path, samples, seed)
+    report, mesh_samples = evaluate(ply_path, dataset_path, samples, seed, cull)
     for path in (json_path, picture):
         if path is not None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)

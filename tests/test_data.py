@@ -93,3 +93,12 @@ def test_missing_folder_through_a_real_process_has_no_traceback(tmp_path):
                             capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
     assert result.returncode == 2
     assert result.stderr.strip() == f"error: {tmp_path / 'absent'}: dataset folder not found"
+
+
+def test_cameras_without_images_equal_the_loaded_split(sphere_dataset):
+    from mi_nerf import data
+
+    camera_to_world, intrinsics = data.load_cameras(sphere_dataset, "train")
+    split = data.load_split(sphere_dataset, "train", with_depth=False)
+    np.testing.assert_array_equal(camera_to_world, split.camera_to_world)
+    assert intrinsics == split.intrinsics and (intrinsics.width, intrinsics.height) == (24, 16)

@@ -1,7 +1,6 @@
 """Mesh scoring: hand-computed Chamfer and F-scores, normals, sampling, the command."""
 
 import json
-import sys
 
 import numpy as np
 import pytest
@@ -70,13 +69,24 @@ def test_mesh_samples_are_uniform_by_area_and_lie_on_their_faces():
 
 @pytest.fixture(scope="module")
 def sphere_truth(tmp_path_factory):
-    """A dataset folder with only what mesh-eval reads: dataset.json and 100,000 points on the
-    unit sphere, those with z > -0.5 seen."""
+    """A dataset folder with only what mesh-eval reads: dataset.json, 12 training cameras on
+    the upper hemisphere at distance 4 (transforms_train.json and one 16 px image for the
+    size) and 100,000 points on the unit sphere, flagged seen by those cameras."""
+    from mi_nerf import backend, cameras
+
     folder = tmp_path_factory.mktemp("truth")
     files.write_json(folder / "dataset.json", {"bounding_box": [[-1.5] * 3, [1.5] * 3], "up_axis": "z"})
+    poses = cameras.hemisphere_poses(12, np.zeros(3), 4.0, "z", np.random.default_rng(2))
+    files.write_json(folder / "transforms_train.json", {
+        "camera_angle_x": 0.8, "frames": [{"file_path": f"./train/r_{index}", "transform_matrix": pose.tolist()}
+                                          for index, pose in enumerate(poses)]})
+    (folder / "train").mkdir()
+    files.write_png(folder / "train" / "r_0.png", np.ones((16, 16, 4), np.float32))
     points = np.random.default_rng(1).normal(size=(100_000, 3))
     points /= np.linalg.norm(points, axis=1, keepdims=True)
-    surface.write(folder / surface.SURFACE_FILE, surface.SurfaceSamples(points, points, points[:, 2] > -0.5))
+    unit_sphere = backend.mitsuba().load_dict({"type": "scene", "sphere": {"type": "sphere"}})
+    seen = surface.seen_by_cameras(unit_sphere, points, poses, cameras.Intrinsics.from_fov_x(16, 16, 0.8))
+    surface.write(folder / surface.SURFACE_FILE, surface.SurfaceSamples(points, points, seen))
     return folder
 
 
@@ -124,6 +134,7 @@ def write_empty_mesh(path):
     ("empty mesh", "the mesh is empty"),
     ("no surface.npz", "surface.npz: file not found; regenerate the dataset with mi-nerf generate"),
     ("no dataset.json", "no dataset.json with a bounding_box"),
+    ("no training cameras", "no transforms_train.json or transforms.json"),
     ("json is a folder", "is a folder; --json needs a file name"),
 ])
 def test_mesh_eval_refuses_bad_inputs_in_one_line_and_writes_nothing(sphere_truth, tmp_path, capsys, case, message):
@@ -145,6 +156,8 @@ def test_mesh_eval_refuses_bad_inputs_in_one_line_and_writes_nothing(sphere_trut
         (dataset / "surface.npz").unlink()
     elif case == "no dataset.json":
         (dataset / "dataset.json").unlink()
+    elif case == "no training cameras":
+        (dataset / "transforms_train.json").unlink()
     else:
         arguments["json"] = tmp_path
     capsys.readouterr()
@@ -155,13 +168,44 @@ def test_mesh_eval_refuses_bad_inputs_in_one_line_and_writes_nothing(sphere_trut
     assert not (tmp_path / "out").exists()
 
 
-def test_mesh_eval_does_not_load_drjit(sphere_truth, tmp_path):
-    import subprocess
+def merged(first: mesh.Mesh, second: mesh.Mesh) -> mesh.Mesh:
+    """One mesh with the faces of both."""
+    return mesh.Mesh(np.concatenate([first.vertices, second.vertices]),
+                     np.concatenate([first.faces, second.faces + len(first.vertices)]),
+                     np.concatenate([first.normals, second.normals]))
 
-    path = sphere_mesh(tmp_path, 1.0)
-    script = ("import sys; from mi_nerf import cli; "
-              f"status = cli.main(['mesh-eval', {str(path)!r}, {str(sphere_truth)!r}, '--json', "
-              f"{str(tmp_path / 'm.json')!r}, '--samples', '1000']); "
-              "print('loaded drjit:', 'drjit' in sys.modules, 'status:', status)")
-    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
-    assert "loaded drjit: False status: 0" in completed.stdout, completed.stdout + completed.stderr
+
+def test_culling_leaves_out_an_interior_sheet_no_camera_sees(sphere_truth, tmp_path):
+    """The true sphere plus a concentric sphere of radius 1/2 inside it, as marching cubes
+    makes of a field's unconstrained interior. Culled, the inner sheet is hidden by the outer
+    one and the scores are those of the true sphere alone. Not culled, the inner sheet holds
+    (1/2)^2 / (1 + (1/2)^2) = 1/5 of the area, every one of its points 1/2 from the truth:
+    accuracy 1/5 * 1/2 = 0.1 above the sampling floor, precision capped at 4/5."""
+    outer, inner = (ply.read(sphere_mesh(tmp_path, radius)) for radius in (1.0, 0.5))
+    both = tmp_path / "both.ply"
+    ply.write(both, merged(outer, inner))
+    alone = mesh_eval.run(sphere_mesh(tmp_path, 1.0), sphere_truth, samples=50_000)
+    culled = mesh_eval.run(both, sphere_truth, samples=50_000)
+    assert culled["culled"] and culled["mesh_samples"] == 50_000
+    assert abs(1.0 - alone["mesh_area"] / culled["mesh_area"] - 0.2) < 0.01
+    # The camera-facing part of the outer sphere only: fewer than 4/5 of the samples, more than a third.
+    assert 0.33 * 50_000 < culled["mesh_samples_scored"] < 0.8 * 50_000
+    assert culled["distance"]["accuracy"] < 0.01 and alone["distance"]["accuracy"] < 0.01
+    assert abs(culled["distance"]["completeness"] - alone["distance"]["completeness"]) < 1e-3
+    kept = mesh_eval.run(both, sphere_truth, samples=50_000, cull=False)
+    assert not kept["culled"] and kept["mesh_samples_scored"] == 50_000
+    assert abs(kept["distance"]["accuracy"] - 0.1 - alone["distance"]["accuracy"] * 0.8) < 0.005
+    assert abs(kept["f_score"]["0.01"]["precision"] - 0.8) < 0.01
+
+
+def test_a_mesh_no_training_camera_sees_is_refused(sphere_truth, tmp_path, capsys):
+    """The true sphere moved 100 units away: outside every camera's view."""
+    far = ply.read(sphere_mesh(tmp_path, 1.0))
+    path = tmp_path / "far.ply"
+    ply.write(path, mesh.Mesh(far.vertices + np.float32(100.0), far.faces, far.normals))
+    assert cli.main(["mesh-eval", str(path), str(sphere_truth), "--json", str(tmp_path / "m.json")]) == 2
+    error = capsys.readouterr().err
+    assert "no training camera" in error and "--no-cull" in error and error.count("\n") == 1, error
+    assert cli.main(["mesh-eval", str(path), str(sphere_truth), "--json", str(tmp_path / "m.json"),
+                     "--no-cull", "--samples", "2000"]) == 0
+    assert json.loads((tmp_path / "m.json").read_text())["distance"]["accuracy"] > 90.0

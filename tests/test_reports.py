@@ -48,5 +48,6 @@ def test_geometry_table(tmp_path):
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert len(rows) == 1 and rows[0]["extraction"]["faces"] > 0 and rows[0]["extraction"]["resolution"] == 32
     assert 0 < rows[0]["distance_over_diagonal"]["chamfer_l1"] < 0.2
+    assert rows[0]["culled"] and 0 < rows[0]["mesh_samples_scored"] <= rows[0]["mesh_samples"]
     assert (out / "sphere-tiny" / "mesh.ply").exists() and (out / "sphere-tiny" / "mesh.png").exists()
     assert "| sphere |" in (out / "table.md").read_text()
