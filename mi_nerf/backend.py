@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 from mi_nerf.errors import UserError
 
-if TYPE_CHECKING:  # the Dr.Jit array types of either backend, for annotations only
+if TYPE_CHECKING:  # for type checkers: the Dr.Jit array types of either backend
     import drjit.cuda.ad
     import drjit.llvm.ad
 
@@ -29,6 +29,20 @@ if TYPE_CHECKING:  # the Dr.Jit array types of either backend, for annotations o
     Bool = drjit.llvm.ad.Bool | drjit.cuda.ad.Bool
     Array3f = drjit.llvm.ad.Array3f | drjit.cuda.ad.Array3f
     TensorXf = drjit.llvm.ad.TensorXf | drjit.cuda.ad.TensorXf
+
+ARRAY_TYPES = ("Float", "UInt32", "Bool", "Array3f", "TensorXf")
+
+
+def __getattr__(name: str):
+    """``backend.Float`` etc. at run time: the active backend's type (LLVM before ``use``).
+
+    mi_nerf's record dataclasses (RayBatch, ...) annotate their fields with these names, and
+    Dr.Jit resolves a dataclass's annotations when it traverses one (``dr.eval(batch)``)."""
+    if name not in ARRAY_TYPES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import drjit
+
+    return getattr(drjit.cuda.ad if _active_backend == "cuda" else drjit.llvm.ad, name)
 
 MINIMUM_LLVM = 17
 VARIANTS = {"llvm": "llvm_ad_rgb", "cuda": "cuda_ad_rgb"}

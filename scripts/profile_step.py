@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import statistics
 import tempfile
@@ -91,19 +90,12 @@ def stage_markers(recorder: StageRecorder, run):
 
     from mi_nerf import culling, hash_field, losses, mlp_field, model, render, sampling
 
-    def evaluable(value):
-        # Dr.Jit traverses a dataclass by resolving its annotations, which mi_nerf's records
-        # (RayBatch, ...) declare for type checkers only: hand it the fields instead.
-        if dataclasses.is_dataclass(value) and not isinstance(value, type):
-            return tuple(getattr(value, field.name) for field in dataclasses.fields(value))
-        return value
-
     def marked(function, stage, after=None):
         def wrapper(*args, **kwargs):
             recorder.flush()
             result = function(*args, **kwargs)
             recorder.stage = stage
-            dr.eval(evaluable(result))
+            dr.eval(result)
             recorder.flush(after or "field kernels (fused, not marked)")
             return result
         return wrapper

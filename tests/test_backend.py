@@ -56,3 +56,20 @@ def test_cuda_without_a_gpu_is_a_clear_error(tmp_path):
 def test_switching_backend_in_one_process_is_refused():
     with pytest.raises(backend.BackendError, match="already active"):
         backend.use("cuda")
+
+
+def test_dr_eval_traverses_a_record_dataclass():
+    """Dr.Jit resolves a dataclass's annotations (``backend.Array3f``, ...) to traverse it."""
+    import drjit as dr
+
+    from mi_nerf.rays import RayBatch
+
+    Float, Array3f = backend.Float, backend.Array3f
+    assert Array3f is backend.array3f_type() and backend.TensorXf is backend.array_types()[2]
+    batch = RayBatch(Array3f(1, 2, 3) + Array3f(Float(0, 1)), Array3f(0, 0, 1), Float(1, 1) * 2, Array3f(0.5),
+                     Float(1, 1) * 0.5)
+    assert batch.z_scale.state == dr.VarState.Unevaluated
+    dr.eval(batch)
+    assert all(value.state == dr.VarState.Evaluated for value in (batch.origins.x, batch.z_scale, batch.alpha))
+    with pytest.raises(AttributeError, match="no attribute 'Float64'"):
+        backend.Float64

@@ -304,3 +304,22 @@ def test_profile_records_roles_and_shapes():
     roles = {(role, rows, inner, columns) for role, rows, inner, columns, *_ in records}
     assert roles == {("forward", 32, 48, 4096), ("grad_a", 32, 4096, 48), ("grad_b", 48, 32, 4096)}
     assert all(value >= 0 for record in records for value in record[4:])
+
+
+def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset):
+    """scripts/profile_step.py end to end on the tiny preset: its last line is the JSON
+    summary, with every host product's shape and a total that the listed products make up."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "profile_step.py"
+    completed = subprocess.run([sys.executable, str(script), "--preset", "tiny", "--data", str(sphere_dataset),
+                                "--steps", "1", "--warmup", "1", "--threads", "1"],
+                               capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    summary = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert summary["plain_step_ms"] > 0 and summary["gemms"]
+    assert {"forward", "dW", "dX"} <= {gemm["role"] for gemm in summary["gemms"]}
+    assert sum(gemm["ms"] for gemm in summary["gemms"]) == pytest.approx(summary["host_gemm_ms"], rel=0.01)
