@@ -310,6 +310,9 @@ def _add_mesh(commands, parent) -> None:
                               "transmittance falls to 1/2")
     command.add_argument("--chunk", type=positive_int, default=mesh.DEFAULT_CHUNK,
                          help=f"points per field evaluation (bounds memory; default {mesh.DEFAULT_CHUNK})")
+    command.add_argument("--cull", action="store_true",
+                         help="keep only the faces a training camera sees (drops interior sheets the field was "
+                              "never told about)")
     command.set_defaults(handler=_run_mesh)
 
 
@@ -317,7 +320,7 @@ def _run_mesh(arguments) -> None:
     import time
     from pathlib import Path
 
-    from mi_nerf import checkpoint, field_callables, files, ply
+    from mi_nerf import checkpoint, field_callables, files, ply, visibility
 
     out = Path(arguments.out)
     if out.suffix.lower() != ".ply":
@@ -327,11 +330,19 @@ def _run_mesh(arguments) -> None:
     start = time.perf_counter()
     result, threshold = field_callables.model_mesh(model, dataset, arguments.resolution, arguments.threshold,
                                                    arguments.chunk)
-    ply.write(out, result.mesh)
-    print(f"wrote {out}: {len(result.mesh.faces)} faces, {len(result.mesh.vertices)} vertices at threshold "
+    written, culled = result.mesh, ""
+    if arguments.cull:
+        cull_start = time.perf_counter()
+        written = visibility.seen_faces(result.mesh, dataset)
+        if not len(written.faces):
+            raise UserError(f"no face of the mesh is seen by a training camera of {dataset}; mesh without --cull")
+        culled = (f", {len(result.mesh.faces) - len(written.faces)} faces no training camera sees culled in "
+                  f"{time.perf_counter() - cull_start:.1f} s")
+    ply.write(out, written)
+    print(f"wrote {out}: {len(written.faces)} faces, {len(written.vertices)} vertices at threshold "
           f"{threshold:.4g}, resolution {arguments.resolution}; {time.perf_counter() - start:.1f} s "
           f"({result.lattice_seconds:.1f} s lattice with {result.evaluated_points} points evaluated, "
-          f"{result.marching_seconds:.1f} s marching cubes)")
+          f"{result.marching_seconds:.1f} s marching cubes{culled})")
 
 
 def _add_eval(commands, parent) -> None:

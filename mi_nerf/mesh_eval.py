@@ -7,12 +7,13 @@ compared with ``surface.npz`` (:mod:`mi_nerf.surface`) through nearest neighbour
 G_seen those a training camera sees, d(x, Y) = min_y |x - y|:
 
 - accuracy     = mean_(p in P_seen) d(p, G): how far the mesh is from the true surface.
-  P_seen are the mesh samples a training camera sees, with the mesh itself as the occluder
-  (:func:`seen_samples`, the test ``surface.npz`` uses for G_seen): the visibility culling
-  of MonoSDF and Neuralangelo. A field is never told what lies behind its surfaces or
-  where no camera looks, and marching cubes turns that unconstrained density into interior
-  sheets, which a gap in an unseen underside (a sphere's bottom) connects to the outside;
-  culling leaves them out, and ``cull=False`` (``--no-cull``) scores every sample.
+  P_seen are the mesh samples a training camera sees, with the mesh itself as the
+  occluder (:func:`mi_nerf.visibility.seen_points`, the test ``surface.npz`` uses for
+  G_seen): the visibility culling of MonoSDF and Neuralangelo. A field is never told what
+  lies behind its surfaces or where no camera looks, and marching cubes turns that
+  unconstrained density into interior sheets, which a gap in an unseen underside (a
+  sphere's bottom) connects to the outside; culling leaves them out, and ``cull=False``
+  (``--no-cull``) scores every sample.
   Against all of G, seen or not: the true surface is known everywhere, and a mesh that
   closes an object's unseen underside correctly is not wrong there; geometry far from
   every true surface (floaters, fog) that a camera sees counts in full.
@@ -38,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf import backend, data, files, ply, surface
+from mi_nerf import data, files, ply, surface, visibility
 from mi_nerf.errors import UserError
 from mi_nerf.mesh import Mesh
 
@@ -129,30 +130,12 @@ def _read_inputs(ply_path, dataset_path):
     return mesh, areas, truth, float(np.linalg.norm(box[1] - box[0])), info.get("up_axis", "z")
 
 
-def mesh_scene(mesh: Mesh):
-    """A Mitsuba scene whose one shape is ``mesh`` (for ray casts against it)."""
-    mi = backend.mitsuba()
-    shape = mi.Mesh("mesh", len(mesh.vertices), len(mesh.faces))
-    parameters = mi.traverse(shape)
-    parameters["vertex_positions"] = mi.Float(np.ascontiguousarray(mesh.vertices, dtype=np.float32).reshape(-1))
-    parameters["faces"] = mi.UInt32(np.ascontiguousarray(mesh.faces, dtype=np.uint32).reshape(-1))
-    parameters.update()
-    return mi.load_dict({"type": "scene", "mesh": shape})
-
-
-def seen_samples(mesh: Mesh, points: np.ndarray, dataset_path) -> np.ndarray:
-    """Bool (N,): which of the (N, 3) points on ``mesh`` one of the dataset's training cameras
-    sees, the mesh occluding (:func:`mi_nerf.surface.seen_by_cameras`)."""
-    camera_to_world, intrinsics = data.load_cameras(dataset_path, "train")
-    return surface.seen_by_cameras(mesh_scene(mesh), points, camera_to_world, intrinsics)
-
-
 def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0,
              cull: bool = True) -> tuple[dict, np.ndarray]:
     """Score the mesh in ``ply_path`` against ``dataset_path``'s surface.npz.
 
     ``samples``: mesh points to draw (default: as many as the ground truth holds); ``cull``:
-    score only those a training camera sees (:func:`seen_samples`). Returns (the JSON-ready
+    score only those a training camera sees (:func:`mi_nerf.visibility.seen_points`). Returns (the JSON-ready
     report, the scored (M, 3) mesh points with their distance to the truth as a 4th column,
     for :func:`write_picture`).
     """
@@ -160,7 +143,7 @@ def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0,
     count = len(truth) if samples is None else samples
     points, normals = sample_mesh(mesh, count, np.random.default_rng(seed), areas)
     if cull:
-        seen = seen_samples(mesh, points, dataset_path)
+        seen = visibility.seen_points(mesh, points, dataset_path)
         if not seen.any():
             raise UserError(f"{ply_path}: no training camera of {dataset_path} sees the mesh; is it in the "
                             "dataset's scene frame? (--no-cull scores it anyway)")

@@ -43,6 +43,10 @@ def test_mesh_writes_a_coloured_ply_that_mesh_eval_scores(tiny_run, sphere_datas
     report = json.loads(report_path.read_text())
     assert report["mesh_faces"] == data["face"].count and report["ground_truth_points"] == 4000
     assert report["distance_over_diagonal"]["chamfer_l1"] < 0.2
+    culled = tmp_path / "culled.ply"
+    assert cli.main(["mesh", str(tiny_run), "--out", str(culled), "--resolution", "32", "--cull"]) == 0
+    assert "faces no training camera sees culled" in capsys.readouterr().out
+    assert 0 < plyfile.PlyData.read(str(culled))["face"].count <= data["face"].count
 
 
 def test_mesh_with_a_number_threshold_and_bad_requests(tiny_run, tmp_path, capsys):

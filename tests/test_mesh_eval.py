@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf import cli, files, mesh, mesh_eval, ply, surface
+from mi_nerf import cli, files, mesh, mesh_eval, ply, surface, visibility
 from mi_nerf.errors import UserError
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -196,6 +196,26 @@ def test_culling_leaves_out_an_interior_sheet_no_camera_sees(sphere_truth, tmp_p
     assert not kept["culled"] and kept["mesh_samples_scored"] == 50_000
     assert abs(kept["distance"]["accuracy"] - 0.1 - alone["distance"]["accuracy"] * 0.8) < 0.005
     assert abs(kept["f_score"]["0.01"]["precision"] - 0.8) < 0.01
+
+
+def test_culled_faces_keep_the_seen_outer_sheet_with_its_colours(sphere_truth, tmp_path):
+    """mesh --cull on the same two spheres, the outer one green, the inner one red: every
+    inner face goes, the camera-facing part of the outer one stays, with its colours and
+    only the vertices its faces use."""
+    outer, inner = (ply.read(sphere_mesh(tmp_path, radius)) for radius in (1.0, 0.5))
+    outer.colours = np.tile(np.array([0, 255, 0], np.uint8), (len(outer.vertices), 1))
+    inner.colours = np.tile(np.array([255, 0, 0], np.uint8), (len(inner.vertices), 1))
+    both = merged(outer, inner)
+    both.colours = np.concatenate([outer.colours, inner.colours])
+    kept = visibility.seen_faces(both, sphere_truth)
+    assert 0.5 * len(outer.faces) < len(kept.faces) < len(outer.faces)
+    np.testing.assert_allclose(np.linalg.norm(kept.vertices, axis=1), 1.0, atol=0.01)
+    np.testing.assert_array_equal(kept.colours, np.tile([0, 255, 0], (len(kept.vertices), 1)))
+    assert kept.faces.min() == 0 and kept.faces.max() == len(kept.vertices) - 1
+    assert len(np.unique(kept.faces)) == len(kept.vertices) and len(kept.normals) == len(kept.vertices)
+    # The bottom cap goes: a camera at elevation e >= 5 degrees and distance 4 sees the unit
+    # sphere where p . c > 1/4, down to z = -sin(acos(1/4) - e) >= -0.943 (-0.96 for the lattice).
+    assert outer.vertices[:, 2].min() < -0.99 and kept.vertices[:, 2].min() > -0.96
 
 
 def test_a_mesh_no_training_camera_sees_is_refused(sphere_truth, tmp_path, capsys):
