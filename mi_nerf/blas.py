@@ -48,6 +48,15 @@ and of the colour head, k = 3) stay on Dr.Jit: they are memory-bound outer produ
 the host route measured 0.1-1x (k = 1, 3) and 0.4-1.9x (k = 16) of Dr.Jit's speed."""
 MIN_MACS = 1 << 20
 """Products with fewer multiply-adds stay on Dr.Jit: the host sync would dominate them."""
+MIN_WIDTH = 256
+"""Products whose middle dimension (of the three, sorted; for an MLP layer the larger of its
+two widths, the batch being the largest) is narrower stay on Dr.Jit. In a whole training
+step the host route also costs what Dr.Jit can no longer fuse around each product (its
+inputs are evaluated first) and a host sync per product, which isolated GEMMs do not show:
+with ``scripts/profile_step.py`` on 2 cores the ``fast`` preset's 64-wide MLPs stepped in
+240 ms on the host route against 116 ms on Dr.Jit's, the ``cpu`` preset's 128-wide ones in
+905 against 881 ms, and the 256-wide lego config (``seed-double``, 512 rays) in 7.4 s
+against 10.0 s."""
 
 _forced: bool | None = None
 
@@ -55,15 +64,17 @@ _forced: bool | None = None
 def host_pays(rows: int, inner: int, columns: int) -> bool:
     """Whether the product (rows x inner) @ (inner x columns) takes the host route.
 
-    The rule, measured with ``scripts/bench_gemm.py --thin`` at 1024-131072 columns, one
-    thread: the host sgemm was 1.0-16x faster than Dr.Jit's on every MLP shape whose inner
+    The rule: isolated, with ``scripts/bench_gemm.py --thin`` at 1024-131072 columns and one
+    thread, the host sgemm was 1.0-16x faster than Dr.Jit's on every MLP shape whose inner
     dimension is at least :data:`MIN_INNER`, the density head's (1 x 128) forward product
-    included, down to 1024 columns. Forward and gradient products are routed each by its own
-    shape. :func:`force` overrides the rule (tests, benchmarks).
+    included; inside a training step only products at least :data:`MIN_WIDTH` wide pay.
+    Forward and gradient products are routed each by its own shape. :func:`force` overrides
+    the rule (tests, benchmarks).
     """
     if _forced is not None:
         return _forced
-    return inner >= MIN_INNER and rows * inner * columns >= MIN_MACS
+    middle = sorted((rows, inner, columns))[1]
+    return inner >= MIN_INNER and middle >= MIN_WIDTH and rows * inner * columns >= MIN_MACS
 
 
 @contextlib.contextmanager
@@ -248,6 +259,7 @@ def info() -> dict:
         "drjit_threads": int(dr.thread_count()),
         "min_inner": MIN_INNER,
         "min_macs": MIN_MACS,
+        "min_width": MIN_WIDTH,
     }
 
 

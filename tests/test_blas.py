@@ -70,10 +70,13 @@ def test_product_and_both_gradients_match_drjit(shape):
 
 
 def test_default_rule_on_the_mlp_shapes_matches_drjit_too():
-    # Unforced: the big products go to the host, the density head's input gradient (inner
-    # dimension 1) stays on Dr.Jit; the result is the same either way.
-    assert blas.host_pays(128, 128, 4096) and blas.host_pays(1, 128, 65536) and not blas.host_pays(128, 1, 65536)
-    a, b, weights = random((1, 128), 4), random((128, 20000), 5), random((1, 20000), 6)
+    # Unforced: the products of 256-wide layers go to the host, the density head's input
+    # gradient (inner dimension 1) and every product of narrower layers (the cpu preset's 128,
+    # the fast preset's 64) stay on Dr.Jit; the result is the same either way.
+    assert blas.host_pays(256, 256, 4096) and blas.host_pays(1, 256, 65536) and blas.host_pays(256, 65536, 63)
+    assert not blas.host_pays(256, 1, 65536) and not blas.host_pays(128, 128, 65536)
+    assert not blas.host_pays(64, 32, 18000) and not blas.host_pays(3, 64, 18000)
+    a, b, weights = random((1, 256), 4), random((256, 20000), 5), random((1, 20000), 6)
     ours = gradients(blas.matmul, a, b, weights)
     theirs = gradients(lambda x, y: x @ y, a, b, weights)
     for one, other in zip(ours, theirs):  # float32 sums of up to 20,000 terms: scaled tolerance
@@ -307,8 +310,9 @@ def test_profile_records_roles_and_shapes():
 
 
 def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset):
-    """scripts/profile_step.py end to end on the tiny preset: its last line is the JSON
-    summary, with every host product's shape and a total that the listed products make up."""
+    """scripts/profile_step.py end to end on the tiny preset, every product on the host: its
+    last line is the JSON summary, with every host product's shape and a total that the
+    listed products make up."""
     import json
     import subprocess
     import sys
@@ -316,7 +320,7 @@ def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "profile_step.py"
     completed = subprocess.run([sys.executable, str(script), "--preset", "tiny", "--data", str(sphere_dataset),
-                                "--steps", "1", "--warmup", "1", "--threads", "1"],
+                                "--steps", "1", "--warmup", "1", "--threads", "1", "--route", "host"],
                                capture_output=True, text=True, timeout=300)
     assert completed.returncode == 0, completed.stderr[-2000:]
     summary = json.loads(completed.stdout.strip().splitlines()[-1])
