@@ -49,32 +49,37 @@ the host route measured 0.1-1x (k = 1, 3) and 0.4-1.9x (k = 16) of Dr.Jit's spee
 MIN_MACS = 1 << 20
 """Products with fewer multiply-adds stay on Dr.Jit: the host sync would dominate them."""
 MIN_WIDTH = 256
-"""Products whose middle dimension (of the three, sorted; for an MLP layer the larger of its
-two widths, the batch being the largest) is narrower stay on Dr.Jit. In a whole training
-step the host route also costs what Dr.Jit can no longer fuse around each product (its
-inputs are evaluated first) and a host sync per product, which isolated GEMMs do not show:
-with ``scripts/profile_step.py`` on 2 cores the ``fast`` preset's 64-wide MLPs stepped in
-240 ms with every product of inner dimension >= 24 on the host against 116 ms on Dr.Jit's, the ``cpu`` preset's 128-wide ones in
-905 against 881 ms, and the 256-wide lego config (``seed-double``, 512 rays) in 7.4 s
-against 10.0 s."""
+"""Differentiated products (training) whose middle dimension (of the three, sorted; for an
+MLP layer the larger of its two widths, the batch being the largest) is narrower stay on
+Dr.Jit. In a training step the host route also costs what Dr.Jit can no longer fuse around
+each product (its inputs are evaluated first), a host sync per product and the custom
+operation's autodiff bookkeeping, which isolated GEMMs do not show: with
+``scripts/profile_step.py`` on 2 cores the ``fast`` preset's 64-wide MLPs stepped in 240 ms
+with every product of inner dimension >= 24 on the host against 116 ms on Dr.Jit's, the
+``cpu`` preset's 128-wide ones in 905 against 881 ms, and the 256-wide lego config
+(``seed-double``, 512 rays) in 7.4 s against 10.0 s. Products without gradients (rendering)
+keep the isolated rule: an 800 x 800 ``fast`` view rendered in 17.4 s with them on the host
+against 21.6 s on Dr.Jit (medians of 3, alternated)."""
 
 _forced: bool | None = None
 
 
-def host_pays(rows: int, inner: int, columns: int) -> bool:
+def host_pays(rows: int, inner: int, columns: int, differentiated: bool = True) -> bool:
     """Whether the product (rows x inner) @ (inner x columns) takes the host route.
 
     The rule: isolated, with ``scripts/bench_gemm.py --thin`` at 1024-131072 columns and one
     thread, the host sgemm was 1.0-16x faster than Dr.Jit's on every MLP shape whose inner
     dimension is at least :data:`MIN_INNER`, the density head's (1 x 128) forward product
-    included; inside a training step only products at least :data:`MIN_WIDTH` wide pay.
-    Forward and gradient products are routed each by its own shape. :func:`force` overrides
-    the rule (tests, benchmarks).
+    included, and that is the rule for products without gradients; ``differentiated``
+    products (a training step's forward and gradient products) must also be at least
+    :data:`MIN_WIDTH` wide. Forward and gradient products are routed each by its own shape.
+    :func:`force` overrides the rule (tests, benchmarks).
     """
     if _forced is not None:
         return _forced
-    middle = sorted((rows, inner, columns))[1]
-    return inner >= MIN_INNER and middle >= MIN_WIDTH and rows * inner * columns >= MIN_MACS
+    if inner < MIN_INNER or rows * inner * columns < MIN_MACS:
+        return False
+    return not differentiated or sorted((rows, inner, columns))[1] >= MIN_WIDTH
 
 
 @contextlib.contextmanager
@@ -107,9 +112,11 @@ def matmul(a, b):
 
     Same result as Dr.Jit's ``@`` to float rounding, in the primal and in both gradients.
     """
-    if not _eligible(a, b) or not host_pays(a.shape[0], a.shape[1], b.shape[1]):
+    if not _eligible(a, b):
         return a @ b
     needs = (bool(dr.grad_enabled(a)), bool(dr.grad_enabled(b)))
+    if not host_pays(a.shape[0], a.shape[1], b.shape[1], differentiated=any(needs)):
+        return a @ b
     if not any(needs):
         return _host_product(dr.detach(a), dr.detach(b), "forward")
     return dr.custom(_HostMatMul, a, b, needs)

@@ -76,6 +76,9 @@ def test_default_rule_on_the_mlp_shapes_matches_drjit_too():
     assert blas.host_pays(256, 256, 4096) and blas.host_pays(1, 256, 65536) and blas.host_pays(256, 65536, 63)
     assert not blas.host_pays(256, 1, 65536) and not blas.host_pays(128, 128, 65536)
     assert not blas.host_pays(64, 32, 18000) and not blas.host_pays(3, 64, 18000)
+    # Without gradients (rendering) the isolated rule: every product with inner dimension >= 24.
+    assert blas.host_pays(64, 32, 18000, differentiated=False) and blas.host_pays(3, 64, 18000, differentiated=False)
+    assert not blas.host_pays(256, 1, 65536, differentiated=False)
     a, b, weights = random((1, 256), 4), random((256, 20000), 5), random((1, 20000), 6)
     ours = gradients(blas.matmul, a, b, weights)
     theirs = gradients(lambda x, y: x @ y, a, b, weights)
