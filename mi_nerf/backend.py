@@ -34,15 +34,13 @@ ARRAY_TYPES = ("Float", "UInt32", "Bool", "Array3f", "TensorXf")
 
 
 def __getattr__(name: str):
-    """``backend.Float`` etc. at run time: the active backend's type (LLVM before ``use``).
+    """``backend.Float`` etc. at run time: the active backend's type (:func:`_autodiff_module`).
 
     mi_nerf's record dataclasses (RayBatch, ...) annotate their fields with these names, and
     Dr.Jit resolves a dataclass's annotations when it traverses one (``dr.eval(batch)``)."""
     if name not in ARRAY_TYPES:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import drjit
-
-    return getattr(drjit.cuda.ad if _active_backend == "cuda" else drjit.llvm.ad, name)
+    return getattr(_autodiff_module(), name)
 
 MINIMUM_LLVM = 17
 VARIANTS = {"llvm": "llvm_ad_rgb", "cuda": "cuda_ad_rgb"}
@@ -155,22 +153,19 @@ def mitsuba():
     return use(active())
 
 
+def _autodiff_module():
+    """``drjit.cuda.ad`` or ``drjit.llvm.ad``: the active backend's array types with autodiff."""
+    import importlib
+
+    return importlib.import_module(f"drjit.{active()}.ad")
+
+
 def array_types():
     """(Float, UInt32, TensorXf, Bool) Dr.Jit types of the active backend, with autodiff."""
-    import drjit
-
-    if active() == "cuda":
-        from drjit.cuda.ad import Bool, Float, TensorXf, UInt32
-    else:
-        from drjit.llvm.ad import Bool, Float, TensorXf, UInt32
-    del drjit
-    return Float, UInt32, TensorXf, Bool
+    module = _autodiff_module()
+    return module.Float, module.UInt32, module.TensorXf, module.Bool
 
 
 def array3f_type():
     """The Array3f type (with autodiff) of the active backend."""
-    if active() == "cuda":
-        from drjit.cuda.ad import Array3f
-    else:
-        from drjit.llvm.ad import Array3f
-    return Array3f
+    return _autodiff_module().Array3f

@@ -19,8 +19,10 @@ from mi_nerf import checkpoint, depth_report, field_callables, files, generate, 
 
 
 def row(scene: str, preset: str, run: Path, dataset: Path, resolution: int) -> dict:
-    """Mesh the run (unless ``run/mesh.json`` exists) and return its table row."""
-    if not (run / "mesh.json").exists():
+    """Mesh the run (unless ``run/mesh.json`` holds a culled score) and return its table row."""
+    report_path = run / "mesh.json"
+    report = files.read_json(report_path) if report_path.exists() else {}
+    if not report.get("culled"):  # none yet, or scored before mesh-eval culled
         model, _, _ = checkpoint.load_trained_model(run)
         start = time.perf_counter()
         result, threshold = field_callables.model_mesh(model, dataset, resolution)
@@ -30,8 +32,7 @@ def row(scene: str, preset: str, run: Path, dataset: Path, resolution: int) -> d
         report["extraction"] = {"seconds": seconds, "lattice_seconds": result.lattice_seconds,
                                 "marching_seconds": result.marching_seconds, "faces": len(result.mesh.faces),
                                 "threshold": threshold, "resolution": resolution}
-        files.write_json(run / "mesh.json", report)
-    report = files.read_json(run / "mesh.json")
+        files.write_json(report_path, report)
     return {"scene": scene, "preset": preset, "run": str(run), **report}
 
 

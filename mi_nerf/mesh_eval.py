@@ -135,9 +135,9 @@ def evaluate(ply_path, dataset_path, samples: int | None = None, seed: int = 0,
     """Score the mesh in ``ply_path`` against ``dataset_path``'s surface.npz.
 
     ``samples``: mesh points to draw (default: as many as the ground truth holds); ``cull``:
-    score only those a training camera sees (:func:`mi_nerf.visibility.seen_points`). Returns (the JSON-ready
-    report, the scored (M, 3) mesh points with their distance to the truth as a 4th column,
-    for :func:`write_picture`).
+    score only those a training camera sees (:func:`mi_nerf.visibility.seen_points`).
+    Returns (the JSON-ready report, the scored (M, 3) mesh points with their distance to the
+    truth as a 4th column, for :func:`write_picture`).
     """
     mesh, areas, truth, diagonal, up_axis = _read_inputs(ply_path, dataset_path)
     count = len(truth) if samples is None else samples
@@ -172,8 +172,7 @@ def format_summary(report: dict) -> str:
     distance, relative = report["distance"], report["distance_over_diagonal"]
     scored = (f" ({report['mesh_samples_scored']} seen by a training camera)" if report["culled"] else "")
     lines = [f"mesh {report['mesh']}: {report['mesh_faces']} faces, {report['mesh_samples']} samples{scored}; "
-             f"ground truth "
-             f"{report['ground_truth_points']} points, {report['ground_truth_seen']} seen; diagonal "
+             f"ground truth {report['ground_truth_points']} points, {report['ground_truth_seen']} seen; diagonal "
              f"{report['diagonal']:.4f}"]
     for key in ("accuracy", "completeness", "chamfer_l1"):
         lines.append(f"  {key:<13} {distance[key]:.5f} ({100 * relative[key]:.3f}% of the diagonal)")

@@ -41,13 +41,23 @@ def test_depth_table(tmp_path):
 
 def test_geometry_table(tmp_path):
     out = tmp_path / "geometry"
-    run_script("geometry_table.py", "--out", out, "--scenes", "sphere", "--preset", "tiny", "--res", "16",
-               "--views", "6,1,1", "--spp", "4", "--resolution", "32", "--surface-points", "20000",
-               "--data-root", tmp_path / "data",
-               "--set", "optimisation.iterations=60", "--set", "logging.validate_every=0")
+    arguments = ["--out", out, "--scenes", "sphere", "--preset", "tiny", "--res", "16", "--views", "6,1,1",
+                 "--spp", "4", "--resolution", "32", "--surface-points", "20000", "--data-root", tmp_path / "data",
+                 "--set", "optimisation.iterations=60", "--set", "logging.validate_every=0"]
+    run_script("geometry_table.py", *arguments)
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert len(rows) == 1 and rows[0]["extraction"]["faces"] > 0 and rows[0]["extraction"]["resolution"] == 32
     assert 0 < rows[0]["distance_over_diagonal"]["chamfer_l1"] < 0.2
     assert rows[0]["culled"] and 0 < rows[0]["mesh_samples_scored"] <= rows[0]["mesh_samples"]
     assert (out / "sphere-tiny" / "mesh.ply").exists() and (out / "sphere-tiny" / "mesh.png").exists()
     assert "| sphere |" in (out / "table.md").read_text()
+    # A mesh.json scored before mesh-eval culled is scored again on a rerun; a culled one is kept.
+    report_path = out / "sphere-tiny" / "mesh.json"
+    stale = json.loads(report_path.read_text())
+    del stale["culled"]
+    report_path.write_text(json.dumps(stale))
+    run_script("geometry_table.py", *arguments)
+    assert json.loads(report_path.read_text())["culled"] is True
+    stamp = report_path.stat().st_mtime_ns
+    run_script("geometry_table.py", *arguments)
+    assert report_path.stat().st_mtime_ns == stamp
