@@ -28,6 +28,14 @@ class RadianceField(Protocol):
     def density_at(self, points):
         """sigma TensorXf (N,) at (3, N) box-normalised points (no colour; grid updates, meshes)."""
 
+    def density_and_features(self, points):
+        """(sigma TensorXf (N,), features TensorXf (C, N)) at (3, N) box-normalised points: the
+        first half of :meth:`evaluate`, so a renderer can colour only the samples that matter."""
+
+    def colour_from(self, features, directions):
+        """rgb TensorXf (3, N) from (C, N) :meth:`density_and_features` features of points seen
+        along (3, N) unit directions: the second half of :meth:`evaluate`."""
+
     def parameters(self, prefix: str = "") -> dict:
         """Name -> TensorXf of every parameter, names prefixed with ``prefix``."""
 

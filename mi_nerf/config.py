@@ -167,8 +167,13 @@ class SamplingConfig:
     model skips the fine samples behind the point where the coarse pass reaches it; a
     single-field model marches its samples in segments of segment_samples and stops
     evaluating a ray once its transmittance is below the threshold."""
-    segment_samples: int = 16
-    """Samples per ray evaluated per segment of the single-pass march (termination_threshold)."""
+    segment_samples: int = 8
+    """Kept samples per ray in the first segment of a single-pass march (each next segment
+    twice the last): training's with termination_threshold, rendering's with render_threshold."""
+    render_threshold: float = 1e-4
+    """Rendering a single-field model (no gradients, mi_nerf.march): transmittance below which
+    a ray stops, and weight below which a sample's colour is not evaluated (0 = the full
+    evaluation). Each skipped sample would have had weight below it."""
     size_to_scene: bool = False
     """Replace field.position_frequencies (MLP) or field.finest_resolution and
     field.table_size_log2 (hash), samples_coarse and samples_fine (when > 0) by the values
@@ -183,6 +188,7 @@ class SamplingConfig:
         _check(0 < self.grid_decay <= 1, "sampling.grid_decay", "be in (0, 1]", self.grid_decay)
         _check(0 <= self.termination_threshold < 1, "sampling.termination_threshold", "be in [0, 1)",
                self.termination_threshold)
+        _check(0 <= self.render_threshold < 1, "sampling.render_threshold", "be in [0, 1)", self.render_threshold)
 
 
 SCHEDULES = ("step", "exponential", "constant")
@@ -282,8 +288,10 @@ class TrainConfig:
     (MLP biases added by a matrix product, mi_nerf.layers.affine; 10-25% slower).
     The 'hash' field's table gradient is an atomic scatter-add and stays reproducible only
     to rounding."""
-    chunk: int = 8192
-    """Rays per chunk when rendering whole images (bounds memory)."""
+    chunk: int = 131072
+    """Rays per chunk when rendering whole images (bounds memory; mi_nerf.memory lowers it to
+    what the budget allows). Every chunk pays fixed costs: an 800 px view took 10.6 s in
+    chunks of 8,192 rays and 4.4 s in chunks of 131,072 (scripts/bench_render.py)."""
 
     def __post_init__(self):
         _check(self.chunk > 0, "chunk", "be positive", self.chunk)

@@ -43,9 +43,10 @@ class RenderedImage:
 
 
 def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: cameras.Intrinsics,
-                chunk: int, depth: str = "expected") -> RenderedImage:
+                chunk: int, depth: str = "expected", packed: bool = True) -> RenderedImage:
     """Render image ``view_index`` of ``table`` deterministically (no jitter); ``depth``: the
-    estimator of ``z_depth`` (module docstring). ``distance`` is always the expected one."""
+    estimator of ``z_depth`` (module docstring). ``distance`` is always the expected one.
+    ``packed``: see :meth:`NeRFModel.render`."""
     if depth not in DEPTH_ESTIMATORS:
         raise ValueError(f"unknown depth estimator {depth!r}")
     pixels = intrinsics.width * intrinsics.height
@@ -59,7 +60,7 @@ def render_view(model: NeRFModel, table: RayTable, view_index: int, intrinsics: 
         indices[count:] = first + start + count - 1  # pad: same kernel for every chunk
         with dr.suspend_grad():
             batch = table.gather(indices)
-            rendered = model(batch, rng=None)
+            rendered = model.render(batch, packed)
             samples += rendered.coarse_samples + rendered.fine_samples
             output = rendered.final
             z_depth = output.z_depth if depth == "expected" else output.median_distance * batch.z_scale

@@ -90,10 +90,19 @@ class HashGridField(ParameterSet):
         """sigma (N,) at (3, N) box-normalised points."""
         return self._density_and_geometry(points)[0]
 
+    def density_and_features(self, points):
+        """(sigma (N,), geometry features (geometry_features, N)) at (3, N) box-normalised points."""
+        return self._density_and_geometry(points)
+
+    def colour_from(self, features, directions):
+        """rgb (3, N) from :meth:`density_and_features`' (geometry_features, N) features seen
+        along (3, N) unit directions."""
+        encoded = positional_encoding(directions, self.config.direction_frequencies) if self.config.view_dependent else None
+        hidden = relu(affine(self._parameters, "colour.0", features, encoded))
+        hidden = relu(affine(self._parameters, "colour.1", hidden))
+        return sigmoid(affine(self._parameters, "colour.2", hidden))
+
     def evaluate(self, points, directions):
         """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points seen along unit directions."""
         sigma, geometry = self._density_and_geometry(points)
-        encoded = positional_encoding(directions, self.config.direction_frequencies) if self.config.view_dependent else None
-        hidden = relu(affine(self._parameters, "colour.0", geometry, encoded))
-        hidden = relu(affine(self._parameters, "colour.1", hidden))
-        return sigma, sigmoid(affine(self._parameters, "colour.2", hidden))
+        return sigma, self.colour_from(geometry, directions)

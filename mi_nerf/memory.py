@@ -17,9 +17,11 @@ coarse and Nc + Nf fine samples per ray. Peak step bytes = 4 x ACTIVATION_FACTOR
 sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers the
 backward pass's transient adjoints and Dr.Jit's own copies. A render chunk has no AD graph
 but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
-(widest layer + RENDER_FLOATS) floats per sample of the larger pass. Both factors were
-fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a margin; culled
-samples (occupancy grid, box clipping) only make the true peak smaller.
+(widest layer + RENDER_FLOATS) floats per sample of the larger pass; a single-field model
+renders packed (mi_nerf.march), about PACKED_FLOATS per interval (its layout's bound: an
+800 px ``fast`` render in chunks of 131,072 rays, 537 MB by this, peaked at 1.8 GB in all).
+Both factors were fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a
+margin; culled samples (occupancy grid, box clipping) only make the true peak smaller.
 
 The fixed part is the training data in memory: the images (16 bytes a pixel; mi_nerf.rays
 computes the rays of a batch on demand), plus the hash table with its gradient and Adam
@@ -41,6 +43,7 @@ BYTES_PER_FLOAT = 4
 ACTIVATION_FACTOR = 1.5
 RENDER_FLOATS = 24
 FORWARD_FACTOR = 8.0  # a render chunk keeps several evaluated layer outputs of both passes alive
+PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position); its segments keep far fewer samples
 BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
 MINIMUM_MICRO_BATCH = 32
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
@@ -81,7 +84,11 @@ def step_bytes_per_ray(config: TrainConfig) -> float:
 
 
 def render_bytes_per_ray(config: TrainConfig) -> float:
-    """Estimated peak bytes of rendering (no AD graph) per ray of a chunk."""
+    """Estimated peak bytes of rendering (no AD graph) per ray of a chunk: a single-field
+    model renders packed (mi_nerf.march), PACKED_FLOATS per interval; a coarse + fine one
+    dense (module docstring)."""
+    if not config.double:
+        return BYTES_PER_FLOAT * PACKED_FLOATS * config.sampling.samples_coarse
     field = config.field
     widest = max(field.width, field.direction_width) if isinstance(field, MLPFieldConfig) else max(
         field.hidden_width, field.colour_width, field.grid_features)

@@ -114,6 +114,16 @@ class MLPField(ParameterSet):
         """sigma (N,) at (3, N) box-normalised points (the colour head is skipped)."""
         return self.density(positional_encoding(points, self.config.position_frequencies))
 
+    def density_and_features(self, points):
+        """(sigma (N,), trunk features (width, N)) at (3, N) box-normalised points."""
+        hidden = self.trunk(positional_encoding(points, self.config.position_frequencies))
+        return self._density_from_hidden(hidden), hidden
+
+    def colour_from(self, features, directions):
+        """rgb (3, N) from :meth:`density_and_features`' (width, N) trunk features seen along
+        (3, N) unit directions."""
+        return self._colour_from_hidden(features, positional_encoding(directions, self.config.direction_frequencies))
+
     def trunk(self, positions_encoded):
         """Last hidden layer of the position trunk.
 
@@ -157,9 +167,10 @@ class MLPField(ParameterSet):
         if directions_encoded.shape[1] != positions_encoded.shape[1]:
             raise ValueError(f"{positions_encoded.shape[1]} positions but {directions_encoded.shape[1]} directions")
         hidden = self.trunk(positions_encoded)
-        sigma = self._density_from_hidden(hidden)
+        return self._density_from_hidden(hidden), self._colour_from_hidden(hidden, directions_encoded)
+
+    def _colour_from_hidden(self, hidden, directions_encoded):
         feature = self._affine("feature", hidden)
         view_hidden = relu(self._affine("direction", feature, directions_encoded if self.config.view_dependent else None))
-        rgb = sigmoid(self._affine("rgb", view_hidden))
-        return sigma, rgb
+        return sigmoid(self._affine("rgb", view_hidden))
 

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, culling, losses, render, sampling
+from mi_nerf import backend, culling, losses, march, render, sampling
 from mi_nerf.base_field import RadianceField
 from mi_nerf.config import HashFieldConfig, LossConfig, TrainConfig
 from mi_nerf.data import SceneBounds
@@ -196,6 +196,17 @@ class NeRFModel:
         fine_edges = sampling.merge_sorted(edges, fine_t)
         fine, fine_count = self._evaluate(self.fine, rays, fine_edges, stop)
         return ModelOutput(coarse, fine, coarse_count, fine_count, fine_edges)
+
+    def render(self, rays: RayBatch, packed: bool = True) -> ModelOutput:
+        """Render a batch of rays deterministically and without gradients (evaluation, video):
+        a single-field model marches packed (:func:`mi_nerf.march.march`, no per-sample
+        weights), a coarse + fine one, or any with ``packed=False`` (for comparison), takes
+        :meth:`__call__`'s dense path."""
+        if self.fine is not None or not packed:
+            with dr.suspend_grad():
+                return self(rays, rng=None)
+        rendered, count = march.march(self, rays)
+        return ModelOutput(rendered, None, count)
 
     def get_loss_dict(self, output: ModelOutput, batch: RayBatch) -> dict:
         """The named, unweighted loss terms of a rendered batch (Float, one entry each);

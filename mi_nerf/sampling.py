@@ -29,7 +29,7 @@ EMPTY_RAY_WEIGHT = 1e-5
 TINY_DIRECTION = 1e-12
 
 
-def _sample_indices(ray_count: int, sample_count: int):
+def sample_indices(ray_count: int, sample_count: int):
     """(ray, sample) UInt32 index pair of every entry of an (R, S) layout, each R * S wide."""
     _, UInt32, _, _ = backend.array_types()
     flat = dr.arange(UInt32, ray_count * sample_count)
@@ -91,7 +91,7 @@ def stratified_edges(t_start, t_end, sample_count: int, rng=None):
     """
     Float, _, TensorXf, _ = backend.array_types()
     ray_count = dr.width(t_start)
-    ray, edge = _sample_indices(ray_count, sample_count + 1)
+    ray, edge = sample_indices(ray_count, sample_count + 1)
     position = Float(edge)
     if rng is not None:
         interior = (edge > 0) & (edge < sample_count)
@@ -152,7 +152,7 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     edge_count = interval_count + 1
 
     # Uniform share of each interval, delta_k / ray length (1 / S for zero-length rays).
-    ray, interval = _sample_indices(ray_count, interval_count)
+    ray, interval = sample_indices(ray_count, interval_count)
     lower_edge = dr.gather(Float, edge_values, ray * edge_count + interval)
     upper_edge = dr.gather(Float, edge_values, ray * edge_count + interval + 1)
     first_edge = dr.gather(Float, edge_values, ray * edge_count)
@@ -171,7 +171,7 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     total = dr.gather(Float, cumulative, ray * interval_count + interval_count - 1)
     cdf = cumulative / total
 
-    sample_ray, sample = _sample_indices(ray_count, sample_count)
+    sample_ray, sample = sample_indices(ray_count, sample_count)
     level = Float(sample)
     level += 0.5 if rng is None else rng.random(Float, ray_count * sample_count)
     level *= 1.0 / sample_count
@@ -218,12 +218,12 @@ def merge_sorted(first, second):
     second_values = dr.detach(second.array)
     merged = dr.zeros(Float, ray_count * merged_count)
 
-    ray, index = _sample_indices(ray_count, first_count)
+    ray, index = sample_indices(ray_count, first_count)
     base = ray * second_count
     rank = dr.binary_search(0, second_count, lambda k: dr.gather(Float, second_values, base + k) < first_values)
     dr.scatter(merged, first_values, ray * merged_count + index + rank)
 
-    ray, index = _sample_indices(ray_count, second_count)
+    ray, index = sample_indices(ray_count, second_count)
     base = ray * first_count
     rank = dr.binary_search(0, first_count, lambda k: dr.gather(Float, first_values, base + k) <= second_values)
     dr.scatter(merged, second_values, ray * merged_count + index + rank)
@@ -243,7 +243,7 @@ def sample_positions(origins, directions, t):
     _, _, TensorXf, _ = backend.array_types()
     Array3f = backend.array3f_type()
     ray_count, sample_count = t.shape
-    ray, _ = _sample_indices(ray_count, sample_count)
+    ray, _ = sample_indices(ray_count, sample_count)
     origin = dr.gather(Array3f, dr.detach(origins), ray)
     direction = dr.gather(Array3f, dr.detach(directions), ray)
     points = dr.fma(direction, dr.detach(t.array), origin)
@@ -255,6 +255,6 @@ def sample_directions(directions, sample_count: int):
     _, _, TensorXf, _ = backend.array_types()
     Array3f = backend.array3f_type()
     ray_count = dr.width(directions)
-    ray, _ = _sample_indices(ray_count, sample_count)
+    ray, _ = sample_indices(ray_count, sample_count)
     repeated = dr.gather(Array3f, dr.detach(directions), ray)
     return TensorXf(dr.ravel(repeated, order="C"), (3, ray_count * sample_count))

@@ -10,6 +10,8 @@ from mi_nerf import backend, config, culling, render, sampling, train
 from mi_nerf.occupancy import OccupancyGrid
 from mi_nerf.rays import RayTable
 
+from analytic_fields import rays_at_sphere, sphere_model
+
 Float, UInt32, TensorXf, Bool = backend.array_types()
 Array3f = dr.llvm.ad.Array3f
 
@@ -171,51 +173,13 @@ def test_a_batch_with_every_sample_culled_is_finite_with_finite_gradients(traine
         dr.clear_grad(value)
 
 
-class _SolidSphere:
-    """An analytic field: density 60 / scene unit inside a sphere of radius 0.5 (box units),
-    0 outside; colour varies with position. Stands in for a trained opaque object."""
-
-    def evaluate(self, points, directions):
-        return self.density_at(points), 0.5 + 0.4 * points
-
-    def density_at(self, points):
-        radius = points[0] * points[0] + points[1] * points[1] + points[2] * points[2]
-        return dr.select(radius < 0.25, 60.0, 0.0)
-
-
-def _sphere_model(threshold):
-    from mi_nerf.data import SceneBounds
-    from mi_nerf.model import NeRFModel
-
-    settings = config.resolve("tiny", None, ["sampling.samples_coarse=96", f"sampling.termination_threshold={threshold}",
-                                             "sampling.segment_samples=8"])
-    model = NeRFModel(settings, SceneBounds(np.array([[-1.0] * 3, [1.0] * 3]), 0.5, 8.0))
-    model.coarse = _SolidSphere()
-    return model
-
-
 def test_single_pass_early_termination_matches_the_full_evaluation():
-    # Rays from a camera at z = -3 through a grid over the box: some miss the sphere, most
-    # hit it and are opaque after a few samples inside.
-    generator = np.random.default_rng(0)
-    rays = 400
-    targets = np.column_stack([generator.uniform(-0.6, 0.6, rays), generator.uniform(-0.6, 0.6, rays), np.zeros(rays)])
-    origins = np.tile([0.0, 0.0, -3.0], (rays, 1))
-    directions = targets - origins
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    Array3f = backend.array3f_type()
-
-    def vectors(values):
-        return Array3f(*(Float(column.astype(np.float32)) for column in values.T))
-
-    from mi_nerf.rays import RayBatch
-
-    batch = RayBatch(vectors(origins), vectors(directions), Float(np.ones(rays, np.float32)), vectors(origins),
-                     Float(np.ones(rays, np.float32)))
+    # Some rays miss the sphere, most hit it and are opaque after a few samples inside.
+    batch = rays_at_sphere()
     outputs = {}
     for threshold in (0.0, 1e-4):
         with dr.suspend_grad():
-            outputs[threshold] = _sphere_model(threshold)(batch)
+            outputs[threshold] = sphere_model(f"sampling.termination_threshold={threshold}")(batch)
     full, marched = outputs[0.0], outputs[1e-4]
     np.testing.assert_allclose(marched.final.colour.numpy(), full.final.colour.numpy(), atol=2e-4)
     np.testing.assert_allclose(marched.final.opacity.numpy(), full.final.opacity.numpy(), atol=2e-4)
