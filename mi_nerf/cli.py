@@ -217,6 +217,32 @@ def _add_run_arguments(command, out_help: str) -> None:
                               "transmittance crosses 1/2); recorded in render.json and metrics.json")
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="render (and score) at 1/N of the dataset's resolution (default: the run's own)")
+    command.add_argument("--render-threshold", type=_unit_interval, metavar="E",
+                         help="a single-field model's rays stop below transmittance E and samples lighter than E "
+                              "go uncoloured; 0 = the full evaluation (default: the run's sampling.render_threshold)")
+
+
+def _load_for_rendering(arguments):
+    """(model, config, dataset) of ``arguments.run``, with ``--render-threshold`` applied."""
+    from mi_nerf import checkpoint
+    from mi_nerf import config as configuration
+
+    model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    if arguments.render_threshold is not None:
+        config = configuration.replace(config, sampling={"render_threshold": arguments.render_threshold})
+        model.config = config
+    return model, config, dataset
+
+
+def _unit_interval(text: str) -> float:
+    """A number in [0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text}")
+    return value
 
 
 def _add_render(commands, parent) -> None:
@@ -244,7 +270,7 @@ def _run_render(arguments) -> None:
         _run_render_path(arguments)
         return
 
-    model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    model, config, dataset = _load_for_rendering(arguments)
     downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
     split = data.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     if arguments.views:
@@ -269,7 +295,7 @@ def _run_render_path(arguments) -> None:
         raise UserError("--path needs --out FILE.mp4, the video to write")
     out = Path(arguments.out)
     files.make_output_folder(out.parent)
-    model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    model, config, dataset = _load_for_rendering(arguments)
     reference = data.load_split(dataset, arguments.split, with_depth=False,
                                 downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
@@ -359,7 +385,7 @@ def _run_eval(arguments) -> None:
 
     from mi_nerf import checkpoint, data, evaluate, files, memory
 
-    model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    model, config, dataset = _load_for_rendering(arguments)
     split = data.load_split(dataset, arguments.split,
                             downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
     if arguments.views:

@@ -39,7 +39,7 @@ import math
 
 import drjit as dr
 
-from mi_nerf import backend, culling, render, sampling
+from mi_nerf import backend, culling, memory, render, sampling
 from mi_nerf.encoding import normalize_to_box
 
 
@@ -107,12 +107,10 @@ def march(model, rays) -> tuple[render.RenderedRays, int]:
         optical_depth, opacity = dr.zeros(Float, ray_count), dr.zeros(Float, ray_count)
         weighted_colour, weighted_t = dr.zeros(Array3f, ray_count), dr.zeros(Float, ray_count)
         median = dr.zeros(Float, ray_count)
-        evaluated = 0
-        for first, end in segment_bounds(most, settings.segment_samples):
-            live = dr.compress(alive & (kept_count > first))
-            live_count, size = dr.width(live), end - first
-            if live_count == 0:
-                break
+        def march_segment(live, first: int, size: int) -> int:
+            """Composite ranks [first, first + size) of the rays ``live`` (UInt32 (L)) into the
+            sums; returns the samples the field was evaluated at."""
+            live_count = dr.width(live)
             slot = dr.arange(UInt32, live_count * size)
             ray = dr.gather(UInt32, live, slot // size)
             rank = first + slot % size
@@ -131,7 +129,6 @@ def march(model, rays) -> tuple[render.RenderedRays, int]:
             dr.eval(field_sigma, features)
             # The padding repeats the last kept index with its own value: the scatter is exact.
             dr.scatter(sigma, field_sigma.array, index)
-            evaluated += kept
             depth = sigma * delta
             tau = dr.gather(Float, optical_depth, ray) + dr.block_prefix_sum(depth, size, exclusive=True)
             weight = dr.exp(-tau) * (1.0 - dr.exp(-depth))
@@ -153,8 +150,21 @@ def march(model, rays) -> tuple[render.RenderedRays, int]:
             dr.scatter_add(weighted_colour, Array3f(*(dr.block_sum(weight * colour[axis], size) for axis in range(3))),
                            live)
             dr.scatter_add(optical_depth, dr.block_sum(depth, size), live)
+            dr.eval(median, opacity, weighted_t, weighted_colour, optical_depth)
+            return kept
+
+        # Bounds the field's batch, and so its activations' memory, whatever the chunk.
+        most_candidates = memory.packed_segment_samples(model.config)
+        evaluated = 0
+        for first, end in segment_bounds(most, settings.segment_samples):
+            live = dr.compress(alive & (kept_count > first))
+            live_count, size = dr.width(live), end - first
+            group = max(1, most_candidates // size)
+            for group_first in range(0, live_count, group):
+                members = min(group, live_count - group_first)
+                part = live if members == live_count else dr.gather(UInt32, live, dr.arange(UInt32, members) + group_first)
+                evaluated += march_segment(part, first, size)
             alive &= optical_depth < limit
-            dr.eval(median, opacity, weighted_t, weighted_colour, optical_depth, alive)
         colour = weighted_colour + (1.0 - opacity)  # on white (render.composite_colour)
         distance = dr.select(opacity > render.MIN_OPACITY, weighted_t / dr.maximum(opacity, render.MIN_OPACITY), 0.0)
         return render.RenderedRays(colour=TensorXf(dr.ravel(colour, order="C"), (3, ray_count)), opacity=opacity,

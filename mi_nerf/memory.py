@@ -19,7 +19,9 @@ backward pass's transient adjoints and Dr.Jit's own copies. A render chunk has n
 but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
 (widest layer + RENDER_FLOATS) floats per sample of the larger pass; a single-field model
 renders packed (mi_nerf.march), about PACKED_FLOATS per interval (its layout's bound: an
-800 px ``fast`` render in chunks of 131,072 rays, 537 MB by this, peaked at 1.8 GB in all).
+800 px ``fast`` render in chunks of 131,072 rays, 537 MB by this, peaked at 1.8 GB in all),
+and its segments keep the field's activations under :func:`packed_field_bytes` whatever the
+chunk (at 720 samples per ray the same render peaked at 4.7 GB).
 Both factors were fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a
 margin; culled samples (occupancy grid, box clipping) only make the true peak smaller.
 
@@ -43,7 +45,8 @@ BYTES_PER_FLOAT = 4
 ACTIVATION_FACTOR = 1.5
 RENDER_FLOATS = 24
 FORWARD_FACTOR = 8.0  # a render chunk keeps several evaluated layer outputs of both passes alive
-PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position); its segments keep far fewer samples
+PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position)
+PACKED_FIELD_BYTES = 3.0 * GB  # a packed render's field activations, whatever the chunk
 BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
 MINIMUM_MICRO_BATCH = 32
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
@@ -83,16 +86,34 @@ def step_bytes_per_ray(config: TrainConfig) -> float:
     return BYTES_PER_FLOAT * ACTIVATION_FACTOR * per_sample * sum(samples_per_pass(config))
 
 
+def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:
+    """Channels of the field's widest activation."""
+    if isinstance(field, MLPFieldConfig):
+        return max(field.width, field.direction_width)
+    return max(field.hidden_width, field.colour_width, field.grid_features)
+
+
 def render_bytes_per_ray(config: TrainConfig) -> float:
     """Estimated peak bytes of rendering (no AD graph) per ray of a chunk: a single-field
     model renders packed (mi_nerf.march), PACKED_FLOATS per interval; a coarse + fine one
     dense (module docstring)."""
     if not config.double:
         return BYTES_PER_FLOAT * PACKED_FLOATS * config.sampling.samples_coarse
-    field = config.field
-    widest = max(field.width, field.direction_width) if isinstance(field, MLPFieldConfig) else max(
-        field.hidden_width, field.colour_width, field.grid_features)
-    return BYTES_PER_FLOAT * FORWARD_FACTOR * (widest + RENDER_FLOATS) * max(samples_per_pass(config))
+    return BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS) * max(samples_per_pass(config))
+
+
+def packed_field_bytes(config: TrainConfig) -> float:
+    """Bytes a packed render's field activations may take: PACKED_FIELD_BYTES, at most half
+    the budget."""
+    return min(PACKED_FIELD_BYTES, 0.5 * budget(config))
+
+
+def packed_segment_samples(config: TrainConfig) -> int:
+    """The most candidate samples a packed render's segment takes at once (mi_nerf.march):
+    :func:`packed_field_bytes` of the field's activations, FORWARD_FACTOR x (widest +
+    RENDER_FLOATS) floats a sample."""
+    per_sample = BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
+    return max(1, int(packed_field_bytes(config) // per_sample))
 
 
 def data_bytes(pixels: int) -> float:
@@ -147,8 +168,10 @@ def budget(config: TrainConfig) -> float:
 
 
 def render_chunk(config: TrainConfig) -> int:
-    """Rays per render chunk: ``config.chunk``, or fewer where the budget needs it."""
-    return max(1, min(config.chunk, int(budget(config) // render_bytes_per_ray(config))))
+    """Rays per render chunk: ``config.chunk``, or fewer where the budget needs it (a packed
+    render's field activations, :func:`packed_field_bytes`, come off the budget first)."""
+    available = budget(config) - (0.0 if config.double else packed_field_bytes(config))
+    return max(1, min(config.chunk, int(available // render_bytes_per_ray(config))))
 
 
 def plan_for(config: TrainConfig, pixels: int, machine_bytes: float | None = None) -> Plan:

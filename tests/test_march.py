@@ -9,7 +9,7 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import checkpoint, config, data, evaluate, march, sampling
+from mi_nerf import checkpoint, config, data, evaluate, march, memory, sampling
 from mi_nerf.rays import RayTable
 
 from analytic_fields import SolidSphere, rays_at_sphere, sphere_model
@@ -104,6 +104,18 @@ def stopped_against_full(field, threshold: float = 1e-4):
     return uncoloured, stopped_count, full_count
 
 
+def test_a_segment_split_into_groups_of_rays_renders_the_same(monkeypatch):
+    # The field's batch is bounded by splitting a segment's live rays into groups.
+    batch = rays_at_sphere(spread=2.0)
+    model = sphere_model("sampling.grid_resolution=16", field=SolidSphere(density=8.0, fog=1.5))
+    model.grid.update(model.density, None)
+    whole, whole_count = march.march(model, batch)
+    monkeypatch.setattr(memory, "packed_segment_samples", lambda config: 100)
+    grouped, grouped_count = march.march(model, batch)
+    assert_close(grouped, whole, atol=1e-6)
+    assert grouped_count == whole_count
+
+
 def test_packed_early_termination_stops_opaque_rays_within_the_threshold():
     _, stopped_count, full_count = stopped_against_full(SolidSphere())
     assert stopped_count < 0.85 * full_count, (stopped_count, full_count)
@@ -166,3 +178,15 @@ def test_the_render_benchmark_compares_both_paths(hash_run):
     assert all(result["seconds_per_view"] > 0 and result["peak_memory_gb"] > 0 for result in results)
     assert results[2]["colour_difference"] < 2e-5 and results[2]["depth_difference"] < 1e-4
     assert results[1]["colour_difference"] < 0.02 and results[1]["samples_per_ray"] <= results[0]["samples_per_ray"]
+
+
+def test_eval_renders_with_the_threshold_it_is_given(hash_run, tmp_path):
+    from mi_nerf import cli
+
+    for threshold in ("0", "0.01"):
+        assert cli.main(["eval", str(hash_run), "--out", str(tmp_path / threshold), "--render-threshold", threshold,
+                         "--views", "1"]) == 0
+    scores = {threshold: json.loads((tmp_path / threshold / "metrics.json").read_text())["mean"]
+              for threshold in ("0", "0.01")}
+    assert scores["0"]["psnr"] != scores["0.01"]["psnr"], "the threshold reached the renderer"
+    assert abs(scores["0"]["psnr"] - scores["0.01"]["psnr"]) < 1.0

@@ -91,6 +91,13 @@ def test_render_chunks_follow_the_budget():
     chunk = memory.render_chunk(settings)
     assert chunk < settings.chunk and chunk * memory.render_bytes_per_ray(settings) <= 1e9
     assert memory.render_chunk(config.resolve("tiny")) == config.resolve("tiny").chunk
+    packed = config.resolve("fast", None, ["optimisation.memory_budget_gb=0.5"])  # single field: packed rendering
+    chunk = memory.render_chunk(packed)
+    assert chunk < packed.chunk
+    assert memory.packed_field_bytes(packed) == 0.25e9, "half the budget, below PACKED_FIELD_BYTES"
+    assert chunk * memory.render_bytes_per_ray(packed) + memory.packed_field_bytes(packed) <= 0.5e9
+    per_sample = memory.BYTES_PER_FLOAT * memory.FORWARD_FACTOR * (64 + memory.RENDER_FLOATS)
+    assert memory.packed_segment_samples(packed) * per_sample <= 0.25e9
 
 
 def test_training_says_its_memory_and_splits_under_a_small_budget(sphere_dataset, tmp_path, capsys):

@@ -275,6 +275,8 @@ def test_render_and_eval_refuse_an_output_folder_that_cannot_be_written(trained_
     (["eval", "RUN", "--views", "0"], "argument --views: expected a positive integer, got 0"),
     (["eval", "RUN", "--split", "holdout"], "argument --split: invalid choice: 'holdout'"),
     (["render"], "the following arguments are required: run"),
+    (["eval", "RUN", "--render-threshold", "1"], "argument --render-threshold: expected a number in [0, 1), got 1"),
+    (["render", "RUN", "--render-threshold", "low"], "argument --render-threshold: expected a number in [0, 1), got 'low'"),
 ])
 def test_render_and_eval_refuse_bad_options(trained_run, capsys, arguments, message):
     arguments = [trained_run if value == "RUN" else value for value in arguments]
