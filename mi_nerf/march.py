@@ -12,9 +12,10 @@ neither (instant-ngp's and nerfacc's marching):
    kept intervals, then twice, four times as many (each segment costs a fixed amount of
    tracing and host synchronisation, so they grow). A segment runs only on the rays still
    live, transmittance at least ``sampling.render_threshold`` and kept intervals left,
-   compacted: L rays x s candidates. The field's density (and features) is evaluated at
-   every kept candidate, the weights follow, and the colour head runs only on samples of
-   weight >= the threshold;
+   compacted: L rays x s candidates (in groups of rays, so that the field's activations
+   stay within :func:`mi_nerf.memory.packed_field_bytes`). The field's density (and
+   features) is evaluated at every kept candidate, the weights follow, and the colour head
+   runs only on samples of weight >= the threshold;
 3. each segment is composited in its (L, s) layout, continuing each ray's sums:
 
        tau_k = tau_prev + sum_(j < k) sigma_j delta_j        (optical depth before interval k)
@@ -107,6 +108,7 @@ def march(model, rays) -> tuple[render.RenderedRays, int]:
         optical_depth, opacity = dr.zeros(Float, ray_count), dr.zeros(Float, ray_count)
         weighted_colour, weighted_t = dr.zeros(Array3f, ray_count), dr.zeros(Float, ray_count)
         median = dr.zeros(Float, ray_count)
+
         def march_segment(live, first: int, size: int) -> int:
             """Composite ranks [first, first + size) of the rays ``live`` (UInt32 (L)) into the
             sums; returns the samples the field was evaluated at."""
