@@ -11,6 +11,9 @@ transmittance fell below the threshold, and a single-field model marches its sam
 segments, evaluating each segment only on the rays still transparent enough. The fields are :class:`~mi_nerf.mlp_field.MLPField` MLPs (``field.kind =
 'mlp'``) or :class:`~mi_nerf.hash_field.HashGridField` (``'hash'``).
 
+Rendering without gradients (:meth:`NeRFModel.render`) takes a packed path for a
+single-field model (mi_nerf.march) and this dense one otherwise.
+
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
 DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
 ``get_loss_dict``); the training step weighs and sums them.

@@ -200,8 +200,9 @@ class RenderedRays(NamedTuple):
     """Float (R), where the transmittance crosses 1/2 (0 where a <= 1/2), :func:`median_distance`."""
     z_depth: backend.Float | None
     """Float (R), expected z-depth, or None when no z_scale was given."""
-    weights: backend.TensorXf
-    """TensorXf (R, S), the compositing weights (input of importance sampling)."""
+    weights: backend.TensorXf | None
+    """TensorXf (R, S), the compositing weights (input of importance sampling); None from
+    packed rendering (mi_nerf.march), which keeps no per-sample layout."""
 
 
 def composite_rays(sigmas, colours, edges, z_scale=None, background=1.0) -> RenderedRays:
