@@ -92,7 +92,7 @@ def _backend_options(suppress: bool) -> argparse.ArgumentParser:
 
 
 def _add_generate(commands, parent) -> None:
-    from mi_nerf import scenes, surface
+    from mi_nerf.data import scenes, surface
 
     command = commands.add_parser(
         "generate", parents=[parent], help="render a Blender-style dataset with exact depth",
@@ -116,7 +116,7 @@ def _add_generate(commands, parent) -> None:
 
 
 def _run_generate(arguments) -> None:
-    from mi_nerf import generate
+    from mi_nerf.data import generate
 
     options = generate.GenerateOptions(scene=arguments.scene, width=arguments.res[0], height=arguments.res[1],
                                        views=arguments.views, spp=arguments.spp, seed=arguments.seed,
@@ -139,9 +139,9 @@ def _add_inspect(commands, parent) -> None:
 def _run_inspect(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import data, surface
+    from mi_nerf.data import splits, surface
 
-    info = data.read_info(arguments.data)
+    info = splits.read_info(arguments.data)
     if info is not None:
         print(f"scene {info.get('scene')}: bounding box {info.get('bounding_box')}, "
               f"near {info.get('near'):.3f}, far {info.get('far'):.3f}, spp {info.get('spp')}")
@@ -149,8 +149,8 @@ def _run_inspect(arguments) -> None:
     if surface_path.exists():
         samples = surface.read(surface_path)
         print(f"surface: {len(samples)} points, {100 * samples.seen.mean():.1f}% seen by a training camera")
-    for name in data.SPLITS:
-        split = data.load_split(arguments.data, name)
+    for name in splits.SPLITS:
+        split = splits.load_split(arguments.data, name)
         camera = split.intrinsics
         depth = "with depth" if split.depth is not None else "no depth"
         coverage = f", {100 * split.depth_mask.mean():.1f}% pixels hit" if split.depth_mask is not None else ""
@@ -184,7 +184,7 @@ def _add_train(commands, parent) -> None:
 def _run_train(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import checkpoint, train
+    from mi_nerf.training import checkpoint, loop
     from mi_nerf import config as configuration
 
     out = Path(arguments.out)
@@ -200,7 +200,7 @@ def _run_train(arguments) -> None:
         if (out / checkpoint.CHECKPOINT).exists():
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
         config = configuration.resolve(arguments.preset or configuration.DEFAULT_PRESET, arguments.config, overrides)
-    run, last = train.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
+    run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
                                       downscale=downscale)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
@@ -224,7 +224,7 @@ def _add_run_arguments(command, out_help: str) -> None:
 
 def _load_for_rendering(arguments):
     """(model, config, dataset) of ``arguments.run``, with ``--render-threshold`` applied."""
-    from mi_nerf import checkpoint
+    from mi_nerf.training import checkpoint
     from mi_nerf import config as configuration
 
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
@@ -264,7 +264,10 @@ def _run_render(arguments) -> None:
     import time
     from pathlib import Path
 
-    from mi_nerf import checkpoint, data, evaluate, files, memory
+    from mi_nerf.training import checkpoint
+    from mi_nerf.data import splits, files
+    from mi_nerf.rendering import images
+    from mi_nerf import memory
 
     if arguments.path is not None:
         _run_render_path(arguments)
@@ -272,12 +275,12 @@ def _run_render(arguments) -> None:
 
     model, config, dataset = _load_for_rendering(arguments)
     downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
-    split = data.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
+    split = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     if arguments.views:
-        split = data.first_views(split, arguments.views)
+        split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
     start = time.perf_counter()
-    for _ in evaluate.render_split(model, split, out, arguments.chunk or memory.render_chunk(config),
+    for _ in images.render_split(model, split, out, arguments.chunk or memory.render_chunk(config),
                                    depth=arguments.depth):
         pass
     print(f"wrote {len(split)} views of {split.intrinsics.width}x{split.intrinsics.height} to {out} in "
@@ -289,19 +292,22 @@ def _run_render_path(arguments) -> None:
 
     import numpy as np
 
-    from mi_nerf import camera_path, checkpoint, data, field_callables, files, memory, video
+    from mi_nerf.geometry import camera_path, field_functions, video
+    from mi_nerf.training import checkpoint
+    from mi_nerf.data import splits, files
+    from mi_nerf import memory
 
     if arguments.out is None or Path(arguments.out).suffix.lower() != ".mp4":
         raise UserError("--path needs --out FILE.mp4, the video to write")
     out = Path(arguments.out)
     files.make_output_folder(out.parent)
     model, config, dataset = _load_for_rendering(arguments)
-    reference = data.load_split(dataset, arguments.split, with_depth=False,
+    reference = splits.load_split(dataset, arguments.split, with_depth=False,
                                 downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
-    up_axis = (data.read_info(dataset) or {}).get("up_axis", "z")
+    up_axis = (splits.read_info(dataset) or {}).get("up_axis", "z")
     poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
-    render = field_callables.render_frame_function(model, reference.intrinsics,
+    render = field_functions.render_frame_function(model, reference.intrinsics,
                                                      arguments.chunk or memory.render_chunk(config))
     result = video.write_video(out, poses, render, (model.near, model.far), fps=arguments.fps)
     print(f"wrote {result.video} and {result.depth_video}: {len(poses)} frames ({result.rendered} rendered in "
@@ -320,7 +326,7 @@ def _threshold(text: str):
 
 
 def _add_mesh(commands, parent) -> None:
-    from mi_nerf import mesh
+    from mi_nerf.geometry import mesh
 
     command = commands.add_parser(
         "mesh", parents=[parent], help="extract a coloured triangle mesh from a trained model",
@@ -346,7 +352,9 @@ def _run_mesh(arguments) -> None:
     import time
     from pathlib import Path
 
-    from mi_nerf import checkpoint, field_callables, files, ply, visibility
+    from mi_nerf.training import checkpoint
+    from mi_nerf.geometry import field_functions, ply, visibility
+    from mi_nerf.data import files
 
     out = Path(arguments.out)
     if out.suffix.lower() != ".ply":
@@ -354,7 +362,7 @@ def _run_mesh(arguments) -> None:
     files.make_output_folder(out.parent)
     model, _, dataset = checkpoint.load_trained_model(arguments.run)
     start = time.perf_counter()
-    result, threshold = field_callables.model_mesh(model, dataset, arguments.resolution, arguments.threshold,
+    result, threshold = field_functions.model_mesh(model, dataset, arguments.resolution, arguments.threshold,
                                                    arguments.chunk)
     written, culled = result.mesh, ""
     if arguments.cull:
@@ -383,17 +391,20 @@ def _add_eval(commands, parent) -> None:
 def _run_eval(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import checkpoint, data, evaluate, files, memory
+    from mi_nerf.training import checkpoint
+    from mi_nerf.data import splits, files
+    from mi_nerf.evaluation import scoring
+    from mi_nerf import memory
 
     model, config, dataset = _load_for_rendering(arguments)
-    split = data.load_split(dataset, arguments.split,
+    split = splits.load_split(dataset, arguments.split,
                             downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
     if arguments.views:
-        split = data.first_views(split, arguments.views)
+        split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
-    result = evaluate.score_split(model, split, out, arguments.chunk or memory.render_chunk(config),
+    result = scoring.score_split(model, split, out, arguments.chunk or memory.render_chunk(config),
                                   depth=arguments.depth)
-    print(evaluate.format_summary(result))
+    print(scoring.format_summary(result))
     print(f"peak memory {memory.peak_resident_gb():.1f} GB")
     print(f"wrote {out / 'metrics.json'}")
 
@@ -432,7 +443,7 @@ def _add_depth_eval(commands) -> None:
 def _run_depth_eval(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf import depth_eval
+    from mi_nerf.evaluation import depth_eval
 
     plots = arguments.plots
     if plots is None and arguments.json is not None:
@@ -468,7 +479,7 @@ def _add_mesh_eval(commands, parent) -> None:
 
 
 def _run_mesh_eval(arguments) -> None:
-    from mi_nerf import mesh_eval
+    from mi_nerf.evaluation import mesh_eval
 
     report = mesh_eval.run(arguments.mesh, arguments.data, json_path=arguments.json, picture=arguments.picture,
                            samples=arguments.samples, seed=arguments.seed, cull=not arguments.no_cull)

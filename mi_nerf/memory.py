@@ -18,14 +18,14 @@ sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers t
 backward pass's transient adjoints and Dr.Jit's own copies. A render chunk has no AD graph
 but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
 (widest layer + RENDER_FLOATS) floats per sample of the larger pass; a single-field model
-renders packed (mi_nerf.march), about PACKED_FLOATS per interval (its layout's bound: an
+renders packed (mi_nerf.rendering.march), about PACKED_FLOATS per interval (its layout's bound: an
 800 px ``fast`` render in chunks of 131,072 rays, 537 MB by this, peaked at 1.8 GB in all),
 and its segments keep the field's activations under :func:`packed_field_bytes` whatever the
 chunk (at 720 samples per ray the same render peaked at 4.7 GB).
 Both factors were fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a
 margin; culled samples (occupancy grid, box clipping) only make the true peak smaller.
 
-The fixed part is the training data in memory: the images (16 bytes a pixel; mi_nerf.rays
+The fixed part is the training data in memory: the images (16 bytes a pixel; mi_nerf.data.rays
 computes the rays of a batch on demand), plus the hash table with its gradient and Adam
 moments.
 """
@@ -37,7 +37,7 @@ import math
 import os
 
 from mi_nerf.config import HashFieldConfig, MLPFieldConfig, TrainConfig
-from mi_nerf.encoding import encoded_width
+from mi_nerf.fields.encoding import encoded_width
 from mi_nerf.errors import UserError
 
 GB = 1e9
@@ -95,7 +95,7 @@ def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:
 
 def render_bytes_per_ray(config: TrainConfig) -> float:
     """Estimated peak bytes of rendering (no AD graph) per ray of a chunk: a single-field
-    model renders packed (mi_nerf.march), PACKED_FLOATS per interval; a coarse + fine one
+    model renders packed (mi_nerf.rendering.march), PACKED_FLOATS per interval; a coarse + fine one
     dense (module docstring)."""
     if not config.double:
         return BYTES_PER_FLOAT * PACKED_FLOATS * config.sampling.samples_coarse
@@ -109,7 +109,7 @@ def packed_field_bytes(config: TrainConfig) -> float:
 
 
 def packed_segment_samples(config: TrainConfig) -> int:
-    """The most candidate samples a packed render's segment takes at once (mi_nerf.march):
+    """The most candidate samples a packed render's segment takes at once (mi_nerf.rendering.march):
     :func:`packed_field_bytes` of the field's activations, FORWARD_FACTOR x (widest +
     RENDER_FLOATS) floats a sample."""
     per_sample = BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
@@ -118,7 +118,7 @@ def packed_segment_samples(config: TrainConfig) -> int:
 
 def data_bytes(pixels: int) -> float:
     """Bytes the training data of ``pixels`` pixels holds in memory: the float32 RGBA images
-    (the ray table computes rays on demand, mi_nerf.rays) and, for foreground-weighted
+    (the ray table computes rays on demand, mi_nerf.data.rays) and, for foreground-weighted
     sampling, a 4-byte index a pixel."""
     return pixels * (4 + 1) * BYTES_PER_FLOAT
 
@@ -204,6 +204,6 @@ def plan_for(config: TrainConfig, pixels: int, machine_bytes: float | None = Non
 
 
 def plan(config: TrainConfig, training) -> Plan:
-    """:func:`plan_for` the pixels of a :class:`mi_nerf.train.TrainingData`."""
+    """:func:`plan_for` the pixels of a :class:`mi_nerf.training.loop.TrainingData`."""
     return plan_for(config, len(training.table) + (0 if training.validation_table is None
                                                    else len(training.validation_table)))

@@ -8,11 +8,11 @@ With an occupancy grid (``sampling.grid_resolution > 0``) samples in empty cells
 removed before a field runs, and with ``sampling.termination_threshold > 0`` rays stop once
 they are opaque: the fine field skips samples behind the point where the coarse pass's
 transmittance fell below the threshold, and a single-field model marches its samples in
-segments, evaluating each segment only on the rays still transparent enough. The fields are :class:`~mi_nerf.mlp_field.MLPField` MLPs (``field.kind =
-'mlp'``) or :class:`~mi_nerf.hash_field.HashGridField` (``'hash'``).
+segments, evaluating each segment only on the rays still transparent enough. The fields are :class:`~mi_nerf.fields.mlp_field.MLPField` MLPs (``field.kind =
+'mlp'``) or :class:`~mi_nerf.fields.hash_field.HashGridField` (``'hash'``).
 
 Rendering without gradients (:meth:`NeRFModel.render`) takes a packed path for a
-single-field model (mi_nerf.march) and this dense one otherwise.
+single-field model (mi_nerf.rendering.march) and this dense one otherwise.
 
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
 DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
@@ -27,22 +27,23 @@ from typing import NamedTuple
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, culling, losses, march, render, sampling
-from mi_nerf.base_field import RadianceField
+from mi_nerf import backend, losses
+from mi_nerf.rendering import culling, march, compositing, sampling
+from mi_nerf.fields.base_field import RadianceField
 from mi_nerf.config import HashFieldConfig, LossConfig, TrainConfig
-from mi_nerf.data import SceneBounds
-from mi_nerf.encoding import normalize_to_box
-from mi_nerf.hash_field import HashGridField
-from mi_nerf.mlp_field import MLPField
-from mi_nerf.occupancy import OccupancyGrid
-from mi_nerf.rays import RayBatch
+from mi_nerf.data.splits import SceneBounds
+from mi_nerf.fields.encoding import normalize_to_box
+from mi_nerf.fields.hash_field import HashGridField
+from mi_nerf.fields.mlp_field import MLPField
+from mi_nerf.rendering.occupancy import OccupancyGrid
+from mi_nerf.data.rays import RayBatch
 
 
 class ModelOutput(NamedTuple):
     """The rendered rays of each pass; ``fine`` is None for a SingleNeRF."""
 
-    coarse: render.RenderedRays
-    fine: render.RenderedRays | None
+    coarse: compositing.RenderedRays
+    fine: compositing.RenderedRays | None
     coarse_samples: int = 0
     """Samples the coarse field was evaluated at (after culling)."""
     fine_samples: int = 0
@@ -51,7 +52,7 @@ class ModelOutput(NamedTuple):
     """TensorXf (R, S + 1): the interval edges of the final pass."""
 
     @property
-    def final(self) -> render.RenderedRays:
+    def final(self) -> compositing.RenderedRays:
         """The best estimate: the fine pass's when there is one."""
         return self.fine if self.fine is not None else self.coarse
 
@@ -113,7 +114,7 @@ class NeRFModel:
         return field.evaluate(normalize_to_box(points, self.box_min, self.box_max), directions)
 
     def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, march: bool = False
-                  ) -> tuple[render.RenderedRays, int]:
+                  ) -> tuple[compositing.RenderedRays, int]:
         """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
 
         Without a grid, ``stop`` or ``march`` every sample is evaluated. Otherwise only the
@@ -129,7 +130,7 @@ class NeRFModel:
         directions = sampling.sample_directions(rays.directions, samples)
         if self.grid is None and stop is None and not march:
             sigma, colour = self._field_at(field, points, directions)
-            return render.composite_rays(sigma, colour, edges, rays.z_scale), dr.width(midpoints.array)
+            return compositing.composite_rays(sigma, colour, edges, rays.z_scale), dr.width(midpoints.array)
         keep = dr.detach(sampling.interval_lengths(edges).array) > 0
         if self.grid is not None:
             keep &= self.grid.query(points)
@@ -139,11 +140,11 @@ class NeRFModel:
             sigma, colour, kept = self._march(field, points, directions, keep, edges)
         else:
             sigma, colour, kept = self._evaluate_kept(field, points, directions, keep)
-        return render.composite_rays(sigma, colour, edges, rays.z_scale), kept
+        return compositing.composite_rays(sigma, colour, edges, rays.z_scale), kept
 
     def _evaluate_kept(self, field: RadianceField, points, directions, keep):
         """(sigma (1, N), colour (3, N), kept count): ``field`` run on the columns of
-        ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.culling)."""
+        ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.rendering.culling)."""
         _, _, TensorXf, _ = backend.array_types()
         index, inverse, kept = culling.compact(keep)
         if kept == 0:
@@ -202,7 +203,7 @@ class NeRFModel:
 
     def render(self, rays: RayBatch, packed: bool = True) -> ModelOutput:
         """Render a batch of rays deterministically and without gradients (evaluation, video):
-        a single-field model marches packed (:func:`mi_nerf.march.march`, no per-sample
+        a single-field model marches packed (:func:`mi_nerf.rendering.march.march`, no per-sample
         weights), a coarse + fine one, or any with ``packed=False`` (for comparison), takes
         :meth:`__call__`'s dense path."""
         if self.fine is not None or not packed:
@@ -228,7 +229,7 @@ class NeRFModel:
         for name, rendered in passes.items():
             colour = rendered.colour
             if batch.background is not None:
-                colour = render.over_background(colour, rendered.opacity, batch.background)
+                colour = compositing.over_background(colour, rendered.opacity, batch.background)
             terms[name] = losses.colour_mse(colour, batch.target)
         if weights["opacity"] > 0:
             terms["opacity"] = losses.opacity_mse(output.final.opacity, batch.alpha)

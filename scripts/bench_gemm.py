@@ -1,4 +1,4 @@
-"""The MLP's matrix products, Dr.Jit's ``@`` against mi_nerf.blas's host sgemm, side by side.
+"""The MLP's matrix products, Dr.Jit's ``@`` against mi_nerf.fields.blas's host sgemm, side by side.
 
     .venv/bin/python scripts/bench_gemm.py [--threads 1] [--widths 64,128,256] [--columns 65536,131072]
                                            [--repeats 7] [--thin]
@@ -10,7 +10,7 @@ For each width w and batch N it times, alternating the two routes in every repea
 - dW       dW = G X^T     (w x N)(w x N)^T, inner dimension N
 
 Dr.Jit's side is ``dr.matmul`` with the same transposes (what its AD runs); the host side is
-``mi_nerf.blas._host_product``, timed from its call to the evaluated output tensor, so the
+``mi_nerf.fields.blas._host_product``, timed from its call to the evaluated output tensor, so the
 evaluation of the inputs, the host sync, the views and the wrapping of the result are all
 included. Both inputs are evaluated beforehand. ``--clock cpu`` times by the process's CPU
 time instead of the wall clock, which other processes on the same core do not inflate. ``--thin`` adds the MLP's narrow shapes (the
@@ -48,7 +48,7 @@ def main() -> None:
     import drjit as dr
     import numpy as np
 
-    from mi_nerf import blas
+    from mi_nerf.fields import blas
 
     dr.set_thread_count(arguments.threads)
     _, _, TensorXf, _ = backend.array_types()

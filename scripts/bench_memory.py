@@ -20,9 +20,11 @@ CHILD = r"""
 import json, sys
 from mi_nerf import backend
 backend.use("llvm")
-from mi_nerf import config as configuration, data, memory, train
-from mi_nerf.evaluate import render_view
-from mi_nerf.rays import RayTable
+from mi_nerf import config as configuration, memory
+from mi_nerf.data import splits
+from mi_nerf.training import loop
+from mi_nerf.rendering.images import render_view
+from mi_nerf.data.rays import RayTable
 
 def resident(key):
     for line in open("/proc/self/status"):
@@ -30,11 +32,11 @@ def resident(key):
             return int(line.split()[1]) * 1024
 dataset, preset, rays, steps, overrides = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5:]
 config = configuration.resolve(preset, None, [f"sampling.rays_per_step={rays}", "logging.validate_every=0", *overrides])
-run = train.start(train.load_training_data(dataset), config)
+run = loop.start(loop.load_training_data(dataset), config)
 before = resident("VmRSS")
-train.fit(run, until=lambda run: run.step >= steps)
+loop.fit(run, until=lambda run: run.step >= steps)
 after_training = resident("VmHWM")
-split = data.first_views(data.load_split(dataset, "test", with_depth=False), 1)
+split = splits.first_views(splits.load_split(dataset, "test", with_depth=False), 1)
 render_view(run.sync_model(), RayTable(split), 0, split.intrinsics, run.plan.render_chunk)
 after_render = resident("VmHWM")
 print(json.dumps({"preset": preset, "rays": rays, "overrides": overrides, "micro_batches": run.plan.micro_batches,

@@ -10,7 +10,7 @@ For every (path, threshold, chunk) the first ``--views`` views are rendered ``--
 times after one untimed render that compiles the kernels; the median seconds per view are
 reported beside the samples the field evaluated per ray, the peak memory of the process so
 far, and the largest difference of the image and depth to the first setting's. ``packed`` is
-what ``render`` and ``eval`` use for a single-field model (mi_nerf.march, threshold
+what ``render`` and ``eval`` use for a single-field model (mi_nerf.rendering.march, threshold
 ``sampling.render_threshold``), ``dense`` the training path (NeRFModel.__call__, threshold
 ``sampling.termination_threshold``). The last line printed is a JSON list of the settings.
 """
@@ -38,13 +38,16 @@ def main() -> None:
     cli.use_backend(arguments)
     import numpy as np
 
-    from mi_nerf import checkpoint, data, evaluate, memory
+    from mi_nerf.training import checkpoint
+    from mi_nerf.data import splits
+    from mi_nerf.rendering import images
+    from mi_nerf import memory
     from mi_nerf import config as configuration
-    from mi_nerf.rays import RayTable
+    from mi_nerf.data.rays import RayTable
 
     model, stored, dataset = checkpoint.load_trained_model(arguments.run)
     downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
-    split = data.first_views(data.load_split(dataset, arguments.split, with_depth=False, downscale=downscale),
+    split = splits.first_views(splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale),
                              arguments.views)
     table = RayTable(split)
     results, reference = [], None
@@ -57,23 +60,23 @@ def main() -> None:
                                                  base=stored)
             for chunk in (int(value) for value in arguments.chunks.split(",")):
                 def render(index):
-                    return evaluate.render_view(model, table, index, split.intrinsics, chunk, packed=path == "packed")
+                    return images.render_view(model, table, index, split.intrinsics, chunk, packed=path == "packed")
 
                 render(0)  # compiles the kernels
-                seconds, images = [], []
+                seconds, rendered = [], []
                 for _ in range(arguments.repeats):
                     for index in range(len(split)):
                         start = time.perf_counter()
-                        images.append(render(index))
+                        rendered.append(render(index))
                         seconds.append(time.perf_counter() - start)
-                samples = statistics.mean(image.samples_per_ray for image in images)
+                samples = statistics.mean(image.samples_per_ray for image in rendered)
                 if reference is None:
-                    reference = images[0]
+                    reference = rendered[0]
                 result = {"path": path, "threshold": threshold, "chunk": chunk,
                           "seconds_per_view": statistics.median(seconds), "samples_per_ray": samples,
                           "peak_memory_gb": memory.peak_resident_gb(),
-                          "colour_difference": float(np.abs(images[0].colour - reference.colour).max()),
-                          "depth_difference": float(np.abs(images[0].z_depth - reference.z_depth).max())}
+                          "colour_difference": float(np.abs(rendered[0].colour - reference.colour).max()),
+                          "depth_difference": float(np.abs(rendered[0].z_depth - reference.z_depth).max())}
                 results.append(result)
                 print(f"{path}, threshold {threshold:g}, chunk {chunk}: {result['seconds_per_view']:.3f} s per "
                       f"{split.intrinsics.width}x{split.intrinsics.height} view, {samples:.1f} samples per ray, "

@@ -4,12 +4,12 @@
         [--threads N]
 
 Runs ``--steps`` timed training steps (after 3 untimed warm-up steps that compile the
-kernels) through mi_nerf.train.fit on a dataset (default: a small generated `blocks`
+kernels) through mi_nerf.training.loop.fit on a dataset (default: a small generated `blocks`
 dataset in a temporary folder) and reports the median step time and network samples per
 second, where samples are those the fields were evaluated at in a step: rays x (Nc + (Nc +
 Nf)) for a coarse + fine model without culling, fewer where an occupancy grid or box
 clipping removed some. ``gemm_fraction`` is the time the step's own host sgemm calls took
-(mi_nerf.blas's timers, on the step's own inputs) over the step time, median over the
+(mi_nerf.fields.blas's timers, on the step's own inputs) over the step time, median over the
 steps; products left on Dr.Jit by the route rule are not in it. (The former
 ``mlp_fraction`` timed the field alone on random inputs and came out above 1;
 ``scripts/profile_step.py`` breaks the whole step down.) The last line printed is one JSON
@@ -38,7 +38,9 @@ def main() -> None:
     cli.use_backend(arguments)
     import drjit as dr
 
-    from mi_nerf import blas, generate, train
+    from mi_nerf.fields import blas
+    from mi_nerf.data import generate
+    from mi_nerf.training import loop
     from mi_nerf import config as configuration
 
     config = configuration.resolve(arguments.preset, None, arguments.set)
@@ -47,8 +49,8 @@ def main() -> None:
         if dataset is None:
             dataset = Path(folder) / "blocks"
             generate.generate(generate.GenerateOptions("blocks", 64, 64, (10, 1, 1), spp=4, progress=False), dataset)
-        run = train.start(train.load_training_data(dataset), config)
-        train.fit(run, until=lambda run: run.step >= WARM_UP)  # compiles the kernels
+        run = loop.start(loop.load_training_data(dataset), config)
+        loop.fit(run, until=lambda run: run.step >= WARM_UP)  # compiles the kernels
         with blas.profile() as records:
             marks = [(run.trained_seconds, 0)]
 
@@ -56,7 +58,7 @@ def main() -> None:
                 def after_step(self, run):
                     marks.append((run.trained_seconds, len(records)))
 
-            train.fit(run, [Mark()], until=lambda run: run.step >= WARM_UP + arguments.steps)
+            loop.fit(run, [Mark()], until=lambda run: run.step >= WARM_UP + arguments.steps)
         durations, fractions = [], []
         for (start, first), (end, last) in zip(marks, marks[1:]):
             durations.append(end - start)

@@ -51,13 +51,13 @@ CONFIGS = {
 
 
 def mi_worker(config: dict, data: str, threads: int):
-    """Set up a mi_nerf training run; return a function that runs one step (mi_nerf.train.fit)
+    """Set up a mi_nerf training run; return a function that runs one step (mi_nerf.training.loop.fit)
     and returns its sample count."""
     from mi_nerf import backend
 
     backend.use("llvm", threads)
     from mi_nerf import config as configuration
-    from mi_nerf import train
+    from mi_nerf.training import loop
 
     settings = configuration.resolve(config["preset"], None, config["overrides"] + ["logging.validate_every=0"])
     field, sampling = settings.field, settings.sampling
@@ -68,11 +68,11 @@ def mi_worker(config: dict, data: str, threads: int):
     mismatched = {key: value for key, value in checks.items() if config[key] != value}
     if mismatched:
         raise SystemExit(f"mi_nerf's preset differs from the benchmark config: {mismatched}")
-    run = train.start(train.load_training_data(data), settings)
+    run = loop.start(loop.load_training_data(data), settings)
 
     def step() -> int:
         target = run.step + 1
-        train.fit(run, until=lambda run: run.step >= target)
+        loop.fit(run, until=lambda run: run.step >= target)
         return sum(run.last.samples)
 
     return step
@@ -85,7 +85,7 @@ def torch_worker(config: dict, data: str, threads: int):
     import torch.nn as nn
     import torch.nn.functional as F
 
-    from mi_nerf import data as datasets
+    from mi_nerf.data import splits as datasets
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)

@@ -32,7 +32,7 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mi_nerf import cameras, generate, scenes
+    from mi_nerf.data import cameras, generate, scenes
 
     figure, axes = plt.subplots(2, len(scenes.SCENES), figsize=(2.2 * len(scenes.SCENES), 4.6))
     print(f"| scene | seconds per {arguments.res}x{arguments.res} view at {arguments.spp} spp, with depth (median of {arguments.views}) | pixels hit |")

@@ -27,7 +27,7 @@ def main() -> None:
     arguments = parser.parse_args()
 
     cli.use_backend(arguments)
-    from mi_nerf import experiments
+    from mi_nerf.studies import experiments
 
     report = experiments.run(Path(arguments.out), arguments.scenes.split(","), arguments.res, arguments.scale,
                              arguments.views, arguments.validate_every, Path(arguments.data_root), arguments.set,

@@ -3,7 +3,7 @@
     .venv/bin/python scripts/pipeline.py DATA --out DIR [--scale cpu|seed|tiny] [--ablations]
         [--set group.key=value ...] [--views N]
 
-Stages (mi_nerf.pipeline): SingleNeRF with foreground-weighted sampling, without it, copied
+Stages (mi_nerf.studies.reference_pipeline): SingleNeRF with foreground-weighted sampling, without it, copied
 into a DoubleNeRF, fine-tuned; ``--ablations`` adds the no-encoding SingleNeRF and the
 DoubleNeRF from scratch. Each keeps its run folder, checkpoint and val metrics in
 DIR/<stage>; rerunning skips finished stages. Writes DIR/pipeline.md and DIR/pipeline.json.
@@ -27,12 +27,13 @@ def main() -> None:
     cli.use_backend(arguments)
     from pathlib import Path
 
-    from mi_nerf import files, pipeline
+    from mi_nerf.data import files
+    from mi_nerf.studies import reference_pipeline
 
-    stages = pipeline.run(arguments.data, arguments.out, arguments.scale, arguments.set, arguments.views)
-    ablations = (pipeline.run_ablations(arguments.data, arguments.out, arguments.scale, arguments.set, arguments.views)
+    stages = reference_pipeline.run(arguments.data, arguments.out, arguments.scale, arguments.set, arguments.views)
+    ablations = (reference_pipeline.run_ablations(arguments.data, arguments.out, arguments.scale, arguments.set, arguments.views)
                  if arguments.ablations else [])
-    table = pipeline.markdown_table(stages, ablations)
+    table = reference_pipeline.markdown_table(stages, ablations)
     files.write_text(Path(arguments.out) / "pipeline.md", table + "\n")
     files.write_json(Path(arguments.out) / "pipeline.json", {"stages": stages, "ablations": ablations})
     print(table)

@@ -5,7 +5,7 @@
 
 It runs a few warm-up steps, then ``--steps`` profiled steps, and prints per step (medians):
 
-- each host GEMM (mi_nerf.blas) by role and shape, from the op's own timers: forward
+- each host GEMM (mi_nerf.fields.blas) by role and shape, from the op's own timers: forward
   (``W X``), dX (``W^T G``), dW (``G X^T``); GFLOP/s against the 310 GFLOP/s FMA ceiling;
 - the GEMMs left on Dr.Jit (``BatchedGemm`` kernels: the thin heads' products, or all of
   them with ``--route drjit``);
@@ -39,12 +39,12 @@ ROLE_NAMES = {"forward": "forward", "grad_a": "dW", "grad_b": "dX", "tangent": "
 
 
 def run_step(run) -> None:
-    """One training step of ``run`` (a mi_nerf.train.TrainingRun) through mi_nerf.train.fit,
+    """One training step of ``run`` (a mi_nerf.training.loop.TrainingRun) through mi_nerf.training.loop.fit,
     evaluated; the only call into the training API."""
-    from mi_nerf import train
+    from mi_nerf.training import loop
 
     target = run.step + 1
-    train.fit(run, until=lambda run: run.step >= target)
+    loop.fit(run, until=lambda run: run.step >= target)
 
 
 class StageRecorder:
@@ -75,7 +75,7 @@ class StageRecorder:
         return seconds
 
     def gemm_hook(self, stage: str, role: str) -> None:
-        """Called by mi_nerf.blas around the evaluation of each host product's inputs."""
+        """Called by mi_nerf.fields.blas around the evaluation of each host product's inputs."""
         if stage == "before":
             self.flush()
             self.stage = "backward: elementwise adjoints" if self.in_backward else "field forward: bias + activation"
@@ -88,7 +88,9 @@ def stage_markers(recorder: StageRecorder, run):
     """Wrap the step's stage functions so that each evaluates its output under its label."""
     import drjit as dr
 
-    from mi_nerf import culling, hash_field, losses, mlp_field, model, render, sampling
+    from mi_nerf.rendering import culling, compositing, sampling
+    from mi_nerf.fields import hash_field, mlp_field
+    from mi_nerf import losses, model
 
     def marked(function, stage, after=None):
         def wrapper(*args, **kwargs):
@@ -105,7 +107,7 @@ def stage_markers(recorder: StageRecorder, run):
                 "sample_directions", "interval_midpoints", "interval_lengths")]
     patches += [(culling, name, "sampling") for name in ("compact", "select_columns", "expand_columns", "stop_distance")]
     patches += [(model, "normalize_to_box", "encoding"), (mlp_field, "positional_encoding", "encoding"),
-                (hash_field, "positional_encoding", "encoding"), (render, "composite_rays", "compositing")]
+                (hash_field, "positional_encoding", "encoding"), (compositing, "composite_rays", "compositing")]
     originals = []
     for module, name, stage in patches:
         if hasattr(module, name):
@@ -115,7 +117,7 @@ def stage_markers(recorder: StageRecorder, run):
     original_gather, original_step, original_mse = table.gather, optimizer.step, losses.colour_mse
     table.gather = marked(original_gather, "ray batch")
 
-    def step(*args, **kwargs):  # mi_nerf.train.train_step calls it right after the backward pass
+    def step(*args, **kwargs):  # mi_nerf.training.loop.train_step calls it right after the backward pass
         recorder.flush("adam")
         recorder.in_backward = False
         result = original_step(*args, **kwargs)
@@ -142,7 +144,7 @@ def profile_steps(run, steps: int):
     """Profile ``steps`` steps; returns one summary dict per step."""
     import drjit as dr
 
-    from mi_nerf import blas
+    from mi_nerf.fields import blas
 
     summaries = []
     for _ in range(steps):
@@ -259,7 +261,9 @@ def main() -> None:
     backend.use("llvm", arguments.threads)
     import drjit as dr
 
-    from mi_nerf import blas, generate, train
+    from mi_nerf.fields import blas
+    from mi_nerf.data import generate
+    from mi_nerf.training import loop
     from mi_nerf import config as configuration
 
     config = configuration.resolve(arguments.preset, None, arguments.set)
@@ -269,7 +273,7 @@ def main() -> None:
         if dataset is None:
             dataset = Path(folder) / "blocks"
             generate.generate(generate.GenerateOptions("blocks", 64, 64, (10, 1, 1), spp=4, progress=False), dataset)
-        run = train.start(train.load_training_data(dataset), config)
+        run = loop.start(loop.load_training_data(dataset), config)
         for _ in range(arguments.warmup):
             run_step(run)
         plain = []

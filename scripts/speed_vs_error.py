@@ -3,7 +3,7 @@
     .venv/bin/python scripts/speed_vs_error.py DATA --out REPORT_DIR [--minutes 10] [--variants a,b,...]
         [--eval-views 2] [--eval-at 1,2,4,6,8,10] [--set group.key=value ...] [--threads N] [--plot-only]
 
-Every variant (mi_nerf.sweep.VARIANTS) trains for the same budget of training time on DATA
+Every variant (mi_nerf.studies.sweep.VARIANTS) trains for the same budget of training time on DATA
 and is scored at the times of ``--eval-at`` (minutes of training). Written to REPORT_DIR:
 ``results.json`` (every evaluation point), ``results.md`` (samples per ray evaluated,
 minutes to 25 / 28 / 30 dB, final PSNR, SSIM, AbsRel, render seconds per image),
@@ -37,7 +37,7 @@ def main() -> None:
     arguments = parser.parse_args()
     out = Path(arguments.out)
     if arguments.plot_only:
-        from mi_nerf import sweep
+        from mi_nerf.studies import sweep
 
         stored = json.loads((out / "results.json").read_text())
         print(sweep.write_report(stored["results"], out, stored.get("minutes", arguments.minutes),
@@ -45,7 +45,8 @@ def main() -> None:
         return
 
     cli.use_backend(arguments)
-    from mi_nerf import files, sweep
+    from mi_nerf.data import files
+    from mi_nerf.studies import sweep
 
     names = arguments.variants.split(",")
     unknown = [name for name in names if name not in sweep.VARIANTS]

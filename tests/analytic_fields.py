@@ -4,9 +4,9 @@ import drjit as dr
 import numpy as np
 
 from mi_nerf import backend, config
-from mi_nerf.data import SceneBounds
+from mi_nerf.data.splits import SceneBounds
 from mi_nerf.model import NeRFModel
-from mi_nerf.rays import RayBatch
+from mi_nerf.data.rays import RayBatch
 
 
 class SolidSphere:

@@ -13,7 +13,7 @@ backend.use("llvm")
 def sphere_dataset(tmp_path_factory):
     """A 24x16 (non-square) dataset of the built-in `sphere` scene: 3 train, 1 val, 2 test views,
     and 4000 ground-truth surface points."""
-    from mi_nerf import generate
+    from mi_nerf.data import generate
 
     out = tmp_path_factory.mktemp("datasets") / "sphere"
     options = generate.GenerateOptions(scene="sphere", width=24, height=16, views=(3, 1, 2), spp=8,

@@ -62,7 +62,7 @@ def test_dr_eval_traverses_a_record_dataclass():
     """Dr.Jit resolves a dataclass's annotations (``backend.Array3f``, ...) to traverse it."""
     import drjit as dr
 
-    from mi_nerf.rays import RayBatch
+    from mi_nerf.data.rays import RayBatch
 
     Float, Array3f = backend.Float, backend.Array3f
     assert Array3f is backend.array3f_type() and backend.TensorXf is backend.array_types()[2]

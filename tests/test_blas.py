@@ -1,4 +1,4 @@
-"""mi_nerf.blas: the host-sgemm matrix product, its gradients, its route rule and fallbacks."""
+"""mi_nerf.fields.blas: the host-sgemm matrix product, its gradients, its route rule and fallbacks."""
 
 import numpy as np
 import pytest
@@ -9,9 +9,9 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import blas  # noqa: E402
+from mi_nerf.fields import blas  # noqa: E402
 from mi_nerf.config import MLPFieldConfig  # noqa: E402
-from mi_nerf.mlp_field import MLPField  # noqa: E402
+from mi_nerf.fields.mlp_field import MLPField  # noqa: E402
 from test_mlp_field import numpy_forward, random_inputs  # noqa: E402
 
 

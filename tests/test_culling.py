@@ -6,9 +6,11 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend, config, culling, render, sampling, train
-from mi_nerf.occupancy import OccupancyGrid
-from mi_nerf.rays import RayTable
+from mi_nerf import backend, config
+from mi_nerf.rendering import culling, compositing, sampling
+from mi_nerf.training import loop
+from mi_nerf.rendering.occupancy import OccupancyGrid
+from mi_nerf.data.rays import RayTable
 
 from analytic_fields import rays_at_sphere, sphere_model
 
@@ -81,7 +83,7 @@ def test_clipping_matches_unclipped_sampling_on_rays_that_hit_the_box():
     for edges, tolerance in ((clipped, 1e-5), (unclipped, 5e-3)):
         samples = edges.shape[1] - 1
         colours = TensorXf(np.ones((3, 64 * samples), np.float32))
-        result = render.composite_rays(box_density(edges, origins, directions, 0.7), colours, edges)
+        result = compositing.composite_rays(box_density(edges, origins, directions, 0.7), colours, edges)
         np.testing.assert_allclose(result.opacity.numpy(), expected, atol=tolerance)
 
 
@@ -113,12 +115,12 @@ def test_grid_marks_cells_with_density_and_queries_them():
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny SingleNeRF trained briefly on a 24 px sphere dataset."""
-    from mi_nerf import generate
+    from mi_nerf.data import generate
 
     folder = tmp_path_factory.mktemp("culling")
     generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, surface_points=0, progress=False), folder / "data")
     settings = config.resolve("tiny", None, ["optimisation.iterations=120", "logging.validate_every=0", "sampling.samples_coarse=32"])
-    run, _ = train.train_in_folder(folder / "data", folder / "run", settings, progress=False)
+    run, _ = loop.train_in_folder(folder / "data", folder / "run", settings, progress=False)
     run.sync_model()
     return run
 

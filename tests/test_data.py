@@ -8,7 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from mi_nerf import cli, files
+from mi_nerf import cli
+from mi_nerf.data import files
 
 
 def edit_transforms(dataset, split, change):
@@ -96,9 +97,9 @@ def test_missing_folder_through_a_real_process_has_no_traceback(tmp_path):
 
 
 def test_cameras_without_images_equal_the_loaded_split(sphere_dataset):
-    from mi_nerf import data
+    from mi_nerf.data import splits
 
-    camera_to_world, intrinsics = data.load_cameras(sphere_dataset, "train")
-    split = data.load_split(sphere_dataset, "train", with_depth=False)
+    camera_to_world, intrinsics = splits.load_cameras(sphere_dataset, "train")
+    split = splits.load_split(sphere_dataset, "train", with_depth=False)
     np.testing.assert_array_equal(camera_to_world, split.camera_to_world)
     assert intrinsics == split.intrinsics and (intrinsics.width, intrinsics.height) == (24, 16)

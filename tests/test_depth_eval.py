@@ -6,7 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from mi_nerf import cli, depth_eval, files, metrics
+from mi_nerf import cli
+from mi_nerf.evaluation import metrics
+from mi_nerf.data import files
 
 METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou",
            "opacity_in_mask", "opacity_outside"]

@@ -6,7 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf import cameras, checkpoint, cli, data, files
+from mi_nerf.data import cameras, splits, files
+from mi_nerf.training import checkpoint
+from mi_nerf import cli
 
 
 def test_colour_is_averaged_in_linear_light_with_premultiplied_alpha():
@@ -16,13 +18,13 @@ def test_colour_is_averaged_in_linear_light_with_premultiplied_alpha():
     images[0, 0, 1] = (0, 0, 0, 1)
     images[0, 1, 0] = (1, 0, 0, 0.5)
     images[0, 1, 1] = (0, 1, 0, 0)
-    split = data.Split("train", images, np.eye(4)[None], cameras.Intrinsics(2, 2, 2.0, 2.0, 1.0, 1.0), ["x"])
-    small = data.downscale_split(split, 2)
+    split = splits.Split("train", images, np.eye(4)[None], cameras.Intrinsics(2, 2, 2.0, 2.0, 1.0, 1.0), ["x"])
+    small = splits.downscale_split(split, 2)
     alpha = (1 + 1 + 0.5 + 0) / 4
     linear = np.array([1 * 1 + 0 + 1 * 0.5, 1 * 1 + 0 + 0, 1 * 1 + 0 + 0]) / 4 / alpha  # the green pixel has a = 0
     np.testing.assert_allclose(small.images[0, 0, 0, 3], alpha, atol=1e-6)
     np.testing.assert_allclose(small.images[0, 0, 0, :3], files.srgb_from_linear(linear), atol=1e-6)
-    transparent = data.downscale_split(data.Split("t", np.zeros((1, 2, 2, 4), np.float32), np.eye(4)[None],
+    transparent = splits.downscale_split(splits.Split("t", np.zeros((1, 2, 2, 4), np.float32), np.eye(4)[None],
                                                   split.intrinsics, ["x"]), 2)
     assert np.all(transparent.images == 0)
 
@@ -45,9 +47,9 @@ def test_downscaled_rays_pass_through_the_block_centres():
 def test_depth_counts_only_blocks_that_are_hits_everywhere():
     depth = np.array([[[2.0, 2.2, 5.0, 0.0], [2.4, 2.6, 5.0, 5.0]]], dtype=np.float32)
     mask = (depth > 0).astype(np.float32)
-    split = data.Split("test", np.ones((1, 2, 4, 4), np.float32), np.eye(4)[None],
+    split = splits.Split("test", np.ones((1, 2, 4, 4), np.float32), np.eye(4)[None],
                        cameras.Intrinsics(4, 2, 4.0, 4.0, 2.0, 1.0), ["x"], depth, mask)
-    small = data.downscale_split(split, 2)
+    small = splits.downscale_split(split, 2)
     np.testing.assert_allclose(small.depth[0, 0], [2.3, 0.0])
     np.testing.assert_array_equal(small.depth_mask[0, 0], [1.0, 0.0])
 

@@ -11,7 +11,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf.encoding import (  # noqa: E402
+from mi_nerf.fields.encoding import (  # noqa: E402
     encode_directions,
     encode_positions,
     encoded_width,

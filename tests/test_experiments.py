@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf import pipeline
+from mi_nerf.studies import reference_pipeline
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "experiments.py"
 
@@ -24,7 +24,7 @@ def test_experiments_write_the_report(sphere_dataset, tmp_path):
     for name in ("report.md", "results.json", "psnr_sphere.png", "grid_sphere.png", "encoding_sphere.png"):
         assert (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())["scenes"]["sphere"]
-    scale = pipeline.SCALES["tiny"]
+    scale = reference_pipeline.SCALES["tiny"]
     models = results["ablations"] + results["stages"]
     assert [entry["stage"] for entry in models] == [s.name for s in scale.ablations + scale.stages]
     assert all(np.isfinite(entry["psnr"]) and entry["train_seconds"] > 0 for entry in models)

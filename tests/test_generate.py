@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from mi_nerf import cameras, cli, data, files, generate
+from mi_nerf.data import cameras, splits, files, generate
+from mi_nerf import cli
 from mi_nerf.errors import UserError
 
 
@@ -26,8 +27,8 @@ def analytic_sphere_depth(camera_to_world, intrinsics, radius=1.0):
 
 
 def test_sphere_depth_equals_the_analytic_intersection(sphere_dataset):
-    for split_name in data.SPLITS:
-        split = data.load_split(sphere_dataset, split_name)
+    for split_name in splits.SPLITS:
+        split = splits.load_split(sphere_dataset, split_name)
         for index in range(len(split)):
             expected, hit, discriminant = analytic_sphere_depth(split.camera_to_world[index], split.intrinsics)
             mask = split.depth_mask[index] > 0.5
@@ -65,9 +66,9 @@ def test_dataset_round_trips_through_write_and_read(sphere_dataset):
         assert key in info
     assert info["scene"] == "sphere" and info["resolution"] == [24, 16]
     assert 0 < info["near"] < info["camera_distance"] < info["far"]
-    for split_name, count in zip(data.SPLITS, (3, 1, 2)):
+    for split_name, count in zip(splits.SPLITS, (3, 1, 2)):
         transforms = json.loads((sphere_dataset / f"transforms_{split_name}.json").read_text())
-        split = data.load_split(sphere_dataset, split_name)
+        split = splits.load_split(sphere_dataset, split_name)
         assert len(split) == count and split.images.shape == (count, 16, 24, 4)
         assert split.depth.shape == (count, 16, 24) and split.depth.dtype == np.float32
         np.testing.assert_allclose(split.camera_to_world, [f["transform_matrix"] for f in transforms["frames"]])
@@ -82,38 +83,39 @@ def test_nerf_synthetic_layout_without_depth_loads(dataset_copy):
     for path in dataset_copy.glob("*/*_depth.exr"):
         path.unlink()
     (dataset_copy / "dataset.json").unlink()
-    split = data.load_split(dataset_copy, "train")
-    assert split.depth is None and data.read_info(dataset_copy) is None and len(split) == 3
+    split = splits.load_split(dataset_copy, "train")
+    assert split.depth is None and splits.read_info(dataset_copy) is None and len(split) == 3
 
 
 def test_a_run_on_a_dataset_without_dataset_json_reloads_with_the_same_bounds(dataset_copy, tmp_path):
-    from mi_nerf import checkpoint, config, train
+    from mi_nerf.training import checkpoint, loop
+    from mi_nerf import config
 
     (dataset_copy / "dataset.json").unlink()
-    run, _ = train.train_in_folder(dataset_copy, tmp_path / "run", config.resolve("tiny", None, ["optimisation.iterations=2"]),
+    run, _ = loop.train_in_folder(dataset_copy, tmp_path / "run", config.resolve("tiny", None, ["optimisation.iterations=2"]),
                                    progress=False)
     model, _, _ = checkpoint.load_trained_model(tmp_path / "run")
-    reloaded = data.scene_bounds(dataset_copy)  # derived from the train cameras, as in training
+    reloaded = splits.scene_bounds(dataset_copy)  # derived from the train cameras, as in training
     np.testing.assert_array_equal(reloaded.box, run.training.bounds.box)
     assert (reloaded.near, reloaded.far) == (run.training.bounds.near, run.training.bounds.far)
-    from mi_nerf.evaluate import render_view
-    from mi_nerf.rays import RayTable
+    from mi_nerf.rendering.images import render_view
+    from mi_nerf.data.rays import RayTable
 
-    split = data.load_split(dataset_copy, "test")
+    split = splits.load_split(dataset_copy, "test")
     images = [render_view(m, RayTable(split), 0, split.intrinsics, 1024) for m in (run.sync_model(), model)]
     np.testing.assert_allclose(images[1].z_depth, images[0].z_depth, atol=1e-6)
 
 
 def test_transforms_json_with_explicit_intrinsics(dataset_copy):
     frames = []
-    for name in data.SPLITS:
+    for name in splits.SPLITS:
         frames += json.loads((dataset_copy / f"transforms_{name}.json").read_text())["frames"]
         (dataset_copy / f"transforms_{name}.json").unlink()
     for frame in frames:
         frame["file_path"] += ".png"
     files.write_json(dataset_copy / "transforms.json",
                      {"fl_x": 30.0, "fl_y": 31.0, "cx": 12.5, "cy": 7.5, "w": 24, "h": 16, "frames": frames})
-    train, test = data.load_split(dataset_copy, "train"), data.load_split(dataset_copy, "test")
+    train, test = splits.load_split(dataset_copy, "train"), splits.load_split(dataset_copy, "test")
     assert len(train) == 5 and len(test) == 1  # frame 0 of 6 is held out
     assert (train.intrinsics.fy, train.intrinsics.cx) == (31.0, 12.5)
     assert test.depth is not None
@@ -147,10 +149,10 @@ def test_cli_generate_refuses_a_non_empty_folder_and_overwrites_on_request(tmp_p
     assert (out / "keep.txt").read_text() == "precious"
     assert cli.main(arguments + ["--overwrite"]) == 0
     assert not (out / "keep.txt").exists()
-    split = data.load_split(out, "test")
+    split = splits.load_split(out, "test")
     assert split.images.shape == (1, 6, 10, 4)
     with pytest.raises(UserError, match="has no frames"):
-        data.load_split(out, "val")  # zero val views: the split exists but is empty
+        splits.load_split(out, "val")  # zero val views: the split exists but is empty
 
 
 USER_SCENE_Y_UP = """<scene version="3.0.0">
@@ -169,10 +171,10 @@ def test_user_xml_scene_gets_default_light_and_y_up_cameras(tmp_path):
     out = tmp_path / "out"
     assert cli.main(["generate", str(scene_path), "--out", str(out), "--res", "12", "--views", "2,1,1",
                      "--spp", "4", "--up", "y"]) == 0
-    info = data.read_info(out)
+    info = splits.read_info(out)
     assert info["scene"] == "tall_box" and info["up_axis"] == "y"
     np.testing.assert_allclose(info["bounding_box"], [[-0.5, -1.0, -0.5], [0.5, 1.0, 0.5]], atol=1e-5)
-    split = data.load_split(out, "train")
+    split = splits.load_split(out, "train")
     assert np.all(split.camera_to_world[:, 1, 3] > 0.0), "cameras above the y = 0 plane"
     assert split.images[..., :3][split.images[..., 3] > 0.5].mean() > 0.2, "lit by the default environment"
 

@@ -7,7 +7,9 @@ import numpy as np
 import plyfile
 import pytest
 
-from mi_nerf import checkpoint, cli, field_callables, mesh
+from mi_nerf.training import checkpoint
+from mi_nerf import cli
+from mi_nerf.geometry import field_functions, mesh
 
 
 @pytest.fixture(scope="module")
@@ -77,19 +79,19 @@ def test_the_adapters_pad_every_field_call_to_one_size(tiny_run):
 
     field.density_at = recording
     points = np.random.default_rng(0).uniform(-1, 1, (2500, 3)).astype(np.float32)
-    density = field_callables.density_function(model, chunk=1024)(points)
+    density = field_functions.density_function(model, chunk=1024)(points)
     assert sizes == [1024, 1024, 1024] and density.shape == (2500,)
     field.density_at = original
     # Other chunk sizes sum the float32 products in another order (BLAS blocking, the route rule):
     # equal to rounding, relative to the largest density.
-    np.testing.assert_allclose(density, field_callables.density_function(model, chunk=4096)(points), rtol=1e-5,
+    np.testing.assert_allclose(density, field_functions.density_function(model, chunk=4096)(points), rtol=1e-5,
                                atol=1e-5 * float(density.max()))
-    occupied = field_callables.occupied_function(model, chunk=1024)(points)
+    occupied = field_functions.occupied_function(model, chunk=1024)(points)
     assert occupied.dtype == bool and occupied.shape == (2500,)
-    colours = field_callables.colour_function(model, chunk=1024)(points, np.tile([0.0, 0.0, -1.0], (2500, 1)))
+    colours = field_functions.colour_function(model, chunk=1024)(points, np.tile([0.0, 0.0, -1.0], (2500, 1)))
     assert colours.shape == (2500, 3) and np.all((colours >= 0) & (colours <= 1))
-    density = field_callables.density_function(model)
-    points = field_callables.training_half_transmittance_points(model, checkpoint.open_run(tiny_run)[1], density)
+    density = field_functions.density_function(model)
+    points = field_functions.training_half_transmittance_points(model, checkpoint.open_run(tiny_run)[1], density)
     assert len(points) > 100 and mesh.auto_threshold(density, points) > 0
 
 

@@ -15,11 +15,13 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import config, encoding, render, sampling  # noqa: E402
-from mi_nerf.data import SceneBounds  # noqa: E402
+from mi_nerf import config  # noqa: E402
+from mi_nerf.fields import encoding
+from mi_nerf.rendering import compositing, sampling
+from mi_nerf.data.splits import SceneBounds  # noqa: E402
 from mi_nerf.losses import colour_mse  # noqa: E402
 from mi_nerf.model import NeRFModel  # noqa: E402
-from mi_nerf.rays import RayBatch  # noqa: E402
+from mi_nerf.data.rays import RayBatch  # noqa: E402
 
 Array3f = backend.array3f_type()
 BOX_MIN, BOX_MAX = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
@@ -47,7 +49,7 @@ def rays(origins, directions):
     return Array3f(*(Float(column) for column in origins.T)), Array3f(*(Float(column) for column in directions.T))
 
 
-def backward_all(result: render.RenderedRays):
+def backward_all(result: compositing.RenderedRays):
     """Backpropagate a loss that touches colour, opacity and depth of every ray."""
     dr.backward(dr.sum(result.colour, axis=None) + dr.sum(result.opacity) + dr.sum(result.distance))
 
@@ -65,8 +67,8 @@ def test_huge_density_with_intervals_near_zero_matches_float64():
     sigma[0], delta[1] = 1e6, 1e-12
     sigma_t, delta_t = tensor(sigma), tensor(delta)
     dr.enable_grad(sigma_t, delta_t)
-    weights = render.compositing_weights(sigma_t, delta_t)
-    opacity = render.accumulated_opacity(weights)
+    weights = compositing.compositing_weights(sigma_t, delta_t)
+    opacity = compositing.accumulated_opacity(weights)
     dr.backward(dr.sum(opacity) + dr.sum(weights * tensor(generator.uniform(size=(16, 12))), axis=None))
     np.testing.assert_allclose(weights.numpy(), reference_weights(sigma, delta), rtol=1e-4, atol=1e-6)
     assert np.all(weights.numpy() >= 0) and np.all(opacity.numpy() <= 1 + 1e-6)
@@ -82,7 +84,7 @@ def test_huge_density_after_empty_space_puts_the_weight_on_the_first_dense_inter
     colours = TensorXf(np.random.default_rng(2).uniform(size=(3, 1, 8)).astype(np.float32))
     edges = tensor([np.linspace(2.0, 4.0, 9)])
     dr.enable_grad(sigma, colours, edges)
-    result = render.composite_rays(sigma, colours, edges, z_scale=Float(0.5))
+    result = compositing.composite_rays(sigma, colours, edges, z_scale=Float(0.5))
     backward_all(result)
     np.testing.assert_allclose(result.weights.numpy(), [[0, 0, 0, 1, 0, 0, 0, 0]], atol=1e-6)
     assert result.distance.numpy()[0] == pytest.approx(2.875, abs=1e-5)
@@ -100,7 +102,7 @@ def test_all_zero_densities_have_the_analytic_gradient():
     colours = TensorXf(np.full((3, 2, 4), 0.2, dtype=np.float32))
     dr.enable_grad(sigma)
     edges = tensor(np.concatenate([np.full((2, 1), 1.0), 1.0 + np.cumsum(delta, axis=1)], axis=1))
-    result = render.composite_rays(sigma, colours, edges)
+    result = compositing.composite_rays(sigma, colours, edges)
     dr.backward(dr.sum(result.opacity) + dr.sum(result.distance))
     assert np.all(result.weights.numpy() == 0) and np.all(result.distance.numpy() == 0)
     np.testing.assert_array_equal(result.colour.numpy(), 1.0)
@@ -118,11 +120,11 @@ def test_coincident_samples_change_nothing():
     colour_unique = np.random.default_rng(3).uniform(size=(3, 1, 4)).astype(np.float32)
     colour_repeated = np.zeros((3, 1, 8), dtype=np.float32)
     colour_repeated[:, :, [1, 2, 5, 6]] = colour_unique
-    expected = render.composite_rays(tensor([sigma_unique]), tensor(colour_unique), tensor([unique]))
+    expected = compositing.composite_rays(tensor([sigma_unique]), tensor(colour_unique), tensor([unique]))
     sigma = tensor([sigma_repeated])
     edges = tensor([repeated])
     dr.enable_grad(sigma, edges)
-    result = render.composite_rays(sigma, tensor(colour_repeated), edges)
+    result = compositing.composite_rays(sigma, tensor(colour_repeated), edges)
     backward_all(result)
     np.testing.assert_array_equal(result.weights.numpy()[0, [0, 3, 4, 7]], 0.0)
     np.testing.assert_allclose(result.weights.numpy()[0, [1, 2, 5, 6]], expected.weights.numpy()[0], atol=1e-7)
@@ -137,7 +139,7 @@ def test_all_samples_coincident():
     edges = tensor([[2.0] * 9])
     sigma = tensor([[1e6] * 8])
     dr.enable_grad(sigma, edges)
-    result = render.composite_rays(sigma, TensorXf(np.full((3, 1, 8), 0.3, dtype=np.float32)), edges)
+    result = compositing.composite_rays(sigma, TensorXf(np.full((3, 1, 8), 0.3, dtype=np.float32)), edges)
     backward_all(result)
     assert result.opacity.numpy()[0] == 0 and result.distance.numpy()[0] == 0
     np.testing.assert_array_equal(result.colour.numpy(), 1.0)
@@ -152,8 +154,8 @@ def test_transmittance_underflows_to_zero_without_nan_on_long_rays():
     colours = TensorXf(np.full((3, 2, count), 0.25, dtype=np.float32))
     dr.enable_grad(sigma, colours, edges)
     deltas = sampling.interval_lengths(edges)
-    transmittance = render.transmittance(sigma, deltas).numpy()
-    result = render.composite_rays(sigma, colours, edges)
+    transmittance = compositing.transmittance(sigma, deltas).numpy()
+    result = compositing.composite_rays(sigma, colours, edges)
     backward_all(result)
     weights = result.weights.numpy()
     assert finite(transmittance) and finite(weights)
@@ -173,7 +175,7 @@ def test_depth_of_an_empty_ray_is_zero_with_finite_gradient(opacity):
     sigma = tensor([[sigma_value, 0.0, 0.0, 0.0]])
     edges = tensor([[1.0, 2.0, 3.0, 4.0, 5.0]])
     dr.enable_grad(sigma)
-    result = render.composite_rays(sigma, TensorXf(np.zeros((3, 1, 4), dtype=np.float32)), edges, z_scale=Float(0.7))
+    result = compositing.composite_rays(sigma, TensorXf(np.zeros((3, 1, 4), dtype=np.float32)), edges, z_scale=Float(0.7))
     dr.backward(dr.sum(result.distance) + dr.sum(result.z_depth))
     # 1 - exp(-x) in float32 is exact to half an ulp of 1 (6e-8) only, not relatively.
     assert result.opacity.numpy()[0] == pytest.approx(opacity, abs=6e-8)
@@ -186,9 +188,9 @@ def test_depth_just_above_the_empty_threshold_is_within_the_ray():
     sigma = tensor([[0.0, 1e-6, 2e-6, 0.0]])
     edges = tensor([[1.0, 2.0, 3.0, 4.0, 5.0]])
     dr.enable_grad(sigma)
-    result = render.composite_rays(sigma, TensorXf(np.zeros((3, 1, 4), dtype=np.float32)), edges)
+    result = compositing.composite_rays(sigma, TensorXf(np.zeros((3, 1, 4), dtype=np.float32)), edges)
     dr.backward(dr.sum(result.distance))
-    assert result.opacity.numpy()[0] > render.MIN_OPACITY
+    assert result.opacity.numpy()[0] > compositing.MIN_OPACITY
     assert result.distance.numpy()[0] == pytest.approx((2.5 * 1 + 3.5 * 2) / 3, rel=1e-4)
     assert finite(sigma.grad)
 
@@ -216,7 +218,7 @@ def test_rays_that_miss_or_start_inside_the_box_render_finite():
         sigma = TensorXf(np.full((7, 16), 3.0, dtype=np.float32))
         colours = TensorXf(np.full((3, 7, 16), 0.5, dtype=np.float32))
         dr.enable_grad(sigma, colours)
-        result = render.composite_rays(sigma, colours, edges, z_scale=Float(np.ones(7, dtype=np.float32)))
+        result = compositing.composite_rays(sigma, colours, edges, z_scale=Float(np.ones(7, dtype=np.float32)))
         backward_all(result)
         assert finite(edges) and finite(result.colour) and finite(result.z_depth)
         assert finite(sigma.grad) and finite(colours.grad)

@@ -12,13 +12,14 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import config, data  # noqa: E402
+from mi_nerf import config  # noqa: E402
+from mi_nerf.data import splits
 from mi_nerf.config import HashFieldConfig  # noqa: E402
-from mi_nerf.encoding import encoded_width  # noqa: E402
-from mi_nerf.hash_field import LOG_DENSITY_RANGE, HashGridField  # noqa: E402
+from mi_nerf.fields.encoding import encoded_width  # noqa: E402
+from mi_nerf.fields.hash_field import LOG_DENSITY_RANGE, HashGridField  # noqa: E402
 from mi_nerf.model import NeRFModel  # noqa: E402
-from mi_nerf.occupancy import OccupancyGrid  # noqa: E402
-from mi_nerf.rays import RayBatch  # noqa: E402
+from mi_nerf.rendering.occupancy import OccupancyGrid  # noqa: E402
+from mi_nerf.data.rays import RayBatch  # noqa: E402
 
 SMALL = HashFieldConfig(levels=4, table_size_log2=10, base_resolution=4, finest_resolution=32, hidden_width=16,
                         geometry_features=7, colour_width=16, direction_frequencies=2)
@@ -33,7 +34,7 @@ def random_points(count, seed=0):
 
 def numpy_mlps(parameters, features, directions_encoded, view_dependent=True):
     """Float64 reference of the field's two MLPs on given grid features (module docstring of
-    mi_nerf.hash_field), with explicit concatenation."""
+    mi_nerf.fields.hash_field), with explicit concatenation."""
     p = {name: value.astype(np.float64) for name, value in parameters.items()}
 
     def affine(name, inputs):
@@ -71,7 +72,7 @@ def test_parameter_shapes_and_round_trip():
 
 @pytest.mark.parametrize("view_dependent", [True, False])
 def test_mlps_match_numpy_and_finite_differences(view_dependent):
-    from mi_nerf.encoding import positional_encoding
+    from mi_nerf.fields.encoding import positional_encoding
 
     field = HashGridField(dataclasses.replace(SMALL, view_dependent=view_dependent), seed=3)
     generator = np.random.default_rng(4)
@@ -127,7 +128,7 @@ def test_density_range_is_the_clipped_exponential():
 
 def test_culled_evaluation_runs_the_field_only_at_kept_samples():
     settings = config.resolve("fast", None, ["field.levels=4", "field.table_size_log2=10", "sampling.samples_coarse=32"])
-    model = NeRFModel(settings, data.SceneBounds(np.array([[-1.0] * 3, [1.0] * 3]), 0.5, 8.0))
+    model = NeRFModel(settings, splits.SceneBounds(np.array([[-1.0] * 3, [1.0] * 3]), 0.5, 8.0))
     grid = OccupancyGrid(model.box_min, model.box_max, 8, delta=0.1)
     grid.update(lambda points: TensorXf(np.where(points.numpy()[0] > 0, 50.0, 0.0).astype(np.float32)), None)
     model.grid = grid
@@ -152,7 +153,7 @@ def test_culled_evaluation_runs_the_field_only_at_kept_samples():
     kept = int(np.count_nonzero(origins[:, 0] > 0)) * 32
     assert output.coarse_samples == kept
     (points,) = evaluated
-    from mi_nerf.culling import bucket_size
+    from mi_nerf.rendering.culling import bucket_size
 
     assert points.shape[1] == bucket_size(kept)  # padded to a bucket, the padding repeats the last kept sample
     assert np.all(points[0] > 0)  # box-normalised x of every evaluated sample is in the occupied half

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from mi_nerf import checkpoint, cli, config
+from mi_nerf.training import checkpoint
+from mi_nerf import cli, config
 
 LEGACY = Path(__file__).parent / "data" / "legacy"
 
@@ -52,3 +53,41 @@ def test_a_legacy_run_renders_and_resumes(legacy_run, tmp_path):
     resumed, _ = checkpoint.open_run(legacy_run)
     assert resumed.optimisation.iterations == steps
     assert "field" in json.loads((legacy_run / checkpoint.CONFIG).read_text())  # rewritten in the nested form
+
+
+# Parameters of deterministic runs made at commit 6bb976a, before the modules moved into
+# subpackages (the tiny preset; a shrunken fast preset at one thread, since the hash grid's
+# gradient is a scatter-add whose order varies between threads), on the same 16 px data.
+BEFORE_LAYERS = Path(__file__).parent / "data" / "before-layers"
+BEFORE_LAYERS_RUNS = {
+    "mlp": ("tiny", 2, ["optimisation.iterations=20", "sampling.samples_fine=8"]),
+    "hash": ("fast", 1, ["optimisation.iterations=12", "field.levels=4", "field.table_size_log2=10",
+                         "field.hidden_width=16", "field.colour_width=16", "sampling.grid_resolution=8",
+                         "sampling.rays_per_step=64"]),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BEFORE_LAYERS_RUNS))
+def test_a_deterministic_run_trains_to_the_parameters_of_before_the_move(name, tmp_path):
+    import drjit as dr
+    import numpy as np
+
+    from mi_nerf.data import generate
+    from mi_nerf.training import loop
+
+    dataset = tmp_path / "sphere16"
+    generate.generate(generate.GenerateOptions("sphere", 16, 16, (6, 1, 1), spp=4, surface_points=0, progress=False),
+                      dataset)
+    preset, threads, settings = BEFORE_LAYERS_RUNS[name]
+    resolved = config.resolve(preset, None, ["logging.validate_every=0", "deterministic=true", *settings])
+    previous = dr.thread_count()
+    dr.set_thread_count(threads)
+    try:
+        loop.train_in_folder(dataset, tmp_path / "run", resolved, progress=False)
+    finally:
+        dr.set_thread_count(previous)
+    with np.load(BEFORE_LAYERS / f"{name}.npz") as before, np.load(tmp_path / "run" / checkpoint.CHECKPOINT) as now:
+        assert sorted(before.files) == sorted(key for key in now.files if key.startswith("parameter/"))
+        for key in before.files:
+            np.testing.assert_array_equal(now[key], before[key], err_msg=key)

@@ -1,4 +1,4 @@
-"""Packed rendering (mi_nerf.march) against the dense path's full evaluation on analytic fields."""
+"""Packed rendering (mi_nerf.rendering.march) against the dense path's full evaluation on analytic fields."""
 
 import json
 import subprocess
@@ -9,8 +9,11 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import checkpoint, config, data, evaluate, march, memory, sampling
-from mi_nerf.rays import RayTable
+from mi_nerf.training import checkpoint
+from mi_nerf import config, memory
+from mi_nerf.data import splits
+from mi_nerf.rendering import images, march, sampling
+from mi_nerf.data.rays import RayTable
 
 from analytic_fields import SolidSphere, rays_at_sphere, sphere_model
 
@@ -140,28 +143,28 @@ def test_a_coarse_and_fine_model_renders_with_the_dense_path():
 @pytest.fixture(scope="module")
 def hash_run(sphere_dataset, tmp_path_factory):
     """A small hash-grid SingleNeRF with an occupancy grid, trained briefly on the 24x16 sphere."""
-    from mi_nerf import train
+    from mi_nerf.training import loop
 
     settings = config.resolve("fast", None, ["optimisation.iterations=60", "sampling.rays_per_step=256",
                                              "sampling.samples_coarse=32", "sampling.grid_warmup=20",
                                              "field.levels=4", "field.table_size_log2=12", "logging.validate_every=0",
                                              "logging.checkpoint_every=60"])
     folder = tmp_path_factory.mktemp("march") / "run"
-    train.train_in_folder(sphere_dataset, folder, settings, progress=False)
+    loop.train_in_folder(sphere_dataset, folder, settings, progress=False)
     return folder
 
 
 def test_a_trained_field_renders_packed_as_it_does_dense(hash_run):
     model, stored, dataset = checkpoint.load_trained_model(hash_run)
     assert model.grid is not None and model.grid.occupied_fraction() < 1.0
-    split = data.load_split(dataset, "test", with_depth=False)
+    split = splits.load_split(dataset, "test", with_depth=False)
     table = RayTable(split)
     model.config = config.replace(stored, sampling={"render_threshold": 0.0, "termination_threshold": 0.0})
-    images = {packed: evaluate.render_view(model, table, 0, split.intrinsics, 100, packed=packed)
+    rendered = {packed: images.render_view(model, table, 0, split.intrinsics, 100, packed=packed)
               for packed in (True, False)}
     for name in ("colour", "opacity", "z_depth", "distance"):
-        np.testing.assert_allclose(getattr(images[True], name), getattr(images[False], name), atol=2e-5, err_msg=name)
-    assert images[True].samples_per_ray == pytest.approx(images[False].samples_per_ray)
+        np.testing.assert_allclose(getattr(rendered[True], name), getattr(rendered[False], name), atol=2e-5, err_msg=name)
+    assert rendered[True].samples_per_ray == pytest.approx(rendered[False].samples_per_ray)
 
 
 def test_the_render_benchmark_compares_both_paths(hash_run):

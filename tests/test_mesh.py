@@ -7,7 +7,7 @@ import numpy as np
 import plyfile
 import pytest
 
-from mi_nerf import mesh, ply
+from mi_nerf.geometry import mesh, ply
 from mi_nerf.errors import UserError
 
 BOX = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])

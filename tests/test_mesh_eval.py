@@ -5,8 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf import cli, files, mesh, mesh_eval, ply, surface, visibility
-from mi_nerf.errors import UserError
+from mi_nerf import cli
+from mi_nerf.data import files, surface
+from mi_nerf.geometry import mesh, ply, visibility
+from mi_nerf.evaluation import mesh_eval
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -72,7 +74,8 @@ def sphere_truth(tmp_path_factory):
     """A dataset folder with only what mesh-eval reads: dataset.json, 12 training cameras on
     the upper hemisphere at distance 4 (transforms_train.json and one 16 px image for the
     size) and 100,000 points on the unit sphere, flagged seen by those cameras."""
-    from mi_nerf import backend, cameras
+    from mi_nerf import backend
+    from mi_nerf.data import cameras
 
     folder = tmp_path_factory.mktemp("truth")
     files.write_json(folder / "dataset.json", {"bounding_box": [[-1.5] * 3, [1.5] * 3], "up_axis": "z"})

@@ -4,11 +4,13 @@ model is copied into coarse and fine."""
 import numpy as np
 import pytest
 
-from mi_nerf import checkpoint, config, pipeline, train
+from mi_nerf.training import checkpoint, loop
+from mi_nerf import config
+from mi_nerf.studies import reference_pipeline
 
 
 def test_seed_scale_matches_the_reference_table_2():
-    resolved = [pipeline.stage_config("seed", stage, []) for stage in pipeline.SCALES["seed"].stages]
+    resolved = [reference_pipeline.stage_config("seed", stage, []) for stage in reference_pipeline.SCALES["seed"].stages]
     assert [c.optimisation.iterations for c in resolved] == [10000, 10000, 20000, 30000]
     assert [(c.sampling.samples_coarse, c.sampling.samples_fine) for c in resolved] == [(256, 0), (256, 0), (96, 128), (256, 96)]
     assert [c.optimisation.learning_rate for c in resolved] == [5e-4, 5e-4, 1e-4, 1e-5]
@@ -20,7 +22,7 @@ def test_seed_scale_matches_the_reference_table_2():
 
 
 def test_seed_scale_ablations_match_the_reference_table_3():
-    no_encoding, double = (pipeline.stage_config("seed", stage, []) for stage in pipeline.SCALES["seed"].ablations)
+    no_encoding, double = (reference_pipeline.stage_config("seed", stage, []) for stage in reference_pipeline.SCALES["seed"].ablations)
     assert (no_encoding.optimisation.iterations, no_encoding.sampling.samples_coarse,
             no_encoding.sampling.samples_fine) == (20000, 256, 0)
     assert (no_encoding.field.position_frequencies, no_encoding.field.direction_frequencies) == (0, 0)
@@ -30,7 +32,7 @@ def test_seed_scale_ablations_match_the_reference_table_3():
 
 
 def test_every_scale_keeps_the_reference_proportions():
-    for scale in pipeline.SCALES.values():
+    for scale in reference_pipeline.SCALES.values():
         stages = [config.resolve(scale.preset, None, list(stage.overrides)) for stage in scale.stages]
         ablations = [config.resolve(scale.preset, None, list(stage.overrides)) for stage in scale.ablations]
         first = stages[0].optimisation.iterations
@@ -42,9 +44,9 @@ def test_every_scale_keeps_the_reference_proportions():
 
 def test_single_model_is_copied_into_coarse_and_fine(sphere_dataset, tmp_path):
     single = config.resolve("tiny", None, ["optimisation.iterations=5", "logging.validate_every=0"])
-    run, _ = train.train_in_folder(sphere_dataset, tmp_path / "single", single, progress=False)
+    run, _ = loop.train_in_folder(sphere_dataset, tmp_path / "single", single, progress=False)
     double = config.resolve("tiny", None, ["optimisation.iterations=5", "sampling.samples_fine=8", "logging.validate_every=0"])
-    copied = train.start(train.load_training_data(sphere_dataset), double, tmp_path / "single" / checkpoint.CHECKPOINT)
+    copied = loop.start(loop.load_training_data(sphere_dataset), double, tmp_path / "single" / checkpoint.CHECKPOINT)
     parameters = copied.model.to_numpy()
     stored = np.load(tmp_path / "single" / checkpoint.CHECKPOINT)
     for name in run.model.coarse.parameter_shapes():
@@ -55,9 +57,9 @@ def test_single_model_is_copied_into_coarse_and_fine(sphere_dataset, tmp_path):
 
 def test_tiny_pipeline_and_ablations_run_and_chain(sphere_dataset, tmp_path):
     out = tmp_path / "pipeline"
-    summaries = pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False)
-    ablations = pipeline.run_ablations(sphere_dataset, out, "tiny", views=1, progress=False)
-    scale = pipeline.SCALES["tiny"]
+    summaries = reference_pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False)
+    ablations = reference_pipeline.run_ablations(sphere_dataset, out, "tiny", views=1, progress=False)
+    scale = reference_pipeline.SCALES["tiny"]
     assert [s["stage"] for s in summaries + ablations] == [s.name for s in scale.stages + scale.ablations]
     assert all(np.isfinite(s["psnr"]) and "abs_rel" in s and s["train_seconds"] > 0 for s in summaries + ablations)
     assert [s["iterations"] for s in summaries] == [4, 4, 8, 12]
@@ -74,5 +76,5 @@ def test_tiny_pipeline_and_ablations_run_and_chain(sphere_dataset, tmp_path):
     assert no_encoding[name].shape[1] == 3
     # A rerun reads the scored stages back without training again.
     before = (out / "4-finetune" / checkpoint.METRICS).read_text()
-    assert pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False) == summaries
+    assert reference_pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False) == summaries
     assert (out / "4-finetune" / checkpoint.METRICS).read_text() == before

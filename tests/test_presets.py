@@ -8,8 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf import checkpoint, cli, config, data
-from mi_nerf.rays import RayTable
+from mi_nerf.training import checkpoint
+from mi_nerf import cli, config
+from mi_nerf.data import splits
+from mi_nerf.data.rays import RayTable
 
 import drjit as dr  # noqa: E402  (mi_nerf.backend chose libLLVM in conftest)
 
@@ -27,7 +29,7 @@ def test_preset_trains_two_steps_and_reloads(sphere_dataset, tmp_path, preset):
     model, settings, _ = checkpoint.load_trained_model(run)
     assert settings == config.resolve(preset, None, ["optimisation.iterations=2", f"sampling.rays_per_step={rays}",
                                                      "logging.log_every=1", "logging.validate_every=0"])
-    table = RayTable(data.load_split(sphere_dataset, "test"))
+    table = RayTable(splits.load_split(sphere_dataset, "test"))
     with dr.suspend_grad():
         rendered = model(table.gather(np.arange(32, dtype=np.uint32))).final
     assert rendered.colour.shape == (3, 32) and np.all(np.isfinite(rendered.colour.numpy()))

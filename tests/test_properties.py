@@ -16,7 +16,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import render, sampling  # noqa: E402
+from mi_nerf.rendering import compositing, sampling  # noqa: E402
 
 SETTINGS = settings(max_examples=30, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -49,7 +49,7 @@ def test_compositing_invariants(case):
     sigma_tensor, edge_tensor = TensorXf(sigma), TensorXf(edges)
     colours = TensorXf(np.full((3,) + sigma.shape, 0.5, dtype=np.float32))
     dr.enable_grad(sigma_tensor, colours)
-    result = render.composite_rays(sigma_tensor, colours, edge_tensor)
+    result = compositing.composite_rays(sigma_tensor, colours, edge_tensor)
     dr.backward(dr.sum(result.colour, axis=None) + dr.sum(result.distance))
     weights, opacity, distance = result.weights.numpy(), result.opacity.numpy(), result.distance.numpy()
 
@@ -68,7 +68,7 @@ def test_compositing_invariants(case):
     visible = opacity > 1e-4
     assert np.all(distance[visible] >= low[visible] - tolerance[visible])
     assert np.all(distance[visible] <= high[visible] + tolerance[visible])
-    assert np.all(distance[opacity <= render.MIN_OPACITY] == 0)
+    assert np.all(distance[opacity <= compositing.MIN_OPACITY] == 0)
     assert np.all(np.isfinite(sigma_tensor.grad.numpy())) and np.all(np.isfinite(colours.grad.numpy()))
 
 

@@ -9,7 +9,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import render  # noqa: E402
+from mi_nerf.rendering import compositing  # noqa: E402
 
 
 def tensor(values):
@@ -31,35 +31,35 @@ OPACITY = 1 - np.exp(-1.5)
 
 def test_hand_computed_example():
     sigma, delta = tensor(SIGMA), tensor(DELTA)
-    np.testing.assert_allclose(render.alphas(sigma, delta).numpy(), [[0.393469, 0.632121]], atol=1e-6)
-    np.testing.assert_allclose(render.transmittance(sigma, delta).numpy(), [[1.0, 0.606531]], atol=1e-6)
-    weights = render.compositing_weights(sigma, delta)
+    np.testing.assert_allclose(compositing.alphas(sigma, delta).numpy(), [[0.393469, 0.632121]], atol=1e-6)
+    np.testing.assert_allclose(compositing.transmittance(sigma, delta).numpy(), [[1.0, 0.606531]], atol=1e-6)
+    weights = compositing.compositing_weights(sigma, delta)
     np.testing.assert_allclose(weights.numpy(), [WEIGHTS], atol=1e-6)
-    np.testing.assert_allclose(render.accumulated_opacity(weights).numpy(), [OPACITY], atol=1e-6)
+    np.testing.assert_allclose(compositing.accumulated_opacity(weights).numpy(), [OPACITY], atol=1e-6)
     colours = tensor([[[1.0, 0.0]], [[0.0, 0.0]], [[0.0, 1.0]]])  # (3, R, S): red then blue
     uncovered = 1 - OPACITY
     np.testing.assert_allclose(
-        render.composite_colour(weights, colours).numpy(),
+        compositing.composite_colour(weights, colours).numpy(),
         [[WEIGHTS[0] + uncovered], [uncovered], [WEIGHTS[1] + uncovered]],
         atol=1e-6,
     )
     black = TensorXf(np.zeros((3, 1), dtype=np.float32))
-    np.testing.assert_allclose(render.composite_colour(weights, colours, black).numpy(), [[WEIGHTS[0]], [0], [WEIGHTS[1]]], atol=1e-6)
-    distance = render.expected_distance(weights, tensor(MIDPOINTS))
+    np.testing.assert_allclose(compositing.composite_colour(weights, colours, black).numpy(), [[WEIGHTS[0]], [0], [WEIGHTS[1]]], atol=1e-6)
+    distance = compositing.expected_distance(weights, tensor(MIDPOINTS))
     np.testing.assert_allclose(distance.numpy(), [2.496761], atol=1e-5)
-    np.testing.assert_allclose((render.expected_distance(weights, tensor(MIDPOINTS)) * Float(0.5)).numpy(), [1.248380], atol=1e-5)
+    np.testing.assert_allclose((compositing.expected_distance(weights, tensor(MIDPOINTS)) * Float(0.5)).numpy(), [1.248380], atol=1e-5)
 
 
 def test_composite_rays_wires_the_steps():
     edges = tensor([[2.0, 2.5, 3.0]])
     colours = tensor([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])  # (3, R * S)
-    result = render.composite_rays(tensor([1.0, 2.0]), colours, edges, z_scale=Float(0.5))
+    result = compositing.composite_rays(tensor([1.0, 2.0]), colours, edges, z_scale=Float(0.5))
     np.testing.assert_allclose(result.weights.numpy(), [WEIGHTS], atol=1e-6)
     np.testing.assert_allclose(result.opacity.numpy(), [OPACITY], atol=1e-6)
     np.testing.assert_allclose(result.distance.numpy(), [2.496761], atol=1e-5)
     np.testing.assert_allclose(result.z_depth.numpy(), [1.248380], atol=1e-5)
     assert result.colour.shape == (3, 1)
-    assert render.composite_rays(tensor([1.0, 2.0]), colours, edges).z_depth is None
+    assert compositing.composite_rays(tensor([1.0, 2.0]), colours, edges).z_depth is None
 
 
 def test_matches_numpy_scan():
@@ -69,10 +69,10 @@ def test_matches_numpy_scan():
     optical_depth = (sigma * delta).astype(np.float64)
     before = np.cumsum(optical_depth, axis=1) - optical_depth
     expected = np.exp(-before) * (1 - np.exp(-optical_depth))
-    weights = render.compositing_weights(tensor(sigma), tensor(delta))
+    weights = compositing.compositing_weights(tensor(sigma), tensor(delta))
     np.testing.assert_allclose(weights.numpy(), expected, rtol=1e-5, atol=1e-6)
     # Opacity = sum of weights = 1 - final transmittance.
-    np.testing.assert_allclose(render.accumulated_opacity(weights).numpy(), 1 - np.exp(-optical_depth.sum(axis=1)), atol=1e-6)
+    np.testing.assert_allclose(compositing.accumulated_opacity(weights).numpy(), 1 - np.exp(-optical_depth.sum(axis=1)), atol=1e-6)
 
 
 def test_zero_density_gives_empty_white_rays_and_finite_gradients():
@@ -80,7 +80,7 @@ def test_zero_density_gives_empty_white_rays_and_finite_gradients():
     colours = TensorXf(np.full((3, 2, 4), 0.3, dtype=np.float32))
     edges = tensor([[1, 2, 3, 4, 5], [1, 1.5, 2, 2.5, 3]])
     dr.enable_grad(sigma, colours)
-    result = render.composite_rays(sigma, colours, edges, z_scale=Float(0.9, 0.8))
+    result = compositing.composite_rays(sigma, colours, edges, z_scale=Float(0.9, 0.8))
     np.testing.assert_array_equal(result.weights.numpy(), 0)
     np.testing.assert_array_equal(result.opacity.numpy(), 0)
     np.testing.assert_array_equal(result.distance.numpy(), 0)
@@ -95,7 +95,7 @@ def test_huge_density_puts_all_weight_on_the_first_sample():
     colours = TensorXf(np.random.default_rng(1).uniform(size=(3, 1, 6)).astype(np.float32))
     edges = tensor([np.linspace(2, 3, 7)])
     dr.enable_grad(sigma)
-    result = render.composite_rays(sigma, colours, edges)
+    result = compositing.composite_rays(sigma, colours, edges)
     weights = result.weights.numpy()
     assert np.all(np.isfinite(weights))
     assert weights[0, 0] == pytest.approx(1.0, abs=1e-6) and np.all(weights[0, 1:] == 0)
@@ -120,7 +120,7 @@ def test_gradients_match_central_differences():
     distance_coefficients = Float(generator.normal(size=ray_count).astype(np.float32))
 
     def loss(sigma_tensor, colour_tensor):
-        result = render.composite_rays(sigma_tensor, colour_tensor, tensor(edges))
+        result = compositing.composite_rays(sigma_tensor, colour_tensor, tensor(edges))
         return (
             dr.sum(result.colour * colour_coefficients, axis=None)
             + dr.sum(result.opacity * opacity_coefficients)
@@ -150,6 +150,6 @@ def test_gradients_match_central_differences():
 
 def test_shape_errors():
     with pytest.raises(ValueError):
-        render.alphas(tensor([1.0, 2.0, 3.0]), tensor(DELTA))
+        compositing.alphas(tensor([1.0, 2.0, 3.0]), tensor(DELTA))
     with pytest.raises(ValueError):
-        render.composite_colour(tensor([WEIGHTS]), tensor([[1.0, 0.0]]))
+        compositing.composite_colour(tensor([WEIGHTS]), tensor([[1.0, 0.0]]))

@@ -30,7 +30,9 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import checkpoint, cli, config, generate, losses, train  # noqa: E402
+from mi_nerf.training import checkpoint, loop  # noqa: E402
+from mi_nerf import cli, config, losses
+from mi_nerf.data import generate
 
 TINY = ["--preset", "tiny", "--set", "logging.validate_every=0"]
 
@@ -300,7 +302,7 @@ FAULT_SETTINGS = [*TINY, "--iters", "60", "--set", "logging.checkpoint_every=10"
 def test_json_files_are_strict_json(tmp_path):
     # A view set without valid depth pixels has NaN metrics; the files must still parse as
     # strict JSON (no bare NaN), with null in their place.
-    from mi_nerf import files
+    from mi_nerf.data import files
 
     files.write_json(tmp_path / "metrics.json", {"abs_rel": float("nan"), "values": [float("inf"), 1.5, (2.0, -math.inf)]})
 
@@ -350,7 +352,7 @@ def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_data
 
 def _poison_step(monkeypatch, step):
     """Make the loss of 0-based step ``step`` NaN, so its gradients (and then the parameters) are NaN."""
-    original_mse, original_draw = losses.colour_mse, train.draw_batch
+    original_mse, original_draw = losses.colour_mse, loop.draw_batch
     current = {}
 
     def draw_batch(run, index):
@@ -361,7 +363,7 @@ def _poison_step(monkeypatch, step):
         loss = original_mse(colour, target)
         return loss * float("nan") if current.get("step") == step else loss
 
-    monkeypatch.setattr(train, "draw_batch", draw_batch)
+    monkeypatch.setattr(loop, "draw_batch", draw_batch)
     monkeypatch.setattr(losses, "colour_mse", colour_mse)
 
 
@@ -409,7 +411,7 @@ def test_an_absurd_learning_rate_never_writes_a_broken_checkpoint(small_dataset,
 
 def _train_losses(dataset, run, extra=()):
     settings = config.resolve("tiny", None, ["logging.validate_every=0", "optimisation.iterations=20", "logging.log_every=5", *extra])
-    train.train_in_folder(dataset, run, settings, progress=False)
+    loop.train_in_folder(dataset, run, settings, progress=False)
     return [record["loss"] for record in read_metrics(run)]
 
 
@@ -441,18 +443,19 @@ def test_deterministic_training_gives_bitwise_identical_losses(small_dataset, tm
 
 
 def _render_first_view(dataset, run):
-    from mi_nerf import data, evaluate
-    from mi_nerf.rays import RayTable
+    from mi_nerf.data import splits
+    from mi_nerf.rendering import images
+    from mi_nerf.data.rays import RayTable
 
     model, settings, _ = checkpoint.load_trained_model(run)
-    split = data.load_split(dataset, "test")
-    return evaluate.render_view(model, RayTable(split), 0, split.intrinsics, settings.chunk)
+    split = splits.load_split(dataset, "test")
+    return images.render_view(model, RayTable(split), 0, split.intrinsics, settings.chunk)
 
 
 def test_compositing_gradients_are_bitwise_reproducible():
     # 4096 rays x 96 samples: large enough to be split between threads. The colour is
     # composited without dr.tile, whose scatter-add adjoint summed in a varying order.
-    from mi_nerf import render
+    from mi_nerf.rendering import compositing
 
     generator = np.random.default_rng(0)
     weights = generator.uniform(size=(4096, 96)).astype(np.float32) / 96
@@ -461,7 +464,7 @@ def test_compositing_gradients_are_bitwise_reproducible():
     for _ in range(3):
         weight_tensor = TensorXf(weights)
         dr.enable_grad(weight_tensor)
-        colour = render.composite_colour(weight_tensor, TensorXf(colours))
+        colour = compositing.composite_colour(weight_tensor, TensorXf(colours))
         dr.backward(dr.sum(dr.square(colour) * 0.37, axis=None))
         gradients.append(weight_tensor.grad.numpy())
     assert np.any(gradients[0] != 0)
@@ -473,7 +476,7 @@ def test_one_thread_gives_bitwise_identical_gradients(small_dataset, tmp_path):
     # The remaining non-determinism is the order of atomic adds between threads: with one
     # thread, two evaluations of the same step agree to the bit.
     settings = config.resolve("tiny", None, ["logging.validate_every=0", "sampling.samples_fine=8"])
-    run = train.start(train.load_training_data(small_dataset), settings)
+    run = loop.start(loop.load_training_data(small_dataset), settings)
     table = run.training.table
     threads = dr.thread_count()
     dr.set_thread_count(1)
@@ -517,7 +520,7 @@ def test_short_training_on_hard_scenes_stays_finite(tmp_path, scene):
     dataset = tmp_path / scene
     generate.generate(generate.GenerateOptions(scene, 16, 16, (6, 1, 1), spp=4, surface_points=0, progress=False), dataset)
     settings = config.resolve("tiny", None, ["optimisation.iterations=20", "logging.log_every=5", "logging.validate_every=10", "sampling.samples_fine=8"])
-    train.train_in_folder(dataset, tmp_path / "run", settings, progress=False)
+    loop.train_in_folder(dataset, tmp_path / "run", settings, progress=False)
     records = read_metrics(tmp_path / "run")
     losses = [record["loss"] for record in records if "loss" in record]
     assert len(losses) == 4 and all(np.isfinite(losses))

@@ -9,7 +9,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import sampling  # noqa: E402
+from mi_nerf.rendering import sampling  # noqa: E402
 
 Array3f = backend.array3f_type()
 BOX_MIN, BOX_MAX = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)

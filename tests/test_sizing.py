@@ -2,7 +2,9 @@
 
 import numpy as np
 
-from mi_nerf import cameras, config, sizing, train
+from mi_nerf.data import cameras
+from mi_nerf import config
+from mi_nerf.training import sizing, loop
 
 
 def blocks_like(width):
@@ -37,7 +39,7 @@ def test_finest_band_spans_at_least_two_pixels_and_the_next_would_not():
 
 def test_training_applies_the_rule(sphere_dataset, tmp_path):
     settings = config.resolve("tiny", None, ["sampling.size_to_scene=true"])
-    run = train.start(train.load_training_data(sphere_dataset), settings)
+    run = loop.start(loop.load_training_data(sphere_dataset), settings)
     split = run.training.split
     expected = sizing.scene_sized_settings(run.training.bounds.box, split.camera_to_world, split.intrinsics, False)
     assert run.config.field.position_frequencies == expected["position_frequencies"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf import plots
+from mi_nerf.evaluation import plots
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "speed_vs_error.py"
 

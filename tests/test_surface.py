@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mi_nerf import backend, cameras, cli, generate, surface
+from mi_nerf import backend, cli
+from mi_nerf.data import cameras, generate, surface
 from mi_nerf.errors import UserError
 
 WIDE = cameras.Intrinsics.from_fov_x(64, 64, generate.BLENDER_CAMERA_ANGLE_X)
@@ -146,9 +147,9 @@ def test_generate_writes_the_surface_samples(sphere_dataset, capsys):
     samples = surface.read(sphere_dataset / surface.SURFACE_FILE)
     assert len(samples) == 4000
     np.testing.assert_allclose(np.linalg.norm(samples.points, axis=1), 1.0, atol=1e-5)
-    from mi_nerf import data
+    from mi_nerf.data import splits
 
-    train = data.load_split(sphere_dataset, "train")
+    train = splits.load_split(sphere_dataset, "train")
     again = surface.seen_by_cameras(generate.load_scene("sphere").scene, samples.points, train.camera_to_world,
                                     train.intrinsics)
     np.testing.assert_array_equal(samples.seen, again)

@@ -11,8 +11,9 @@ Array3f = backend.array3f_type()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf import losses, render  # noqa: E402
-from mi_nerf.rays import RayBatch  # noqa: E402
+from mi_nerf import losses  # noqa: E402
+from mi_nerf.rendering import compositing
+from mi_nerf.data.rays import RayBatch  # noqa: E402
 
 
 def tensor(values):
@@ -39,7 +40,7 @@ def median_reference(weights, edges):
 MEDIAN_CASES = {
     # one-hot: an opaque interval [3, 4): the transmittance drops to 0 at its near edge
     "one-hot": ([0, 0, 0, 1.0, 0], [0, 1, 2, 3, 4, 5], 3.0),
-    # the worked example of render.median_distance
+    # the worked example of compositing.median_distance
     "example": ([0.393469, 0.383400], [2.0, 2.5, 3.0], 2.596574),
     # uniform 1/4 each over [0, 4): T = (1, .75, .5, .25); crosses 1/2 at the start of interval 2
     "uniform": ([0.25, 0.25, 0.25, 0.25], [0, 1, 2, 3, 4], 2.0),
@@ -55,7 +56,7 @@ MEDIAN_CASES = {
 @pytest.mark.parametrize("case", sorted(MEDIAN_CASES))
 def test_median_depth_of_hand_made_weights(case):
     weights, edges, expected = MEDIAN_CASES[case]
-    result = render.median_distance(tensor([weights]), tensor([edges])).numpy()
+    result = compositing.median_distance(tensor([weights]), tensor([edges])).numpy()
     assert result[0] == pytest.approx(expected, abs=1e-5)
     assert result[0] == pytest.approx(median_reference([np.array(weights)], [np.array(edges)])[0], abs=1e-5)
 
@@ -65,8 +66,8 @@ def test_median_depth_of_random_rays_matches_numpy():
     rays, samples = 300, 24
     sigma = generator.exponential(0.4, (rays, samples)) * (generator.random((rays, samples)) < 0.6)
     edges = np.sort(generator.uniform(2, 6, (rays, samples + 1)), axis=1)
-    weights = render.compositing_weights(tensor(sigma), tensor(np.diff(edges, axis=1)))
-    result = render.median_distance(weights, tensor(edges)).numpy()
+    weights = compositing.compositing_weights(tensor(sigma), tensor(np.diff(edges, axis=1)))
+    result = compositing.median_distance(weights, tensor(edges)).numpy()
     reference = median_reference(weights.numpy().astype(np.float64), edges)
     np.testing.assert_allclose(result, reference, atol=2e-4)
     opaque = weights.numpy().sum(axis=1) > 0.5
@@ -79,8 +80,8 @@ def test_median_depth_of_a_sharp_surface_is_its_front_edge():
     edges = np.linspace(2.0, 5.0, 61)[None]
     midpoints = 0.5 * (edges[:, 1:] + edges[:, :-1])
     sigma = np.where(midpoints > 3.2, 1e4, 0.0)
-    weights = render.compositing_weights(tensor(sigma), tensor(np.diff(edges, axis=1)))
-    assert render.median_distance(weights, tensor(edges)).numpy()[0] == pytest.approx(3.2, abs=1e-3)
+    weights = compositing.compositing_weights(tensor(sigma), tensor(np.diff(edges, axis=1)))
+    assert compositing.median_distance(weights, tensor(edges)).numpy()[0] == pytest.approx(3.2, abs=1e-3)
 
 
 # --------------------------------------------------------------------------- distortion
@@ -124,7 +125,7 @@ def test_distortion_gradient_matches_finite_differences_through_compositing():
     edges = np.sort(generator.uniform(2, 4, (rays, samples + 1)), axis=1)
     sigma_tensor = tensor(sigma)
     dr.enable_grad(sigma_tensor)
-    weights = render.compositing_weights(sigma_tensor, tensor(np.diff(edges, axis=1)))
+    weights = compositing.compositing_weights(sigma_tensor, tensor(np.diff(edges, axis=1)))
     dr.backward(losses.distortion(weights, tensor(edges), 2.0))
     analytic = sigma_tensor.grad.numpy()
 
@@ -170,14 +171,14 @@ def test_random_background_targets_and_predictions_match_numpy():
     np.testing.assert_array_equal(target[16:32] >= 0, True)
     # A prediction rendered on white, moved onto the same background: C + (1 - A)(b - 1).
     predicted, opacity = generator.random((3, rays)), generator.random(rays)
-    over = render.over_background(tensor(predicted), Float(opacity.astype(np.float32)), moved.background).numpy()
+    over = compositing.over_background(tensor(predicted), Float(opacity.astype(np.float32)), moved.background).numpy()
     np.testing.assert_allclose(over, predicted + (1 - opacity)[None] * (background.T - 1), atol=1e-6)
     # ... which is the renderer's own compositing on that background.
     weights = tensor(generator.dirichlet(np.ones(5), rays) * 0.7)
     colours = tensor(generator.random((3, rays * 5)))
-    white = render.composite_colour(weights, colours)
-    direct = render.composite_colour(weights, colours, tensor(background.T))
-    np.testing.assert_allclose(render.over_background(white, render.accumulated_opacity(weights),
+    white = compositing.composite_colour(weights, colours)
+    direct = compositing.composite_colour(weights, colours, tensor(background.T))
+    np.testing.assert_allclose(compositing.over_background(white, compositing.accumulated_opacity(weights),
                                                       moved.background).numpy(), direct.numpy(), atol=1e-6)
     selected = moved.select(8, 16)
     np.testing.assert_allclose(selected.background[0].numpy(), background[8:24, 0], atol=1e-7)
@@ -194,7 +195,7 @@ def test_opacity_term_by_hand():
 @pytest.fixture(scope="module")
 def pale_sphere(tmp_path_factory):
     """The built-in sphere (light grey-blue, untextured, on white) at 20 px: 16 train views."""
-    from mi_nerf import generate
+    from mi_nerf.data import generate
 
     out = tmp_path_factory.mktemp("pale") / "sphere20"
     generate.generate(generate.GenerateOptions("sphere", 20, 20, (16, 1, 2), spp=4, surface_points=0,
@@ -203,18 +204,22 @@ def pale_sphere(tmp_path_factory):
 
 
 def opacity_and_depth_error(dataset, seed: int, random_background: bool):
-    from mi_nerf import config, data, evaluate, metrics, train
-    from mi_nerf.rays import RayTable
+    from mi_nerf import config
+    from mi_nerf.data import splits
+    from mi_nerf.rendering import images
+    from mi_nerf.evaluation import metrics
+    from mi_nerf.training import loop
+    from mi_nerf.data.rays import RayTable
 
     settings = config.resolve("tiny", None, ["optimisation.iterations=200", "logging.validate_every=0", f"seed={seed}",
                                              f"loss.random_background={str(random_background).lower()}"])
-    run = train.start(train.load_training_data(dataset), settings)
-    train.fit(run)
-    split = data.load_split(dataset, "test")
+    run = loop.start(loop.load_training_data(dataset), settings)
+    loop.fit(run)
+    split = splits.load_split(dataset, "test")
     table, model = RayTable(split), run.sync_model()
     scores = []
     for index in range(len(split)):
-        image = evaluate.render_view(model, table, index, split.intrinsics, 4096)
+        image = images.render_view(model, table, index, split.intrinsics, 4096)
         scores.append(metrics.view_metrics(image.z_depth, image.opacity, split.depth[index], split.depth_mask[index]))
     return np.mean([s["opacity_in_mask"] for s in scores]), np.mean([s["abs_rel"] for s in scores])
 

@@ -5,14 +5,15 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf import checkpoint, cli, config
+from mi_nerf.training import checkpoint
+from mi_nerf import cli, config
 from mi_nerf.errors import UserError
 
 
 @pytest.fixture(scope="module")
 def training_dataset(tmp_path_factory):
     """32x32 `sphere` views: 24 train, 2 val, 2 test."""
-    from mi_nerf import generate
+    from mi_nerf.data import generate
 
     out = tmp_path_factory.mktemp("train") / "sphere32"
     generate.generate(generate.GenerateOptions("sphere", 32, 32, (24, 2, 2), spp=16, surface_points=0, progress=False), out)
@@ -46,7 +47,7 @@ def test_eval_scores_the_test_split_above_a_bound(trained_run, capsys):
     assert len(result["views"]) == 2
     assert result["mean"]["psnr"] > 24.0 and result["mean"]["ssim"] > 0.8
     assert result["mean"]["abs_rel"] < 0.2
-    from mi_nerf import files
+    from mi_nerf.data import files
 
     depth = files.read_exr(trained_run / "test" / "r_0_depth.exr", required=("Z", "A"))
     assert depth["Z"].shape == (32, 32) and np.all(np.isfinite(depth["Z"]))

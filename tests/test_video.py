@@ -7,7 +7,8 @@ import matplotlib
 import numpy as np
 import pytest
 
-from mi_nerf import camera_path, cameras, video
+from mi_nerf.geometry import camera_path, video
+from mi_nerf.data import cameras
 from mi_nerf.errors import UserError
 
 CENTRE = np.array([0.5, -0.25, 0.1])

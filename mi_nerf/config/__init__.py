@@ -1,0 +1,557 @@
+"""Training configuration: a nested, frozen dataclass, named presets, TOML files and ``--set``.
+
+    TrainConfig
+      field         MLPFieldConfig | HashFieldConfig   (chosen by ``kind``: 'mlp' or 'hash')
+      sampling      SamplingConfig       rays per step, samples per ray, occupancy grid, ...
+      optimisation  OptimisationConfig   iterations, Adam's learning rate and its schedule, memory
+      loss          LossConfig           the weights of the named loss terms, random backgrounds
+      logging       LoggingConfig        metrics, validation and checkpoint intervals
+      seed, deterministic, chunk
+
+Precedence, lowest first: the dataclass defaults, the preset, the ``--config`` TOML file
+(tables ``[field]``, ``[sampling]``, ...), then each ``--set group.key=value``. Setting
+``field.kind`` replaces the whole field group by the defaults of that kind, so it comes
+before the field's other keys. Unknown keys, keys that do not apply to the chosen field and
+values of the wrong type are errors that name the key.
+
+Run folders written before the config was nested (a flat ``config.json`` with ``depth``,
+``gamma``, ``step_size``, ``hash_*``, ``field = 'nerf' | 'hash'``) still load:
+:func:`from_dict` maps the old names (:data:`LEGACY_NAMES`).
+
+This module imports no Dr.Jit: the CLI reads it before choosing a backend.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+from mi_nerf.errors import UserError
+
+
+def _check(condition: bool, key: str, requirement: str, value) -> None:
+    """Raise ``config: KEY must REQUIREMENT, got VALUE`` unless ``condition``."""
+    if not condition:
+        raise UserError(f"config: {key} must {requirement}, got {value!r}")
+
+
+def _positive(group: str, instance, *keys: str) -> None:
+    for key in keys:
+        _check(getattr(instance, key) > 0, f"{group}.{key}", "be positive", getattr(instance, key))
+
+
+def _non_negative(group: str, instance, *keys: str) -> None:
+    for key in keys:
+        _check(getattr(instance, key) >= 0, f"{group}.{key}", "be zero or positive", getattr(instance, key))
+
+
+@dataclass(frozen=True)
+class MLPFieldConfig:
+    """The classic NeRF MLP (mi_nerf.fields.mlp_field): a trunk on the encoded position, a density
+    head and a view-direction branch."""
+
+    kind: ClassVar[str] = "mlp"
+    mlp_depth: int = 8
+    """Hidden layers of the MLP trunk."""
+    width: int = 256
+    """Units per hidden layer of the trunk (and of the feature handed to the colour branch)."""
+    skip_layer: int = 4
+    """Index of the trunk layer whose output is concatenated with the encoded position to
+    form the next layer's input (4: the reference's skip into the 5th layer; -1: no skip)."""
+    direction_width: int = 128
+    """Units of the view-direction layer."""
+    position_frequencies: int = 10
+    """Positional-encoding frequencies L for points (0 = no encoding)."""
+    direction_frequencies: int = 4
+    """Positional-encoding frequencies L for view directions (0 = no encoding)."""
+    density_activation: str = "relu"
+    """'relu' (NeRF) or 'softplus' (smooth, never has a dead zero-gradient region)."""
+    density_bias: float = 0.1
+    """Initial bias of the density output before its activation, in 1 / scene unit; a small
+    positive value keeps the ReLU of most samples alive at the start."""
+    view_dependent: bool = True
+    """Whether the colour sees the view direction; False: a diffuse-only colour head (the
+    direction layer reads the feature alone), which cannot fake shading with view-dependent
+    colour."""
+
+    def __post_init__(self):
+        _positive("field", self, "mlp_depth", "width", "direction_width")
+        _non_negative("field", self, "position_frequencies", "direction_frequencies")
+        _check(-1 <= self.skip_layer < self.mlp_depth - 1, "field.skip_layer",
+               "be -1 (none) or in [0, mlp_depth - 2]", self.skip_layer)
+        _check(self.density_activation in ("relu", "softplus"), "field.density_activation",
+               "be relu or softplus", self.density_activation)
+
+
+@dataclass(frozen=True)
+class HashFieldConfig:
+    """A multiresolution hash grid and two small MLPs (mi_nerf.fields.hash_field, instant-ngp)."""
+
+    kind: ClassVar[str] = "hash"
+    levels: int = 16
+    """Resolution levels of the hash grid."""
+    features_per_level: int = 2
+    """Features stored per grid vertex and level."""
+    table_size_log2: int = 15
+    """log2 of the table entries per level (2^15-2^17 keep the CPU gradient buffer cheap)."""
+    base_resolution: int = 16
+    """Cells per side of the coarsest level."""
+    finest_resolution: int = 256
+    """Cells per side of the finest level."""
+    hidden_width: int = 64
+    """Units of the density MLP's hidden layer."""
+    geometry_features: int = 15
+    """Features handed from the density MLP to the colour MLP."""
+    colour_width: int = 64
+    """Units of the colour MLP's two hidden layers."""
+    direction_frequencies: int = 4
+    """Positional-encoding frequencies of the view direction."""
+    view_dependent: bool = True
+    """Whether the colour MLP sees the view direction; False: a diffuse-only colour head."""
+
+    def __post_init__(self):
+        _positive("field", self, "levels", "features_per_level", "hidden_width", "geometry_features", "colour_width")
+        _non_negative("field", self, "direction_frequencies")
+        _check(10 <= self.table_size_log2 <= 24, "field.table_size_log2", "be in [10, 24]", self.table_size_log2)
+        _check(2 <= self.base_resolution <= self.finest_resolution, "field.base_resolution",
+               "be in [2, finest_resolution]", self.base_resolution)
+
+    @property
+    def grid_features(self) -> int:
+        """levels x features_per_level."""
+        return self.levels * self.features_per_level
+
+    @property
+    def per_level_scale(self) -> float:
+        """Growth factor b of the resolution per level: finest = base * b^(levels - 1)."""
+        if self.levels == 1:
+            return 1.0
+        return math.exp(math.log(self.finest_resolution / self.base_resolution) / (self.levels - 1))
+
+
+FIELD_KINDS: dict[str, type] = {"mlp": MLPFieldConfig, "hash": HashFieldConfig}
+FieldConfig = MLPFieldConfig | HashFieldConfig
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Which rays a step trains on and where along them the field is evaluated."""
+
+    rays_per_step: int = 1024
+    """Rays (pixels) in each step's batch, drawn at random across all training images."""
+    samples_coarse: int = 64
+    """Stratified samples per ray for the coarse field (Ns of SingleNeRF, Nc of DoubleNeRF)."""
+    samples_fine: int = 0
+    """Importance samples per ray for the fine field (Nf); 0 trains a SingleNeRF."""
+    foreground_weight: float = 1.0
+    """How much likelier a non-background pixel (alpha > 0) is to be drawn; 1 = uniform,
+    2 = the reference's data augmentation."""
+    grid_resolution: int = 0
+    """Cells per side of the occupancy grid over the scene box (0 = no grid, every sample
+    is evaluated)."""
+    grid_update_every: int = 16
+    """Steps between occupancy-grid refreshes."""
+    grid_warmup: int = 256
+    """Steps before the first refresh; until then every cell counts as occupied."""
+    grid_threshold: float = 0.01
+    """Opacity that an interval of the coarse sample spacing (box diagonal / samples_coarse)
+    must exceed in a cell for the cell to count as occupied."""
+    grid_decay: float = 0.95
+    """Decay of each cell's running maximum density at every refresh."""
+    termination_threshold: float = 0.0
+    """Transmittance below which a ray counts as opaque and stops (0 = off): a coarse + fine
+    model skips the fine samples behind the point where the coarse pass reaches it; a
+    single-field model marches its samples in segments of segment_samples and stops
+    evaluating a ray once its transmittance is below the threshold."""
+    segment_samples: int = 8
+    """Kept samples per ray in the first segment of a single-pass march (each next segment
+    twice the last): training's with termination_threshold, rendering's with render_threshold."""
+    render_threshold: float = 1e-4
+    """Rendering a single-field model (no gradients, mi_nerf.rendering.march): transmittance below which
+    a ray stops, and weight below which a sample's colour is not evaluated (0 = the full
+    evaluation). Each skipped sample would have had weight below it."""
+    size_to_scene: bool = False
+    """Replace field.position_frequencies (MLP) or field.finest_resolution and
+    field.table_size_log2 (hash), samples_coarse and samples_fine (when > 0) by the values
+    mi_nerf.training.sizing derives from the scene box and the pixel footprint (the finest detail the
+    images can resolve)."""
+
+    def __post_init__(self):
+        _positive("sampling", self, "rays_per_step", "samples_coarse", "grid_update_every", "segment_samples")
+        _non_negative("sampling", self, "samples_fine", "grid_resolution", "grid_warmup")
+        _check(self.foreground_weight >= 1, "sampling.foreground_weight", "be >= 1", self.foreground_weight)
+        _check(0 <= self.grid_threshold < 1, "sampling.grid_threshold", "be in [0, 1)", self.grid_threshold)
+        _check(0 < self.grid_decay <= 1, "sampling.grid_decay", "be in (0, 1]", self.grid_decay)
+        _check(0 <= self.termination_threshold < 1, "sampling.termination_threshold", "be in [0, 1)",
+               self.termination_threshold)
+        _check(0 <= self.render_threshold < 1, "sampling.render_threshold", "be in [0, 1)", self.render_threshold)
+
+
+SCHEDULES = ("step", "exponential", "constant")
+
+
+@dataclass(frozen=True)
+class OptimisationConfig:
+    """Adam, its learning-rate schedule, and the memory a step may use."""
+
+    iterations: int = 2000
+    """Optimisation steps."""
+    learning_rate: float = 5e-4
+    """Initial Adam learning rate."""
+    schedule: str = "step"
+    """'step' (StepLR: learning_rate * lr_decay ** floor(step / decay_steps)), 'exponential'
+    (learning_rate * lr_decay ** (step / decay_steps)) or 'constant'."""
+    lr_decay: float = 0.9
+    """Decay factor of the schedule per decay_steps steps."""
+    decay_steps: int = 1000
+    """Steps per decay of the schedule."""
+    memory_budget_gb: float = 0.0
+    """Memory one training step (and one render chunk) may use for its activations, in GB
+    (10^9 bytes); a step whose estimate exceeds it is split into micro-batches whose
+    gradients are summed into one optimizer step. 0 = automatic: half the machine's
+    physical memory."""
+
+    def __post_init__(self):
+        _positive("optimisation", self, "iterations", "decay_steps")
+        _check(self.learning_rate > 0, "optimisation.learning_rate", "be positive", self.learning_rate)
+        _check(self.schedule in SCHEDULES, "optimisation.schedule", "be step, exponential or constant",
+               self.schedule)
+        _check(0 < self.lr_decay <= 1, "optimisation.lr_decay", "be in (0, 1]", self.lr_decay)
+        _check(self.memory_budget_gb >= 0, "optimisation.memory_budget_gb", "be zero (automatic) or positive",
+               self.memory_budget_gb)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """The loss of a step: the sum of the model's named terms times these weights
+    (mi_nerf.model.NeRFModel.get_loss_dict)."""
+
+    coarse_weight: float = 1.0
+    """Weight of the coarse pass's colour MSE in a coarse + fine model (the reference: 1)."""
+    random_background: bool = True
+    """On training images with an alpha channel, composite each ray's target and prediction
+    over a random colour b ~ U[0, 1]^3 instead of white (instant-ngp): target c a + (1 - a) b,
+    prediction C + (1 - A)(b - 1). White no longer hides a translucent object, so the field
+    must become opaque where the object is. Validation, eval and render stay on white."""
+    opacity_weight: float = 0.0
+    """Weight of the opacity term, mean (A - alpha)^2 of the final pass's accumulated opacity
+    against the target alpha."""
+    distortion_weight: float = 0.0
+    """Weight of mip-NeRF 360's distortion loss of the final pass's weights, with t
+    normalised by the scene box's diagonal (mi_nerf.losses.distortion), at the first step."""
+    distortion_decay: float = 1.0
+    """Factor the distortion weight is multiplied by over the whole run, decaying
+    exponentially: weight x distortion_decay^(step / iterations) (1 = constant). A strong
+    weight early pulls the field into a surface; a weak one late lets the colour fit."""
+
+    def __post_init__(self):
+        _non_negative("loss", self, "coarse_weight", "opacity_weight", "distortion_weight")
+        _check(0 < self.distortion_decay <= 1, "loss.distortion_decay", "be in (0, 1]", self.distortion_decay)
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """What a run writes, and how often."""
+
+    log_every: int = 50
+    """Steps between lines of metrics.jsonl (loss and training PSNR)."""
+    validate_every: int = 500
+    """Steps between validation PSNRs on the val split (0 = never)."""
+    validation_views: int = 2
+    """Val views rendered at each validation."""
+    checkpoint_every: int = 500
+    """Steps between checkpoints (one is always written at the end)."""
+
+    def __post_init__(self):
+        _positive("logging", self, "log_every", "validation_views", "checkpoint_every")
+        _non_negative("logging", self, "validate_every")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that decides a training run (saved as ``config.json`` in the run folder)."""
+
+    field: FieldConfig = dataclasses.field(default_factory=MLPFieldConfig)
+    """The radiance field: ``kind = 'mlp'`` (MLPFieldConfig) or ``'hash'`` (HashFieldConfig)."""
+    sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
+    optimisation: OptimisationConfig = dataclasses.field(default_factory=OptimisationConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    logging: LoggingConfig = dataclasses.field(default_factory=LoggingConfig)
+    seed: int = 0
+    """Seeds the initialisation and every random draw of the run (mi_nerf.training.randomness)."""
+    deterministic: bool = False
+    """Bitwise-reproducible training of the 'mlp' field with the same seed on one backend
+    (MLP biases added by a matrix product, mi_nerf.fields.layers.affine; 10-25% slower).
+    The 'hash' field's table gradient is an atomic scatter-add and stays reproducible only
+    to rounding."""
+    chunk: int = 131072
+    """Rays per chunk when rendering whole images (bounds memory; mi_nerf.memory lowers it to
+    what the budget allows). Every chunk pays fixed costs: an 800 px view took 10.6 s in
+    chunks of 8,192 rays and 4.4 s in chunks of 131,072 (scripts/bench_render.py)."""
+
+    def __post_init__(self):
+        _check(self.chunk > 0, "chunk", "be positive", self.chunk)
+
+    @property
+    def double(self) -> bool:
+        """A coarse + fine model (the reference's DoubleNeRF)."""
+        return self.sampling.samples_fine > 0
+
+
+GROUPS: dict[str, type] = {"sampling": SamplingConfig, "optimisation": OptimisationConfig, "loss": LossConfig,
+                           "logging": LoggingConfig}
+TOP_LEVEL = ("seed", "deterministic", "chunk")
+
+PRESETS: dict[str, dict] = {
+    "seed-single": {"sampling": dict(rays_per_step=4096, samples_coarse=256, samples_fine=0),
+                    "optimisation": dict(iterations=10000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
+                                         decay_steps=1000)},
+    "seed-double": {"sampling": dict(rays_per_step=4096, samples_coarse=96, samples_fine=128),
+                    "optimisation": dict(iterations=50000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
+                                         decay_steps=1000)},
+    "cpu": {"field": dict(kind="mlp", mlp_depth=4, width=128, skip_layer=2, direction_width=64,
+                          position_frequencies=8, direction_frequencies=4, density_activation="softplus"),
+            "sampling": dict(rays_per_step=512, samples_coarse=32, samples_fine=64),
+            "optimisation": dict(iterations=900, learning_rate=2e-3, schedule="exponential", lr_decay=0.1,
+                                 decay_steps=900),
+            "loss": dict(distortion_weight=0.1, distortion_decay=0.3),
+            "logging": dict(validate_every=300, validation_views=1, checkpoint_every=300)},
+    "fast": {"field": dict(kind="hash", hidden_width=64, colour_width=64, direction_frequencies=4),
+             "sampling": dict(rays_per_step=1024, samples_coarse=128, samples_fine=0, grid_resolution=64,
+                              grid_warmup=100, grid_update_every=16),
+             "optimisation": dict(iterations=3000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
+                                  decay_steps=3000),
+             "loss": dict(distortion_weight=0.01),
+             "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)},
+    "tiny": {"field": dict(kind="mlp", mlp_depth=2, width=32, skip_layer=0, direction_width=16,
+                           position_frequencies=4, direction_frequencies=2),
+             "sampling": dict(rays_per_step=256, samples_coarse=16, samples_fine=0),
+             "optimisation": dict(iterations=60, learning_rate=5e-3, schedule="constant"),
+             "logging": dict(log_every=10, validate_every=30, validation_views=1, checkpoint_every=30),
+             "chunk": 1024},
+}
+DEFAULT_PRESET = "fast"
+PRESET_DESCRIPTIONS = {
+    "fast": "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
+            "random backgrounds and a distortion loss; about 3 minutes on 2 CPU cores, the best images and depth "
+            "per minute",
+    "cpu": "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
+           "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
+    "seed-single": "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",
+    "seed-double": "the reference DoubleNeRF: 8x256, (Nc, Nf) = (96, 128), 4096 rays, lr 5e-4, StepLR 0.9 / 1000 "
+                   "(a GPU)",
+    "tiny": "a seconds-long SingleNeRF for tests and smoke runs",
+}
+
+# Flat names of the configuration before it was nested -> (group, key); see from_dict.
+LEGACY_NAMES: dict[str, tuple[str, str]] = {
+    "depth": ("field", "mlp_depth"), "width": ("field", "width"), "skip_layer": ("field", "skip_layer"),
+    "direction_width": ("field", "direction_width"), "position_frequencies": ("field", "position_frequencies"),
+    "direction_frequencies": ("field", "direction_frequencies"),
+    "density_activation": ("field", "density_activation"),
+    "hash_levels": ("field", "levels"), "hash_table_log2": ("field", "table_size_log2"),
+    "hash_base_resolution": ("field", "base_resolution"), "hash_finest_resolution": ("field", "finest_resolution"),
+    "iterations": ("optimisation", "iterations"), "learning_rate": ("optimisation", "learning_rate"),
+    "schedule": ("optimisation", "schedule"), "gamma": ("optimisation", "lr_decay"),
+    "step_size": ("optimisation", "decay_steps"),
+    **{name: ("sampling", name) for name in ("rays_per_step", "samples_coarse", "samples_fine", "foreground_weight",
+                                            "grid_resolution", "grid_update_every", "grid_warmup", "grid_threshold",
+                                            "grid_decay", "termination_threshold", "size_to_scene")},
+    **{name: ("logging", name) for name in ("log_every", "validate_every", "validation_views", "checkpoint_every")},
+}
+_LEGACY_FIELD_KINDS = {"nerf": "mlp", "hash": "hash"}
+
+
+# --------------------------------------------------------------------------- keys and values
+
+
+def _keys(kind: type) -> dict[str, type]:
+    """Key -> Python type of a config dataclass's fields (from their defaults)."""
+    return {item.name: type(item.default) for item in dataclasses.fields(kind)}
+
+
+def _known(group: str, values: dict) -> dict[str, type]:
+    if group == "field":
+        return {"kind": str, **_keys(FIELD_KINDS[values["field"]["kind"]])}
+    return _keys(GROUPS[group])
+
+
+def _coerce(key: str, expected: type, value, source: str):
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if type(value) is not expected:
+        raise UserError(f"{source}: {key} must be {expected.__name__}, got {value!r}")
+    return value
+
+
+def _parse_text(key: str, expected: type, text: str, source: str):
+    """A ``--set`` value's text as the key's type."""
+    if expected is bool:
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise UserError(f"{source}: {key} must be true or false")
+        return text.lower() in ("true", "1", "yes")
+    try:
+        if expected is int:
+            return int(text)
+        if expected is float:
+            return float(text)
+    except ValueError:
+        raise UserError(f"{source}: {key} must be {expected.__name__}") from None
+    return text
+
+
+def _suggestion(name: str) -> str:
+    """Where a bare or old key name lives now, as a hint for an error message."""
+    if name in LEGACY_NAMES:
+        group, key = LEGACY_NAMES[name]
+        return f"; did you mean {group}.{key}?"
+    for group in ("field", *GROUPS):
+        kinds = FIELD_KINDS.values() if group == "field" else [GROUPS[group]]
+        if any(name in _keys(kind) for kind in kinds):
+            return f"; did you mean {group}.{name}?"
+    return ""
+
+
+def _unknown(name: str, source: str) -> UserError:
+    groups = ", ".join(["field", *GROUPS, *TOP_LEVEL])
+    return UserError(f"{source}: unknown config key {name!r}{_suggestion(name)} (keys are group.key with the "
+                     f"groups and top-level keys {groups})")
+
+
+def _set(values: dict, path: str, value, source: str, from_text: bool = False) -> None:
+    """Set ``values[group][key]`` (or a top-level key) from ``path`` = 'group.key' or 'key'."""
+    group, _, key = path.rpartition(".")
+    if not group:
+        if key in ("field", "kind"):  # --set field=hash: choose the field's kind
+            group, key = "field", "kind"
+        elif key not in TOP_LEVEL:
+            raise _unknown(key, source)
+    if group:
+        if group != "field" and group not in GROUPS:
+            raise _unknown(path, source)
+        known = _known(group, values)
+        if key not in known:
+            if group == "field" and any(key in _keys(kind) for kind in FIELD_KINDS.values()):
+                kind = values["field"]["kind"]
+                raise UserError(f"{source}: field.{key} does not apply to the {kind!r} field (its keys: "
+                                f"{', '.join(_keys(FIELD_KINDS[kind]))}); set field.kind first to change the field")
+            raise _unknown(path, source)
+        expected = known[key]
+    else:
+        expected = {item.name: type(item.default) for item in dataclasses.fields(TrainConfig)}[key]
+    if from_text:
+        value = _parse_text(path, expected, value, source)
+    value = _coerce(path, expected, value, source)
+    if group == "field" and key == "kind":
+        if value not in FIELD_KINDS:
+            raise UserError(f"{source}: field.kind must be one of {', '.join(FIELD_KINDS)}, got {value!r}")
+        if value != values["field"]["kind"]:
+            values["field"] = {"kind": value, **dataclasses.asdict(FIELD_KINDS[value]())}
+        return
+    if group:
+        values[group][key] = value
+    else:
+        values[key] = value
+
+
+def _apply_table(values: dict, table: dict, source: str) -> None:
+    """Apply a nested mapping ({'field': {...}, 'seed': 1, ...}); a field's kind goes first."""
+    for name, item in table.items():
+        if isinstance(item, dict):
+            ordered = sorted(item.items(), key=lambda pair: pair[0] != "kind")
+            for key, value in ordered:
+                _set(values, f"{name}.{key}", value, source)
+        else:
+            _set(values, name, item, source)
+
+
+def as_dict(config: TrainConfig) -> dict:
+    """The nested plain-dict form of a config (what config.json holds), with the field's kind."""
+    values = dataclasses.asdict(config)
+    values["field"] = {"kind": config.field.kind, **values["field"]}
+    return values
+
+
+def _build(values: dict) -> TrainConfig:
+    field_values = dict(values["field"])
+    kind = FIELD_KINDS[field_values.pop("kind")]
+    groups = {name: GROUPS[name](**values[name]) for name in GROUPS}
+    return TrainConfig(field=kind(**field_values), **groups, **{key: values[key] for key in TOP_LEVEL})
+
+
+def resolve(preset: str | None = None, config_file: str | None = None, overrides: list[str] = (),
+            base: TrainConfig | None = None) -> TrainConfig:
+    """Build a validated TrainConfig from a preset name, a TOML file and 'group.key=value'
+    strings, applied in that order on top of ``base`` (default: the dataclass defaults)."""
+    values = as_dict(TrainConfig() if base is None else base)
+    if preset is not None:
+        if preset not in PRESETS:
+            raise UserError(f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
+        _apply_table(values, PRESETS[preset], f"preset {preset}")
+    if config_file is not None:
+        path = Path(config_file)
+        try:
+            table = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise UserError(f"{path}: config file not found") from None
+        except (OSError, UnicodeDecodeError) as error:
+            raise UserError(f"{path}: cannot read config file ({error.__class__.__name__})") from None
+        except tomllib.TOMLDecodeError as error:
+            raise UserError(f"{path}: not valid TOML ({error})") from None
+        _apply_table(values, table, str(path))
+    for item in overrides:
+        path_text, separator, text = item.partition("=")
+        if not separator:
+            raise UserError(f"--set {item}: expected group.key=value")
+        _set(values, path_text.strip(), text.strip(), f"--set {item}", from_text=True)
+    return _build(values)
+
+
+def replace(config: TrainConfig, **groups) -> TrainConfig:
+    """A copy of ``config`` with some keys changed per group, e.g.
+    ``replace(config, sampling={'samples_coarse': 32}, seed=1)``."""
+    changes = {}
+    for name, value in groups.items():
+        changes[name] = dataclasses.replace(getattr(config, name), **value) if isinstance(value, dict) else value
+    return dataclasses.replace(config, **changes)
+
+
+def from_dict(stored: dict, source: str) -> TrainConfig:
+    """The TrainConfig of a run's config.json: the nested form, or the flat form of runs
+    written before the config was nested (old names mapped by :data:`LEGACY_NAMES`;
+    keys that did not apply to the stored field are dropped, as they were ignored)."""
+    if not isinstance(stored.get("field"), str):
+        values = as_dict(TrainConfig())
+        _apply_table(values, stored, source)
+        return _build(values)
+    kind = _LEGACY_FIELD_KINDS.get(stored["field"])
+    if kind is None:
+        raise UserError(f"{source}: unknown field {stored['field']!r}")
+    nested: dict = {"field": {"kind": kind}}
+    for name, value in stored.items():
+        if name in TOP_LEVEL:
+            nested[name] = value
+        elif name in LEGACY_NAMES:
+            group, key = LEGACY_NAMES[name]
+            nested.setdefault(group, {})[key] = value
+    width = nested["field"].get("width")
+    nested["field"] = {key: value for key, value in nested["field"].items()
+                       if key in ("kind", *_keys(FIELD_KINDS[kind]))}
+    if kind == "hash" and width is not None:  # the old hash field used `width` for both of its MLP widths
+        nested["field"].update(hidden_width=width, colour_width=width)
+    values = as_dict(TrainConfig())
+    _apply_table(values, nested, source)
+    return _build(values)
+
+
+def learning_rate_at(optimisation: OptimisationConfig, step: int) -> float:
+    """The scheduled learning rate (a Python float) at 0-based ``step``."""
+    if optimisation.schedule == "step":
+        return optimisation.learning_rate * optimisation.lr_decay ** (step // optimisation.decay_steps)
+    if optimisation.schedule == "exponential":
+        return optimisation.learning_rate * optimisation.lr_decay ** (step / optimisation.decay_steps)
+    return optimisation.learning_rate

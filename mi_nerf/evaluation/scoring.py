@@ -1,0 +1,63 @@
+"""Score rendered views against the dataset: PSNR, SSIM and the depth metrics, per view and averaged."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mi_nerf.data import files, splits
+from mi_nerf.data.rays import RayTable
+from mi_nerf.evaluation import metrics
+from mi_nerf.model import NeRFModel
+from mi_nerf.rendering.images import RenderedImage, render_split
+
+
+def score_view(image: RenderedImage, split: splits.Split, table: RayTable, index: int) -> dict:
+    """PSNR and SSIM of one rendered view, and the depth metrics of :func:`mi_nerf.evaluation.metrics.view_metrics`
+    (AbsRel, SqRel, RMSE, RMSE-log, MAE, deltas, mask IoU and the invalid-pixel counts) on the
+    ground-truth mask when the split has depth."""
+    target = table.target_image(index, split.intrinsics)
+    scores = {"view": f"r_{index}", "psnr": metrics.psnr(image.colour, target), "ssim": metrics.ssim(image.colour, target)}
+    if split.depth is not None:
+        scores.update(metrics.view_metrics(image.z_depth, image.opacity, split.depth[index],
+                                              split.depth_mask[index]))
+    return scores
+
+
+def score_split(model: NeRFModel, split: splits.Split, out: str | Path, chunk: int, progress: bool = True,
+                depth: str = "expected") -> dict:
+    """Render every view of ``split`` into ``out``, score it, and write ``out/metrics.json``.
+
+    Returns {"split", "depth": the estimator, "mean": :func:`summarise` of the views,
+    "views": per-view scores}.
+    """
+    table = RayTable(split)
+    views = [score_view(image, split, table, index)
+             for index, image in render_split(model, split, out, chunk, progress, table, depth)]
+    result = {"split": split.name, "depth": depth, "mean": summarise(views), "views": views}
+    files.write_json(Path(out) / "metrics.json", result)
+    return result
+
+
+def summarise(views: list[dict]) -> dict:
+    """Mean of every float metric over views (NaN entries are left out of the mean); integer
+    counts (valid_pixels, invalid_prediction, ...) are summed."""
+    keys = [key for key, value in views[0].items() if isinstance(value, float)]
+    mean = {key: float(np.nanmean([view[key] for view in views])) for key in keys}
+    counts = [key for key, value in views[0].items() if isinstance(value, int) and not isinstance(value, bool)]
+    mean.update({key: int(sum(view[key] for view in views)) for key in counts})
+    return mean
+
+
+def format_summary(result: dict) -> str:
+    """A short table of the mean metrics of an evaluation result."""
+    mean = result["mean"]
+    rows = [("PSNR (dB)", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.4f}"), ("depth AbsRel", "abs_rel", "{:.4f}"),
+            ("depth RMSE", "rmse", "{:.4f}"), ("depth MAE", "mae", "{:.4f}"), ("depth d<1.01", "delta_1.01", "{:.4f}"),
+            ("depth d<1.25", "delta_1.25", "{:.4f}"), ("mask IoU", "mask_iou", "{:.4f}"),
+            ("A in mask", "opacity_in_mask", "{:.4f}"), ("A outside", "opacity_outside", "{:.4f}"),
+            ("invalid depth", "invalid_prediction", "{} px")]
+    lines = [f"{result['split']}: {len(result['views'])} views, {result.get('depth', 'expected')} depth"]
+    lines += [f"  {label:<13} {template.format(mean[key])}" for label, key, template in rows if key in mean]
+    return "\n".join(lines)

@@ -1,0 +1,108 @@
+"""A fast radiance field: a multiresolution hash grid (instant-ngp) and two small MLPs.
+
+    f   = hashgrid(u)                        u = (x_n + 1) / 2 in [0, 1]^3, L levels x F features
+    h   = relu(W_0 f + b_0)                  hidden_width
+    (s, g) = W_1 h + b_1                     1 + geometry_features
+    sigma = exp(clip(s, -15, 11))            1 / scene unit (instant-ngp's exponential density)
+    c   = relu(W_2 concat(g, gamma(d)) + b_2), relu(W_3 c + b_3), rgb = sigmoid(W_4 c + b_4)
+          (W_2 g + b_2 when view_dependent is False: a diffuse-only colour)
+
+The grid's level resolutions grow geometrically from ``base_resolution`` to
+``finest_resolution``; tables hold at most 2^table_size_log2 entries per level (coarse
+levels are dense). It uses ``drjit.nn.HashGridEncoding``; the table is one parameter
+('hash.table') so the optimizer owns it like every other weight. Sizes:
+:class:`mi_nerf.config.HashFieldConfig`.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf import backend
+from mi_nerf.fields.encoding import encoded_width, positional_encoding
+from mi_nerf.fields.base_field import ParameterSet
+from mi_nerf.config import HashFieldConfig
+from mi_nerf.fields.layers import affine, relu, sigmoid, uniform_weights
+
+LOG_DENSITY_RANGE = (-15.0, 11.0)
+
+
+class HashGridField(ParameterSet):
+    """Hash-grid radiance field, a :class:`mi_nerf.fields.base_field.RadianceField`; see the module docstring."""
+
+    def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
+        Float, _, _, _ = backend.array_types()
+        self.config = config
+        self.encoding = dr.nn.HashGridEncoding(
+            Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
+            hashmap_size=2**config.table_size_log2, base_resolution=config.base_resolution,
+            per_level_scale=config.per_level_scale, init_scale=1e-4, rng=dr.rng(seed))
+        self._table_size = self.encoding.n_params
+        self._parameters: dict = {}
+        self.from_numpy(self._initial_parameters(seed))
+
+    def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Name -> shape: the hash table (flat) and the MLP weights (out, in) and biases."""
+        config = self.config
+        directions = encoded_width(config.direction_frequencies) if config.view_dependent else 0
+        layers = {
+            "density.0": (config.hidden_width, config.grid_features),
+            "density.1": (1 + config.geometry_features, config.hidden_width),
+            "colour.0": (config.colour_width, config.geometry_features + directions),
+            "colour.1": (config.colour_width, config.colour_width),
+            "colour.2": (3, config.colour_width),
+        }
+        shapes = {"hash.table": (self._table_size,)}
+        for name, shape in layers.items():
+            shapes[f"{name}.weight"] = shape
+            shapes[f"{name}.bias"] = (shape[0],)
+        return shapes
+
+    def _initial_parameters(self, seed: int) -> dict[str, np.ndarray]:
+        generator = np.random.default_rng(seed)
+        parameters = {"hash.table": np.asarray(self.encoding.data.numpy(), dtype=np.float32)}
+        for name, shape in self.parameter_shapes().items():
+            if name.endswith(".bias"):
+                parameters[name] = np.zeros(shape, dtype=np.float32)
+            elif name != "hash.table":
+                gain = 1.0 if name in ("density.1.weight", "colour.2.weight") else 2.0
+                parameters[name] = uniform_weights(shape, gain, generator)
+        return parameters
+
+    def _grid_features(self, points):
+        """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
+        Float, UInt32, TensorXf, _ = backend.array_types()
+        count = points.shape[1]
+        self.encoding.data = self._parameters["hash.table"].array
+        unit = dr.clip(0.5 * (points.array + 1.0), 0.0, 1.0)
+        rows = [dr.gather(Float, unit, dr.arange(UInt32, count) + axis * count) for axis in range(3)]
+        features = self.encoding(rows)
+        return TensorXf(dr.ravel(features, order="C"), (self.config.grid_features, count))
+
+    def _density_and_geometry(self, points):
+        hidden = relu(affine(self._parameters, "density.0", self._grid_features(points)))
+        output = affine(self._parameters, "density.1", hidden)
+        sigma = dr.exp(dr.clip(output[0], *LOG_DENSITY_RANGE))
+        return sigma, output[1:]
+
+    def density_at(self, points):
+        """sigma (N,) at (3, N) box-normalised points."""
+        return self._density_and_geometry(points)[0]
+
+    def density_and_features(self, points):
+        """(sigma (N,), geometry features (geometry_features, N)) at (3, N) box-normalised points."""
+        return self._density_and_geometry(points)
+
+    def colour_from(self, features, directions):
+        """rgb (3, N) from :meth:`density_and_features`' (geometry_features, N) features seen
+        along (3, N) unit directions."""
+        encoded = positional_encoding(directions, self.config.direction_frequencies) if self.config.view_dependent else None
+        hidden = relu(affine(self._parameters, "colour.0", features, encoded))
+        hidden = relu(affine(self._parameters, "colour.1", hidden))
+        return sigmoid(affine(self._parameters, "colour.2", hidden))
+
+    def evaluate(self, points, directions):
+        """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points seen along unit directions."""
+        sigma, geometry = self._density_and_geometry(points)
+        return sigma, self.colour_from(geometry, directions)

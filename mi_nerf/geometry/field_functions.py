@@ -1,0 +1,126 @@
+"""A trained NeRFModel as the numpy callables that mesh extraction and videos take.
+
+This is the one module of the geometry output that knows the model's API (today's
+``NeRFModel``: ``coarse``/``fine`` fields with ``density_at`` and ``evaluate`` on box-normalised
+(3, N) tensors, ``grid.query``, ``box_min``/``box_max``, ``near``/``far``). The mesh,
+camera-path and video modules see only numpy arrays.
+
+- Geometry and colour come from the field the final renders use: the fine field of a
+  DoubleNeRF, else the coarse one. (``model.density`` is the coarse field's, which refreshes
+  the occupancy grid.)
+- Every field call gets exactly ``chunk`` points, the last chunk padded by repeating its
+  last point, so Dr.Jit compiles its tensor kernels once.
+- The model learns the PNGs' values, i.e. sRGB-encoded colour, so :func:`colour_function`
+  decodes it to linear (the mesh module encodes it again for the PLY).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf import backend
+from mi_nerf.data import cameras, splits, files
+from mi_nerf.rendering import images, sampling
+from mi_nerf.geometry import mesh
+from mi_nerf.fields.encoding import normalize_to_box
+from mi_nerf.data.rays import RayTable
+
+THRESHOLD_RAYS = 4096  # training rays marched for the automatic threshold
+THRESHOLD_SAMPLES = 256  # samples per marched ray
+
+
+def _evaluate_in_chunks(function, inputs: list[np.ndarray], chunk: int) -> np.ndarray:
+    """``function(*tensors)`` over (N, C) numpy ``inputs`` as (C, chunk) TensorXf, ``chunk``
+    rows at a time; returns its (chunk,) or (K, chunk) results as (N,) or (N, K) numpy."""
+    _, _, TensorXf, _ = backend.array_types()
+    count = len(inputs[0])
+    parts = []
+    for start in range(0, count, chunk):
+        rows = np.minimum(np.arange(start, start + chunk), count - 1)  # pad by repeating the last point
+        with dr.suspend_grad():
+            result = function(*(TensorXf(np.ascontiguousarray(values[rows].T, dtype=np.float32)) for values in inputs))
+            values = np.asarray(result.numpy())
+        parts.append(values[..., :min(chunk, count - start)])
+    return np.concatenate(parts, axis=-1).T if parts else np.zeros(0)
+
+
+def _final_field(model):
+    return model.fine if model.fine is not None else model.coarse
+
+
+def density_function(model, chunk: int = mesh.DEFAULT_CHUNK):
+    """points (N, 3) scene units -> density (N,) of the final field."""
+    field = _final_field(model)
+
+    def density(points):
+        return _evaluate_in_chunks(lambda p: field.density_at(normalize_to_box(p, model.box_min, model.box_max)),
+                                   [points], chunk)
+
+    return density
+
+
+def occupied_function(model, chunk: int = mesh.DEFAULT_CHUNK):
+    """points (N, 3) -> bool (N,): the occupancy grid's cell is occupied; None without a grid."""
+    if model.grid is None:
+        return None
+    return lambda points: _evaluate_in_chunks(model.grid.query, [points], chunk).astype(bool)
+
+
+def colour_function(model, chunk: int = mesh.DEFAULT_CHUNK):
+    """(points (N, 3), view directions (N, 3)) -> linear RGB (N, 3) of the final field."""
+    field = _final_field(model)
+
+    def colour(points, view_directions):
+        rgb = _evaluate_in_chunks(
+            lambda p, d: field.evaluate(normalize_to_box(p, model.box_min, model.box_max), d)[1],
+            [points, view_directions], chunk)
+        return files.linear_from_srgb(np.clip(rgb, 0.0, 1.0))
+
+    return colour
+
+
+def render_frame_function(model, intrinsics: cameras.Intrinsics, chunk: int):
+    """camera_to_world (4, 4) -> (rgb on white (H, W, 3), z-depth (H, W), opacity (H, W)),
+    through :func:`mi_nerf.rendering.images.render_view` on a one-view ray table."""
+    blank = np.zeros((1, intrinsics.height, intrinsics.width, 4), dtype=np.float32)
+
+    def render_frame(camera_to_world):
+        view = splits.Split("path", blank, np.asarray(camera_to_world)[None], intrinsics, ["path"])
+        image = images.render_view(model, RayTable(view), 0, intrinsics, chunk)
+        return image.colour, image.z_depth, image.opacity
+
+    return render_frame
+
+
+def training_half_transmittance_points(model, dataset: str | Path, density, rays: int = THRESHOLD_RAYS,
+                                       samples: int = THRESHOLD_SAMPLES, seed: int = 0) -> np.ndarray:
+    """Points (M, 3) where ``rays`` random foreground training rays (alpha > 0.5) reach
+    transmittance 1/2, marching ``density`` with ``samples`` intervals over each ray's part
+    in the scene box (:func:`mi_nerf.geometry.mesh.half_transmittance_points`), for
+    :func:`mi_nerf.geometry.mesh.auto_threshold`."""
+    table = RayTable(splits.load_split(dataset, "train", with_depth=False))
+    foreground = np.flatnonzero(table.alpha > 0.5)
+    chosen = np.sort(np.random.default_rng(seed).choice(foreground, min(rays, len(foreground)), replace=False))
+    batch = table.gather(chosen.astype(np.uint32))
+    t_start, t_end, _ = sampling.clip_to_box(batch.origins, batch.directions, model.box_min, model.box_max,
+                                             model.near, model.far)
+    origins, directions, _ = table.rays(chosen)
+    return mesh.half_transmittance_points(density, origins, directions, t_start.numpy(), t_end.numpy(), samples)
+
+
+def model_mesh(model, dataset: str | Path, resolution: int, threshold: float | str = "auto",
+               chunk: int = mesh.DEFAULT_CHUNK) -> tuple[mesh.Extraction, float]:
+    """The coloured mesh of a trained model (what ``mi-nerf mesh`` writes) and its density
+    threshold: ``threshold`` as given, or 'auto' (:func:`mi_nerf.geometry.mesh.auto_threshold` at the
+    training rays' transmittance-1/2 points)."""
+    density = density_function(model, chunk)
+    if threshold == "auto":
+        threshold = mesh.auto_threshold(density, training_half_transmittance_points(model, dataset, density))
+    result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, resolution,
+                               occupied_function(model, chunk), chunk)
+    result.mesh.colours = mesh.vertex_colours(colour_function(model, chunk), result.mesh.vertices,
+                                              result.mesh.normals, chunk)
+    return result, float(threshold)

@@ -1,0 +1,87 @@
+"""The depth table: built-in scenes trained with presets, scored on their test views with
+both depth estimators (``scripts/depth_table.py`` is the command line).
+
+For every scene a dataset ``DATA_ROOT/<scene><res>`` is generated when missing (``views``
+train/val/test, ``spp`` samples per pixel); every (scene, preset) trains in
+``OUT/<label>/<scene>-<preset>`` (resumed or skipped when finished) and is scored on all its
+test views with the expected and the median depth (``test-expected/``, ``test-median/``).
+A row holds PSNR, SSIM, depth AbsRel, delta < 1.01, opacity in and outside the ground-truth
+mask, and the training seconds the run logged. Runs trained elsewhere (an earlier version
+of mi_nerf: old run folders load) are scored the same way with ``existing``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mi_nerf.training import checkpoint, loop
+from mi_nerf.data import splits, files, generate
+from mi_nerf.rendering import images
+from mi_nerf.evaluation import scoring
+from mi_nerf import memory
+from mi_nerf import config as configuration
+
+COLUMNS = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "abs_rel", "{:.2%}"),
+           ("δ<1.01", "delta_1.01", "{:.1%}"), ("A in mask", "opacity_in_mask", "{:.3f}"),
+           ("A outside", "opacity_outside", "{:.3f}"))
+
+
+def score(run: Path, dataset: Path, depth: str, progress: bool = False) -> dict:
+    """The mean test metrics of a trained run with one depth estimator (``run/test-<depth>``),
+    rendered once and read back afterwards."""
+    out = run / f"test-{depth}"
+    if not (out / "metrics.json").exists():
+        model, config, _ = checkpoint.load_trained_model(run)
+        scoring.score_split(model, splits.load_split(dataset, "test"), out, memory.render_chunk(config), progress,
+                             depth)
+    return files.read_json(out / "metrics.json")["mean"]
+
+
+def training_seconds(run: Path) -> float | None:
+    """The training time the run logged last (validation excluded)."""
+    logged = [record["seconds"] for record in loop.read_metrics(run) if "seconds" in record]
+    return logged[-1] if logged else None
+
+
+def row(scene: str, preset: str, run: Path, dataset: Path) -> dict:
+    """One table row: both estimators' metrics and the training seconds."""
+    return {"scene": scene, "preset": preset, "run": str(run), "seconds": training_seconds(run),
+            **{depth: score(run, dataset, depth) for depth in images.DEPTH_ESTIMATORS}}
+
+
+def train_run(dataset: Path, run: Path, preset: str, overrides: list[str]) -> None:
+    """Train (or finish) ``run`` with ``preset`` and ``overrides``."""
+    finished = (run / checkpoint.CHECKPOINT).exists()
+    if finished:
+        stored, _ = checkpoint.open_run(run)
+        if loop.read_metrics(run) and loop.read_metrics(run)[-1].get("step") == stored.optimisation.iterations:
+            return
+    config = configuration.resolve(preset, None, overrides)
+    loop.train_in_folder(dataset, run, config, resume_run=finished, progress=False)
+
+
+def markdown(rows: list[dict], depth: str) -> str:
+    """The table of ``rows`` with the metrics of estimator ``depth``."""
+    header = "| scene | preset | " + " | ".join(label for label, _, _ in COLUMNS) + " | training s |"
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for entry in rows:
+        metrics = entry[depth]
+        cells = [template.format(metrics[key]) if metrics.get(key) is not None else "-" for _, key, template in COLUMNS]
+        seconds = "-" if entry["seconds"] is None else f"{entry['seconds']:.0f}"
+        lines.append(f"| {entry['scene']} | {entry['preset']} | " + " | ".join(cells) + f" | {seconds} |")
+    return "\n".join(lines)
+
+
+def run(scenes: list[str], presets: list[str], out: Path, data_root: Path, resolution: int, views, spp: int,
+        overrides: list[str] = (), existing: Path | None = None, log=print) -> list[dict]:
+    """Train (unless ``existing``) and score every (scene, preset); returns the rows in order."""
+    rows = []
+    for preset in presets:
+        for scene in scenes:
+            dataset = generate.ensure(scene, resolution, data_root, views, spp)
+            folder = (existing if existing is not None else out) / f"{scene}-{preset}"
+            if existing is None:
+                train_run(dataset, folder, preset, list(overrides))
+            rows.append(row(scene, preset, folder, dataset))
+            log(rows[-1])
+    return rows

@@ -1,0 +1,191 @@
+"""Run folders and checkpoints: save, load, initialise from another run, open a run.
+
+A run folder holds ``config.json`` (the resolved configuration and the dataset path),
+``metrics.jsonl`` (mi_nerf.training.loop) and ``checkpoint.npz``:
+
+- ``parameter/<name>``: every parameter of the model ('coarse.trunk.0.weight', ...);
+- ``adam_count/<name>``, ``adam_first/<name>``, ``adam_second/<name>``: Adam's state;
+- ``grid_density``: the occupancy grid's cell densities (when the model has a grid);
+- ``step``, ``trained_seconds``, ``config`` (JSON).
+
+Every randomness of a run derives from (seed, step) (mi_nerf.training.randomness), so the step is
+all a resumed run needs to draw what an uninterrupted one would. Checkpoints are written
+atomically and never with non-finite parameters.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf import backend
+from mi_nerf.data import files
+from mi_nerf import config as configuration
+from mi_nerf.config import TrainConfig
+from mi_nerf.data.splits import scene_bounds
+from mi_nerf.errors import UserError
+from mi_nerf.model import NeRFModel
+
+CHECKPOINT = "checkpoint.npz"
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+
+
+def new_optimizer(model: NeRFModel, learning_rate: float) -> dr.opt.Adam:
+    """A fresh Adam that owns every parameter of ``model``."""
+    optimizer = dr.opt.Adam(lr=learning_rate)
+    optimizer.update(model.parameters())
+    return optimizer
+
+
+# --- Adam's state: the one place that knows drjit.opt's internals --------------------------
+# Dr.Jit 1.5 keeps, per parameter, ``optimizer.state[name] = (value, promoted, lr, extra)``
+# with Adam's ``extra = (t, m_t, v_t, cache)``: the step count (UInt32), the first and second
+# moments (flat Float) and a cache that is rebuilt on demand (None is valid). A Dr.Jit upgrade
+# that changes this layout only needs these two functions changed.
+
+
+def adam_state(optimizer: dr.opt.Adam) -> dict[str, np.ndarray]:
+    """Adam's step counts and moments as numpy arrays, keyed ``adam_{count,first,second}/name``."""
+    arrays = {}
+    for name, (_, _, _, (count, first, second, _)) in optimizer.state.items():
+        arrays[f"adam_first/{name}"] = first.numpy()
+        arrays[f"adam_second/{name}"] = second.numpy()
+        arrays[f"adam_count/{name}"] = np.array(count.numpy(), dtype=np.uint32)
+    return arrays
+
+
+def restore_adam_state(optimizer: dr.opt.Adam, arrays: dict[str, np.ndarray]) -> None:
+    """Put the moments written by :func:`adam_state` back into ``optimizer``."""
+    Float, UInt32, _, _ = backend.array_types()
+    for name, (value, promoted, rate, _) in list(optimizer.state.items()):
+        moments = (UInt32(arrays[f"adam_count/{name}"]), Float(arrays[f"adam_first/{name}"]),
+                   Float(arrays[f"adam_second/{name}"]), None)
+        optimizer.state[name] = (value, promoted, rate, moments)
+
+
+# --- checkpoint files -----------------------------------------------------------------------
+
+
+def save(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam, step: int, trained_seconds: float,
+         config: TrainConfig) -> None:
+    """Write parameters, Adam state, grid, step and training time atomically.
+
+    Refuses (UserError) to write non-finite parameters or moments: a NaN gradient can leave
+    the parameters NaN while the logged loss still looked finite.
+    """
+    path = Path(path)
+    model.load_parameters(optimizer)  # the fields may still hold the pre-step values
+    arrays = {f"parameter/{name}": value for name, value in model.to_numpy().items()}
+    arrays.update(adam_state(optimizer))
+    if model.grid is not None:
+        arrays["grid_density"] = model.grid.state()
+    arrays["step"] = np.array(step)
+    arrays["trained_seconds"] = np.array(trained_seconds)
+    arrays["config"] = np.array(json.dumps(configuration.as_dict(config)))
+    broken = [key for key, value in arrays.items()
+              if key.startswith(("parameter/", "adam_")) and not np.all(np.isfinite(value))]
+    if broken:
+        raise UserError(f"training diverged: {broken[0]} is not finite at step {step}; the last good "
+                        f"checkpoint ({path}) is kept. Try a lower optimisation.learning_rate.")
+    with files.atomic_path(path) as temporary:
+        with open(temporary, "wb") as handle:
+            np.savez(handle, **arrays)
+
+
+def read(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of a checkpoint file, or a one-line UserError when it cannot be read."""
+    try:
+        with np.load(path) as stored:
+            return {key: stored[key] for key in stored.files}
+    except Exception as error:  # truncated or corrupt: EOFError, BadZipFile, ValueError, OSError, ...
+        raise UserError(f"{path}: cannot read checkpoint ({files.first_line(error)})") from None
+
+
+def parameters_of(arrays: dict, model: NeRFModel, path: str | Path) -> dict[str, np.ndarray]:
+    """The model's parameters from checkpoint ``arrays``, checking the names and shapes."""
+    parameters = {key.split("/", 1)[1]: value for key, value in arrays.items() if key.startswith("parameter/")}
+    expected = {name: tuple(value.shape) for name, value in model.parameters().items()}
+    if {name: tuple(value.shape) for name, value in parameters.items()} != expected:
+        raise UserError(f"{path}: checkpoint parameters do not match this configuration")
+    return parameters
+
+
+def load_into(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam) -> tuple[int, float]:
+    """Restore what :func:`save` wrote into ``model`` and ``optimizer`` (registered on it);
+    returns (step, trained seconds)."""
+    arrays = read(path)
+    parameters = parameters_of(arrays, model, path)
+    needed = ["step"] + [f"adam_{kind}/{name}" for name in parameters for kind in ("count", "first", "second")]
+    missing = [key for key in needed if key not in arrays]
+    if missing:
+        raise UserError(f"{path}: checkpoint is incomplete (no {missing[0]!r})")
+    model.from_numpy(parameters)
+    optimizer.update(model.parameters())
+    restore_adam_state(optimizer, arrays)
+    _restore_grid(model, arrays)
+    return int(arrays["step"]), float(arrays.get("trained_seconds", 0.0))
+
+
+def initialise_from(path: str | Path, model: NeRFModel) -> None:
+    """Take another run's parameters (not its optimizer state, step or grid).
+
+    A SingleNeRF checkpoint loaded into a DoubleNeRF is copied into both the coarse and the
+    fine field (the reference pipeline's third stage).
+    """
+    arrays = read(path)
+    if model.fine is not None and not any(key.startswith("parameter/fine.") for key in arrays):
+        arrays.update({key.replace("parameter/coarse.", "parameter/fine.", 1): value
+                       for key, value in list(arrays.items()) if key.startswith("parameter/coarse.")})
+    model.from_numpy(parameters_of(arrays, model, path))
+
+
+def _restore_grid(model: NeRFModel, arrays: dict) -> None:
+    if model.grid is not None and "grid_density" in arrays:
+        model.grid.load_state(arrays["grid_density"])
+
+
+# --- run folders ----------------------------------------------------------------------------
+
+
+def open_run(run: str | Path) -> tuple[TrainConfig, Path]:
+    """(config, dataset path) of an existing run folder, with clear errors. Reads the nested
+    config.json and the flat one of runs written before the config was nested."""
+    run = Path(run)
+    stored = files.read_json(run / CONFIG) if (run / CONFIG).exists() else None
+    if stored is None or not (run / CHECKPOINT).exists():
+        raise UserError(f"{run}: not a training run (needs {CONFIG} and {CHECKPOINT}); train one with mi-nerf train")
+    dataset = stored.pop("dataset", None)
+    stored.pop("downscale", None)
+    if not isinstance(dataset, str):
+        raise UserError(f"{run / CONFIG}: no 'dataset' path; is this a run folder written by mi-nerf train?")
+    return configuration.from_dict(stored, str(run / CONFIG)), Path(dataset)
+
+
+def trained_downscale(run: str | Path) -> int:
+    """The downscale factor the run's images were trained at (1 for runs that do not say)."""
+    value = files.read_json(Path(run) / CONFIG).get("downscale", 1)
+    if not isinstance(value, int) or value < 1:
+        raise UserError(f"{Path(run) / CONFIG}: downscale must be a positive integer, got {value!r}")
+    return value
+
+
+def write_config(run: Path, config: TrainConfig, dataset: Path, downscale: int = 1) -> None:
+    """Write the run's config.json: the dataset path and the downscale factor its images were
+    trained at, then the nested config."""
+    files.write_json(run / CONFIG, {"dataset": str(Path(dataset).resolve()), "downscale": downscale,
+                                    **configuration.as_dict(config)})
+
+
+def load_trained_model(run: str | Path) -> tuple[NeRFModel, TrainConfig, Path]:
+    """The trained model of a run folder (for rendering and evaluation)."""
+    config, dataset = open_run(run)
+    model = NeRFModel(config, scene_bounds(dataset))  # reads the train images only without dataset.json
+    path = Path(run) / CHECKPOINT
+    arrays = read(path)
+    model.from_numpy(parameters_of(arrays, model, path))
+    _restore_grid(model, arrays)
+    return model, config, dataset

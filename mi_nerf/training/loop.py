@@ -1,0 +1,419 @@
+"""Training: a pure step, and a loop with hooks.
+
+- :func:`train_step` is one optimisation step on one batch of rays: the model renders the
+  batch, names its loss terms (:meth:`~mi_nerf.model.NeRFModel.get_loss_dict`), the step
+  weighs and sums them (:func:`~mi_nerf.model.loss_weights`), back-propagates and takes one
+  Adam step. A batch too large for the memory budget is split into micro-batches whose
+  gradients add up to the whole batch's (mi_nerf.memory); their random numbers are the
+  whole batch's too (:class:`~mi_nerf.training.randomness.SlicedGenerator`), so the split step is the
+  same step up to float rounding.
+- :func:`fit` repeats it: it draws each step's pixels and random numbers from (seed, step)
+  (mi_nerf.training.randomness), sets the scheduled learning rate, refreshes the occupancy grid, and
+  calls its hooks after every step: logging to ``metrics.jsonl``, validation, checkpoints,
+  time budgets and evaluations (mi_nerf.studies.sweep) are all hooks.
+- :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
+  its standard hooks, fresh, resumed or initialised from another run.
+
+``metrics.jsonl`` holds one JSON object a line: ``{"step", "loss", "psnr", "lr",
+"samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps (``seconds``:
+training time so far, validation and checkpoint writes excluded, carried across a resume;
+``terms``: each named loss term) and ``{"step", "val_psnr"}`` at each validation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Protocol, Sequence
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf.training import checkpoint, randomness, sizing
+from mi_nerf.data import splits, files
+from mi_nerf import memory
+from mi_nerf.evaluation import metrics
+from mi_nerf import config as configuration
+from mi_nerf.config import TrainConfig, learning_rate_at
+from mi_nerf.errors import UserError
+from mi_nerf.model import NeRFModel, loss_weights
+from mi_nerf.data.rays import RayBatch, RayTable
+
+
+@dataclasses.dataclass
+class StepStats:
+    """What one step measured (Floats are detached and unevaluated until read)."""
+
+    loss: object
+    """Float (1): the weighted sum of the loss terms."""
+    terms: dict
+    """Name -> Float (1): each unweighted loss term, averaged over the whole batch."""
+    samples: tuple[int, int]
+    """Samples the coarse and the fine field were evaluated at."""
+    micro_batches: int
+    """Slices the batch was rendered and back-propagated in."""
+    rays: int
+    """Rays in the batch."""
+
+    @property
+    def samples_per_ray(self) -> float:
+        """Evaluated samples per ray (both fields)."""
+        return sum(self.samples) / self.rays
+
+
+def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config: TrainConfig, rng,
+               micro_batch_rays: int | None = None, progress: float = 0.0) -> StepStats:
+    """One optimisation step on ``batch``; returns its :class:`StepStats`.
+
+    loss = sum over terms of weight * term, each term a mean over the batch's rays, with the
+    weights of :func:`mi_nerf.model.loss_weights` at ``progress`` (step / iterations). With
+    ``micro_batch_rays`` smaller than the batch, the batch is rendered and back-propagated in
+    consecutive slices of that many rays, each slice's loss scaled by its share of the rays,
+    so the summed gradient is the whole batch's. ``rng``: the step's ``drjit.rng`` generator.
+    The learning rate is the optimizer's (set by the caller).
+    """
+    rays = len(batch)
+    size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
+    parts = [(start, min(size, rays - start)) for start in range(0, rays, size)]
+    weights = loss_weights(config.loss, progress)
+    shared = randomness.SlicedGenerator(rng, rays) if len(parts) > 1 and rng is not None else None
+    model.load_parameters(optimizer)
+    totals: dict = {}
+    samples = [0, 0]
+    for start, count in parts:
+        part = batch if len(parts) == 1 else batch.select(start, count)
+        part_rng = rng if shared is None else shared.view(start, count)
+        output = model(part, rng=part_rng)
+        terms = model.get_loss_dict(output, part)
+        share = count / rays
+        loss = sum(weights[name] * value for name, value in terms.items()) * share
+        # A batch whose samples were all culled (empty space) has a loss without gradient.
+        dr.backward(loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+        for name, value in {"loss": loss, **{name: value * share for name, value in terms.items()}}.items():
+            totals[name] = dr.detach(value) if name not in totals else totals[name] + dr.detach(value)
+        samples[0] += output.coarse_samples
+        samples[1] += output.fine_samples
+        if len(parts) > 1:  # bound memory: finish this slice's gradients before the next one
+            dr.eval([value.grad for value in _parameter_values(optimizer)])
+    optimizer.step()
+    loss = totals.pop("loss")
+    return StepStats(loss, totals, (samples[0], samples[1]), len(parts), rays)
+
+
+def _parameter_values(optimizer: dr.opt.Adam) -> list:
+    return [state[0] for state in optimizer.state.values()]
+
+
+# --------------------------------------------------------------------------- data and runs
+
+
+@dataclasses.dataclass
+class TrainingData:
+    """What a run trains on: the train split's rays, the scene bounds and the val views."""
+
+    dataset: Path
+    split: splits.Split
+    """The train split (at the training resolution)."""
+    bounds: splits.SceneBounds
+    table: RayTable
+    validation: splits.Split | None = None
+    validation_table: RayTable | None = None
+
+
+def load_training_data(dataset: str | Path, validation_views: int = 0, downscale: int = 1) -> TrainingData:
+    """The train split of ``dataset`` as rays, and its first ``validation_views`` val views
+    (none when 0), at 1 / ``downscale`` of their resolution (mi_nerf.data.splits.downscale_split).
+    A dataset without a val split trains without validation, said once on stderr."""
+    dataset = Path(dataset)
+    split = splits.load_split(dataset, "train", with_depth=False, downscale=downscale)
+    training = TrainingData(dataset, split, splits.scene_bounds(dataset, split), RayTable(split))
+    if validation_views > 0:
+        try:
+            validation = splits.first_views(splits.load_split(dataset, "val", with_depth=False, downscale=downscale),
+                                          validation_views)
+        except UserError as error:
+            print(f"warning: no validation ({error})", file=sys.stderr)
+        else:
+            training.validation, training.validation_table = validation, RayTable(validation)
+    return training
+
+
+def sized_config(config: TrainConfig, training: TrainingData) -> TrainConfig:
+    """``config`` with the scene-sized values of mi_nerf.training.sizing when ``sampling.size_to_scene``."""
+    if not config.sampling.size_to_scene:
+        return config
+    split = training.split
+    sized = sizing.scene_sized_settings(training.bounds.box, split.camera_to_world, split.intrinsics, config.double)
+    field_changes = ({"finest_resolution": sized["hash_finest_resolution"], "table_size_log2": sized["hash_table_log2"]}
+                     if config.field.kind == "hash" else {"position_frequencies": sized["position_frequencies"]})
+    return configuration.replace(config, field=field_changes,
+                                 sampling={"samples_coarse": sized["samples_coarse"],
+                                           "samples_fine": sized["samples_fine"]})
+
+
+@dataclasses.dataclass
+class TrainingRun:
+    """The state of one training: model, optimizer, step, time, and the schedule in use."""
+
+    config: TrainConfig
+    training: TrainingData
+    model: NeRFModel
+    optimizer: dr.opt.Adam
+    plan: memory.Plan
+    step: int = 0
+    trained_seconds: float = 0.0
+    """Time spent in steps (grid refreshes included; hooks excluded), over every fit of the run."""
+    learning_rate: Callable[[int], float] | None = None
+    """Step -> learning rate; the config's schedule unless a hook replaced it."""
+    total_steps: int | None = None
+    """The steps the run expects to take in all (the loss weights' schedules run over them);
+    optimisation.iterations unless a hook re-estimated it (time budgets)."""
+    last: StepStats | None = None
+
+    def __post_init__(self):
+        if self.learning_rate is None:
+            self.learning_rate = lambda step: learning_rate_at(self.config.optimisation, step)
+        if self.total_steps is None:
+            self.total_steps = self.config.optimisation.iterations
+
+    def sync_model(self) -> NeRFModel:
+        """The model holding the optimizer's current parameters (for rendering)."""
+        self.model.load_parameters(self.optimizer)
+        return self.model
+
+
+def start(training: TrainingData, config: TrainConfig, initialise: str | Path | None = None) -> TrainingRun:
+    """A new run on ``training`` at step 0, optionally from another run's parameters."""
+    config = sized_config(config, training)
+    plan = memory.plan(config, training)
+    model = NeRFModel(config, training.bounds)
+    if initialise is not None:
+        checkpoint.initialise_from(initialise, model)
+    return TrainingRun(config, training, model, checkpoint.new_optimizer(model, config.optimisation.learning_rate),
+                       plan)
+
+
+def resume(run: TrainingRun, path: str | Path) -> TrainingRun:
+    """Continue ``run`` from the checkpoint at ``path``."""
+    run.step, run.trained_seconds = checkpoint.load_into(path, run.model, run.optimizer)
+    return run
+
+
+def random_backgrounds(config: TrainConfig, training: TrainingData) -> bool:
+    """Whether a run composites its targets on random backgrounds: ``loss.random_background``
+    and training images with an alpha channel."""
+    return config.loss.random_background and training.split.has_alpha
+
+
+def draw_batch(run: TrainingRun, step: int) -> RayBatch:
+    """The rays step ``step`` trains on, and their random backgrounds when the run uses them
+    (both from mi_nerf.training.randomness.pixels)."""
+    sampling_config = run.config.sampling
+    table = run.training.table
+    generator = randomness.pixels(run.config.seed, step)
+    batch = table.gather(table.draw(sampling_config.rays_per_step, generator, sampling_config.foreground_weight))
+    if random_backgrounds(run.config, run.training):
+        batch = batch.with_background(generator.random((sampling_config.rays_per_step, 3)))
+    return batch
+
+
+def update_grid(run: TrainingRun) -> None:
+    """Refresh the occupancy grid every grid_update_every steps after the warm-up (jitter
+    from mi_nerf.training.randomness.grid, so a resumed run refreshes identically)."""
+    sampling_config, grid = run.config.sampling, run.model.grid
+    if grid is None or run.step < sampling_config.grid_warmup or run.step % sampling_config.grid_update_every:
+        return
+    grid.update(run.sync_model().density, randomness.grid(run.config.seed, run.step))
+
+
+class Hook(Protocol):
+    """Called by :func:`fit` after every step, outside the timed part. A hook may also have
+    a ``close()`` method, which :func:`fit` calls when it returns or fails."""
+
+    def after_step(self, run: TrainingRun) -> None:
+        """``run.step`` is the number of steps taken; ``run.last`` the last step's stats."""
+
+
+def until_iterations(run: TrainingRun) -> bool:
+    """The default stopping rule of :func:`fit`: the config's iterations are done."""
+    return run.step >= run.config.optimisation.iterations
+
+
+def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingRun], bool] = until_iterations
+        ) -> TrainingRun:
+    """Train until ``until(run)``; after every step call each hook's ``after_step(run)``."""
+    try:
+        while not until(run):
+            started = time.perf_counter()
+            batch = draw_batch(run, run.step)
+            run.optimizer.set_learning_rate(run.learning_rate(run.step))
+            run.last = train_step(run.model, run.optimizer, batch, run.config,
+                                  randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
+                                  min(1.0, run.step / run.total_steps))
+            run.step += 1
+            update_grid(run)
+            dr.sync_thread()  # LLVM kernels run asynchronously: the time must include them
+            run.trained_seconds += time.perf_counter() - started
+            for hook in hooks:
+                hook.after_step(run)
+    finally:
+        for hook in hooks:
+            if hasattr(hook, "close"):
+                hook.close()
+    return run
+
+
+# --------------------------------------------------------------------------- the standard hooks
+
+
+class MetricsLog:
+    """Appends a record to ``metrics.jsonl`` every ``log_every`` steps and at the last one;
+    stops the run with a UserError when the loss is not finite."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.last: dict = {}
+
+    def after_step(self, run: TrainingRun) -> None:
+        every, last_step = run.config.logging.log_every, run.config.optimisation.iterations
+        if run.step % every and run.step != last_step:
+            return
+        stats = run.last
+        loss = float(stats.loss.array[0])
+        if not math.isfinite(loss):
+            raise UserError(f"training diverged: the loss is {loss} at step {run.step}; the last good checkpoint "
+                            f"({self.path.parent / checkpoint.CHECKPOINT}) is kept. "
+                            "Try a lower optimisation.learning_rate.")
+        terms = {name: float(value.array[0]) for name, value in stats.terms.items()}
+        self.last = {"step": run.step, "loss": loss, "psnr": metrics.psnr_from_mse(terms["colour"]),
+                     "lr": run.learning_rate(run.step - 1), "samples_per_ray": stats.samples_per_ray,
+                     "seconds": run.trained_seconds, "terms": terms}
+        append_metrics(self.path, self.last)
+
+
+class Validation:
+    """Mean PSNR on the kept val views every ``validate_every`` steps, appended to the log."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.last: dict = {}
+
+    def after_step(self, run: TrainingRun) -> None:
+        every, training = run.config.logging.validate_every, run.training
+        if training.validation is None or every == 0 or run.step % every:
+            return
+        self.last = {"step": run.step, "val_psnr": validation_psnr(run)}
+        append_metrics(self.path, self.last)
+
+
+class Checkpoints:
+    """Writes the checkpoint every ``checkpoint_every`` steps and at the last step."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def after_step(self, run: TrainingRun) -> None:
+        if run.step % run.config.logging.checkpoint_every and run.step != run.config.optimisation.iterations:
+            return
+        checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+
+
+class ProgressBar:
+    """A tqdm bar over the run's iterations, showing the last loss, PSNR and val PSNR."""
+
+    def __init__(self, run: TrainingRun, log: MetricsLog, validation: Validation):
+        from tqdm import tqdm
+
+        self.log, self.validation = log, validation
+        self.bar = tqdm(total=run.config.optimisation.iterations, initial=run.step, desc="train", unit="step",
+                        dynamic_ncols=True)
+
+    def after_step(self, run: TrainingRun) -> None:
+        self.bar.update()
+        if self.log.last.get("step") == run.step or self.validation.last.get("step") == run.step:
+            shown = {"loss": f"{self.log.last.get('loss', math.nan):.4f}",
+                     "psnr": f"{self.log.last.get('psnr', math.nan):.2f}"}
+            if self.validation.last:
+                shown["val_psnr"] = f"{self.validation.last['val_psnr']:.2f}"
+            self.bar.set_postfix(shown)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def validation_psnr(run: TrainingRun) -> float:
+    """Mean PSNR of the model on the kept val views (images composited on white)."""
+    from mi_nerf.rendering.images import render_view
+
+    model, training = run.sync_model(), run.training
+    table, split = training.validation_table, training.validation
+    values = [metrics.psnr(render_view(model, table, index, split.intrinsics, run.plan.render_chunk).colour,
+                           table.target_image(index, split.intrinsics)) for index in range(len(split))]
+    return float(np.mean(values))
+
+
+def append_metrics(path: Path, record: dict) -> None:
+    """Append one strict-JSON line to a metrics.jsonl file and flush it."""
+    with open(path, "a") as handle:
+        handle.write(json.dumps(files.json_ready(record), allow_nan=False) + "\n")
+
+
+def read_metrics(run: str | Path) -> list[dict]:
+    """The records of a run's metrics.jsonl, in order; a line cut short by an interruption
+    is skipped."""
+    records = []
+    for line in (Path(run) / checkpoint.METRICS).read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def _truncate_metrics(folder: Path, step: int) -> None:
+    """Drop metrics.jsonl lines logged after the checkpoint (an interrupted run's tail), so
+    the resumed run's lines follow on without duplicates."""
+    if (folder / checkpoint.METRICS).exists():
+        kept = [record for record in read_metrics(folder) if record.get("step", 0) <= step]
+        files.write_text(folder / checkpoint.METRICS, "".join(json.dumps(record) + "\n" for record in kept))
+
+
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Temporaries of a writer that was killed mid-write (mi_nerf.data.files.atomic_path)."""
+    for name in (checkpoint.CHECKPOINT, checkpoint.CONFIG, checkpoint.METRICS):
+        for stale in folder.glob(f".{name}.*.tmp{Path(name).suffix}"):
+            stale.unlink(missing_ok=True)
+
+
+def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
+                    initialise: str | Path | None = None, progress: bool = True,
+                    announce: Callable[[str], None] | None = None, downscale: int = 1) -> tuple[TrainingRun, dict]:
+    """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
+    (metrics log, validation, checkpoints): a new run, the folder's own run resumed
+    (``resume_run``), or a new run from another run's parameters (``initialise``), on the
+    dataset's images at 1 / ``downscale`` of their resolution. ``announce`` receives the
+    one-line memory estimate. Returns the run and its last log record."""
+    folder = Path(folder)
+    training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,
+                                  downscale)
+    run = start(training, config, initialise)
+    if resume_run:
+        resume(run, folder / checkpoint.CHECKPOINT)
+    if announce is not None:
+        announce(run.plan.describe())
+    files.make_output_folder(folder)
+    _remove_stale_temporaries(folder)
+    if resume_run:
+        _truncate_metrics(folder, run.step)
+    checkpoint.write_config(folder, run.config, training.dataset, downscale)
+    log = MetricsLog(folder / checkpoint.METRICS)
+    validation = Validation(folder / checkpoint.METRICS)
+    hooks = [log, validation, Checkpoints(folder / checkpoint.CHECKPOINT)]
+    if progress:
+        hooks.append(ProgressBar(run, log, validation))
+    fit(run, hooks)
+    return run, log.last
