@@ -158,14 +158,14 @@ def _run_inspect(arguments) -> None:
 
 
 def _add_train(commands, parent) -> None:
-    from mi_nerf.config import DEFAULT_PRESET, PRESET_DESCRIPTIONS
+    from mi_nerf.config.presets import DEFAULT_PRESET, PRESETS
 
-    presets = "\n".join(f"  {name:<12} {text}" for name, text in PRESET_DESCRIPTIONS.items())
+    presets = "\n".join(f"  {name:<12} {preset.description}" for name, preset in PRESETS.items())
     command = commands.add_parser("train", parents=[parent], help="train a NeRF on a dataset",
                                   formatter_class=argparse.RawDescriptionHelpFormatter,
                                   description=f"Train a NeRF on a dataset folder.\n\npresets:\n{presets}\n\n"
                                               "Config keys are group.key (field, sampling, optimisation, loss, "
-                                              "logging) or seed, deterministic, chunk; see mi_nerf/config.py.")
+                                              "logging) or seed, deterministic, chunk; see mi_nerf/config/__init__.py.")
     command.add_argument("data", help="dataset folder")
     command.add_argument("--out", required=True, help="run folder (config, metrics.jsonl, checkpoint)")
     command.add_argument("--preset", help=f"named configuration (default: {DEFAULT_PRESET})")
@@ -186,6 +186,7 @@ def _run_train(arguments) -> None:
 
     from mi_nerf.training import checkpoint, loop
     from mi_nerf import config as configuration
+    from mi_nerf.config import presets
 
     out = Path(arguments.out)
     overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
@@ -199,7 +200,7 @@ def _run_train(arguments) -> None:
     else:
         if (out / checkpoint.CHECKPOINT).exists():
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
-        config = configuration.resolve(arguments.preset or configuration.DEFAULT_PRESET, arguments.config, overrides)
+        config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
                                       downscale=downscale)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "

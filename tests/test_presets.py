@@ -10,13 +10,14 @@ import pytest
 
 from mi_nerf.training import checkpoint
 from mi_nerf import cli, config
+from mi_nerf.config import presets
 from mi_nerf.data import splits
 from mi_nerf.data.rays import RayTable
 
 import drjit as dr  # noqa: E402  (mi_nerf.backend chose libLLVM in conftest)
 
 
-@pytest.mark.parametrize("preset", sorted(config.PRESETS))
+@pytest.mark.parametrize("preset", sorted(presets.PRESETS))
 def test_preset_trains_two_steps_and_reloads(sphere_dataset, tmp_path, preset):
     run = tmp_path / preset
     rays = min(16, config.resolve(preset).sampling.rays_per_step)
@@ -41,12 +42,12 @@ def test_the_default_preset_is_the_fast_one(sphere_dataset, tmp_path):
     assert cli.main(["train", str(sphere_dataset), "--out", str(run), "--iters", "1",
                      "--set", "logging.validate_every=0"]) == 0
     stored, _ = checkpoint.open_run(run)
-    assert stored.field.kind == "hash" and config.DEFAULT_PRESET == "fast"
+    assert stored.field.kind == "hash" and presets.DEFAULT_PRESET == "fast"
 
 
 def test_help_names_every_preset_with_a_line(capsys):
     with pytest.raises(SystemExit):
         cli.main(["train", "--help"])
     text = capsys.readouterr().out
-    for name, description in config.PRESET_DESCRIPTIONS.items():
-        assert f"  {name:<12} {description}" in text
+    for name, preset in presets.PRESETS.items():
+        assert f"  {name:<12} {preset.description}" in text

@@ -14,9 +14,9 @@ Precedence, lowest first: the dataclass defaults, the preset, the ``--config`` T
 before the field's other keys. Unknown keys, keys that do not apply to the chosen field and
 values of the wrong type are errors that name the key.
 
-Run folders written before the config was nested (a flat ``config.json`` with ``depth``,
-``gamma``, ``step_size``, ``hash_*``, ``field = 'nerf' | 'hash'``) still load:
-:func:`from_dict` maps the old names (:data:`LEGACY_NAMES`).
+The presets live in mi_nerf.config.presets. Run folders written before the config was
+nested (a flat ``config.json`` with ``depth``, ``gamma``, ``step_size``, ``hash_*``, ``field
+= 'nerf' | 'hash'``) still load: :func:`from_dict` maps the old names (mi_nerf.config.legacy).
 
 This module imports no Dr.Jit: the CLI reads it before choosing a backend.
 """
@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from mi_nerf.config import legacy, presets
 from mi_nerf.errors import UserError
 
 
@@ -306,65 +307,6 @@ GROUPS: dict[str, type] = {"sampling": SamplingConfig, "optimisation": Optimisat
                            "logging": LoggingConfig}
 TOP_LEVEL = ("seed", "deterministic", "chunk")
 
-PRESETS: dict[str, dict] = {
-    "seed-single": {"sampling": dict(rays_per_step=4096, samples_coarse=256, samples_fine=0),
-                    "optimisation": dict(iterations=10000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
-                                         decay_steps=1000)},
-    "seed-double": {"sampling": dict(rays_per_step=4096, samples_coarse=96, samples_fine=128),
-                    "optimisation": dict(iterations=50000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
-                                         decay_steps=1000)},
-    "cpu": {"field": dict(kind="mlp", mlp_depth=4, width=128, skip_layer=2, direction_width=64,
-                          position_frequencies=8, direction_frequencies=4, density_activation="softplus"),
-            "sampling": dict(rays_per_step=512, samples_coarse=32, samples_fine=64),
-            "optimisation": dict(iterations=900, learning_rate=2e-3, schedule="exponential", lr_decay=0.1,
-                                 decay_steps=900),
-            "loss": dict(distortion_weight=0.1, distortion_decay=0.3),
-            "logging": dict(validate_every=300, validation_views=1, checkpoint_every=300)},
-    "fast": {"field": dict(kind="hash", hidden_width=64, colour_width=64, direction_frequencies=4),
-             "sampling": dict(rays_per_step=1024, samples_coarse=128, samples_fine=0, grid_resolution=64,
-                              grid_warmup=100, grid_update_every=16),
-             "optimisation": dict(iterations=3000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
-                                  decay_steps=3000),
-             "loss": dict(distortion_weight=0.01),
-             "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)},
-    "tiny": {"field": dict(kind="mlp", mlp_depth=2, width=32, skip_layer=0, direction_width=16,
-                           position_frequencies=4, direction_frequencies=2),
-             "sampling": dict(rays_per_step=256, samples_coarse=16, samples_fine=0),
-             "optimisation": dict(iterations=60, learning_rate=5e-3, schedule="constant"),
-             "logging": dict(log_every=10, validate_every=30, validation_views=1, checkpoint_every=30),
-             "chunk": 1024},
-}
-DEFAULT_PRESET = "fast"
-PRESET_DESCRIPTIONS = {
-    "fast": "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
-            "random backgrounds and a distortion loss; about 3 minutes on 2 CPU cores, the best images and depth "
-            "per minute",
-    "cpu": "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
-           "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
-    "seed-single": "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",
-    "seed-double": "the reference DoubleNeRF: 8x256, (Nc, Nf) = (96, 128), 4096 rays, lr 5e-4, StepLR 0.9 / 1000 "
-                   "(a GPU)",
-    "tiny": "a seconds-long SingleNeRF for tests and smoke runs",
-}
-
-# Flat names of the configuration before it was nested -> (group, key); see from_dict.
-LEGACY_NAMES: dict[str, tuple[str, str]] = {
-    "depth": ("field", "mlp_depth"), "width": ("field", "width"), "skip_layer": ("field", "skip_layer"),
-    "direction_width": ("field", "direction_width"), "position_frequencies": ("field", "position_frequencies"),
-    "direction_frequencies": ("field", "direction_frequencies"),
-    "density_activation": ("field", "density_activation"),
-    "hash_levels": ("field", "levels"), "hash_table_log2": ("field", "table_size_log2"),
-    "hash_base_resolution": ("field", "base_resolution"), "hash_finest_resolution": ("field", "finest_resolution"),
-    "iterations": ("optimisation", "iterations"), "learning_rate": ("optimisation", "learning_rate"),
-    "schedule": ("optimisation", "schedule"), "gamma": ("optimisation", "lr_decay"),
-    "step_size": ("optimisation", "decay_steps"),
-    **{name: ("sampling", name) for name in ("rays_per_step", "samples_coarse", "samples_fine", "foreground_weight",
-                                            "grid_resolution", "grid_update_every", "grid_warmup", "grid_threshold",
-                                            "grid_decay", "termination_threshold", "size_to_scene")},
-    **{name: ("logging", name) for name in ("log_every", "validate_every", "validation_views", "checkpoint_every")},
-}
-_LEGACY_FIELD_KINDS = {"nerf": "mlp", "hash": "hash"}
-
 
 # --------------------------------------------------------------------------- keys and values
 
@@ -406,8 +348,8 @@ def _parse_text(key: str, expected: type, text: str, source: str):
 
 def _suggestion(name: str) -> str:
     """Where a bare or old key name lives now, as a hint for an error message."""
-    if name in LEGACY_NAMES:
-        group, key = LEGACY_NAMES[name]
+    if name in legacy.LEGACY_NAMES:
+        group, key = legacy.LEGACY_NAMES[name]
         return f"; did you mean {group}.{key}?"
     for group in ("field", *GROUPS):
         kinds = FIELD_KINDS.values() if group == "field" else [GROUPS[group]]
@@ -489,9 +431,9 @@ def resolve(preset: str | None = None, config_file: str | None = None, overrides
     strings, applied in that order on top of ``base`` (default: the dataclass defaults)."""
     values = as_dict(TrainConfig() if base is None else base)
     if preset is not None:
-        if preset not in PRESETS:
-            raise UserError(f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
-        _apply_table(values, PRESETS[preset], f"preset {preset}")
+        if preset not in presets.PRESETS:
+            raise UserError(f"unknown preset {preset!r}; choose one of: {', '.join(presets.PRESETS)}")
+        _apply_table(values, presets.PRESETS[preset].values, f"preset {preset}")
     if config_file is not None:
         path = Path(config_file)
         try:
@@ -522,29 +464,11 @@ def replace(config: TrainConfig, **groups) -> TrainConfig:
 
 def from_dict(stored: dict, source: str) -> TrainConfig:
     """The TrainConfig of a run's config.json: the nested form, or the flat form of runs
-    written before the config was nested (old names mapped by :data:`LEGACY_NAMES`;
-    keys that did not apply to the stored field are dropped, as they were ignored)."""
-    if not isinstance(stored.get("field"), str):
-        values = as_dict(TrainConfig())
-        _apply_table(values, stored, source)
-        return _build(values)
-    kind = _LEGACY_FIELD_KINDS.get(stored["field"])
-    if kind is None:
-        raise UserError(f"{source}: unknown field {stored['field']!r}")
-    nested: dict = {"field": {"kind": kind}}
-    for name, value in stored.items():
-        if name in TOP_LEVEL:
-            nested[name] = value
-        elif name in LEGACY_NAMES:
-            group, key = LEGACY_NAMES[name]
-            nested.setdefault(group, {})[key] = value
-    width = nested["field"].get("width")
-    nested["field"] = {key: value for key, value in nested["field"].items()
-                       if key in ("kind", *_keys(FIELD_KINDS[kind]))}
-    if kind == "hash" and width is not None:  # the old hash field used `width` for both of its MLP widths
-        nested["field"].update(hidden_width=width, colour_width=width)
+    written before the config was nested (mi_nerf.config.legacy)."""
+    if legacy.is_flat(stored):
+        stored = legacy.nested_form(stored, source, FIELD_KINDS, TOP_LEVEL)
     values = as_dict(TrainConfig())
-    _apply_table(values, nested, source)
+    _apply_table(values, stored, source)
     return _build(values)
 
 

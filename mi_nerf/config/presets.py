@@ -1,0 +1,65 @@
+"""The named presets: each one's description beside the config values it sets.
+
+A preset's values are a nested table like a ``--config`` TOML file's (``{"field": {...},
+"sampling": {...}, ..., "chunk": 1024}``), applied over the dataclass defaults by
+:func:`mi_nerf.config.resolve`; what a preset does not set keeps its default. The table's
+order is the order ``mi-nerf train --help`` lists them in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Preset:
+    """One named configuration."""
+
+    description: str
+    """One line for ``mi-nerf train --help``."""
+    values: dict
+    """Group -> {key: value}, and top-level keys -> value."""
+
+
+PRESETS: dict[str, Preset] = {
+    "fast": Preset(
+        "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
+        "random backgrounds and a distortion loss; about 3 minutes on 2 CPU cores, the best images and depth "
+        "per minute",
+        {"field": dict(kind="hash", hidden_width=64, colour_width=64, direction_frequencies=4),
+         "sampling": dict(rays_per_step=1024, samples_coarse=128, samples_fine=0, grid_resolution=64,
+                          grid_warmup=100, grid_update_every=16),
+         "optimisation": dict(iterations=3000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
+                              decay_steps=3000),
+         "loss": dict(distortion_weight=0.01),
+         "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)}),
+    "cpu": Preset(
+        "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
+        "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
+        {"field": dict(kind="mlp", mlp_depth=4, width=128, skip_layer=2, direction_width=64,
+                       position_frequencies=8, direction_frequencies=4, density_activation="softplus"),
+         "sampling": dict(rays_per_step=512, samples_coarse=32, samples_fine=64),
+         "optimisation": dict(iterations=900, learning_rate=2e-3, schedule="exponential", lr_decay=0.1,
+                              decay_steps=900),
+         "loss": dict(distortion_weight=0.1, distortion_decay=0.3),
+         "logging": dict(validate_every=300, validation_views=1, checkpoint_every=300)}),
+    "seed-single": Preset(
+        "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",
+        {"sampling": dict(rays_per_step=4096, samples_coarse=256, samples_fine=0),
+         "optimisation": dict(iterations=10000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
+                              decay_steps=1000)}),
+    "seed-double": Preset(
+        "the reference DoubleNeRF: 8x256, (Nc, Nf) = (96, 128), 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",
+        {"sampling": dict(rays_per_step=4096, samples_coarse=96, samples_fine=128),
+         "optimisation": dict(iterations=50000, learning_rate=5e-4, schedule="step", lr_decay=0.9,
+                              decay_steps=1000)}),
+    "tiny": Preset(
+        "a seconds-long SingleNeRF for tests and smoke runs",
+        {"field": dict(kind="mlp", mlp_depth=2, width=32, skip_layer=0, direction_width=16,
+                       position_frequencies=4, direction_frequencies=2),
+         "sampling": dict(rays_per_step=256, samples_coarse=16, samples_fine=0),
+         "optimisation": dict(iterations=60, learning_rate=5e-3, schedule="constant"),
+         "logging": dict(log_every=10, validate_every=30, validation_views=1, checkpoint_every=30),
+         "chunk": 1024}),
+}
+DEFAULT_PRESET = "fast"
