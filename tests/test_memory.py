@@ -12,7 +12,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf.training import checkpoint, randomness, loop  # noqa: E402
+from mi_nerf.training import checkpoint, loop, randomness, step  # noqa: E402
 from mi_nerf import cli, config, memory
 from mi_nerf.errors import UserError  # noqa: E402
 
@@ -49,8 +49,8 @@ def test_micro_batches_give_the_same_step(sphere_dataset, overrides):
     training = loop.load_training_data(sphere_dataset)
     whole, split = loop.start(training, settings), loop.start(training, settings)
     batch = loop.draw_batch(whole, 0)
-    one = loop.train_step(whole.model, whole.optimizer, batch, settings, randomness.device(0, 0))
-    four = loop.train_step(split.model, split.optimizer, batch, settings, randomness.device(0, 0), micro_batch_rays=64)
+    one = step.train_step(whole.model, whole.optimizer, batch, settings, randomness.device(0, 0))
+    four = step.train_step(split.model, split.optimizer, batch, settings, randomness.device(0, 0), micro_batch_rays=64)
     assert (one.micro_batches, four.micro_batches) == (1, 4)
     assert one.samples == four.samples
     assert float(four.loss.array[0]) == pytest.approx(float(one.loss.array[0]), rel=1e-5)

@@ -60,10 +60,9 @@ def adam_state(optimizer: dr.opt.Adam) -> dict[str, np.ndarray]:
 
 def restore_adam_state(optimizer: dr.opt.Adam, arrays: dict[str, np.ndarray]) -> None:
     """Put the moments written by :func:`adam_state` back into ``optimizer``."""
-    Float, UInt32, _, _ = backend.array_types()
     for name, (value, promoted, rate, _) in list(optimizer.state.items()):
-        moments = (UInt32(arrays[f"adam_count/{name}"]), Float(arrays[f"adam_first/{name}"]),
-                   Float(arrays[f"adam_second/{name}"]), None)
+        moments = (backend.UInt32(arrays[f"adam_count/{name}"]), backend.Float(arrays[f"adam_first/{name}"]),
+                   backend.Float(arrays[f"adam_second/{name}"]), None)
         optimizer.state[name] = (value, promoted, rate, moments)
 
 

@@ -1,16 +1,10 @@
-"""Training: a pure step, and a loop with hooks.
+"""Training: the loop around the step, with hooks.
 
-- :func:`train_step` is one optimisation step on one batch of rays: the model renders the
-  batch, names its loss terms (:meth:`~mi_nerf.model.NeRFModel.get_loss_dict`), the step
-  weighs and sums them (:func:`~mi_nerf.model.loss_weights`), back-propagates and takes one
-  Adam step. A batch too large for the memory budget is split into micro-batches whose
-  gradients add up to the whole batch's (mi_nerf.memory); their random numbers are the
-  whole batch's too (:class:`~mi_nerf.training.randomness.SlicedGenerator`), so the split step is the
-  same step up to float rounding.
-- :func:`fit` repeats it: it draws each step's pixels and random numbers from (seed, step)
-  (mi_nerf.training.randomness), sets the scheduled learning rate, refreshes the occupancy grid, and
-  calls its hooks after every step: logging to ``metrics.jsonl``, validation, checkpoints,
-  time budgets and evaluations (mi_nerf.studies.sweep) are all hooks.
+- :func:`fit` repeats :func:`mi_nerf.training.step.train_step`: it draws each step's pixels
+  and random numbers from (seed, step) (mi_nerf.training.randomness), sets the scheduled
+  learning rate, refreshes the occupancy grid, and calls its hooks after every step:
+  logging to ``metrics.jsonl``, validation, checkpoints, time budgets and evaluations
+  (mi_nerf.studies.sweep) are all hooks.
 - :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
   its standard hooks, fresh, resumed or initialised from another run.
 
@@ -34,81 +28,16 @@ import drjit as dr
 import numpy as np
 
 from mi_nerf.training import checkpoint, randomness, sizing
+from mi_nerf.training.step import StepStats, train_step
 from mi_nerf.data import splits, files
 from mi_nerf import memory
 from mi_nerf.evaluation import metrics
 from mi_nerf import config as configuration
 from mi_nerf.config import TrainConfig, learning_rate_at
 from mi_nerf.errors import UserError
-from mi_nerf.model import NeRFModel, loss_weights
+from mi_nerf.model import NeRFModel
 from mi_nerf.data.rays import RayBatch, RayTable
 
-
-@dataclasses.dataclass
-class StepStats:
-    """What one step measured (Floats are detached and unevaluated until read)."""
-
-    loss: object
-    """Float (1): the weighted sum of the loss terms."""
-    terms: dict
-    """Name -> Float (1): each unweighted loss term, averaged over the whole batch."""
-    samples: tuple[int, int]
-    """Samples the coarse and the fine field were evaluated at."""
-    micro_batches: int
-    """Slices the batch was rendered and back-propagated in."""
-    rays: int
-    """Rays in the batch."""
-
-    @property
-    def samples_per_ray(self) -> float:
-        """Evaluated samples per ray (both fields)."""
-        return sum(self.samples) / self.rays
-
-
-def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config: TrainConfig, rng,
-               micro_batch_rays: int | None = None, progress: float = 0.0) -> StepStats:
-    """One optimisation step on ``batch``; returns its :class:`StepStats`.
-
-    loss = sum over terms of weight * term, each term a mean over the batch's rays, with the
-    weights of :func:`mi_nerf.model.loss_weights` at ``progress`` (step / iterations). With
-    ``micro_batch_rays`` smaller than the batch, the batch is rendered and back-propagated in
-    consecutive slices of that many rays, each slice's loss scaled by its share of the rays,
-    so the summed gradient is the whole batch's. ``rng``: the step's ``drjit.rng`` generator.
-    The learning rate is the optimizer's (set by the caller).
-    """
-    rays = len(batch)
-    size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
-    parts = [(start, min(size, rays - start)) for start in range(0, rays, size)]
-    weights = loss_weights(config.loss, progress)
-    shared = randomness.SlicedGenerator(rng, rays) if len(parts) > 1 and rng is not None else None
-    model.load_parameters(optimizer)
-    totals: dict = {}
-    samples = [0, 0]
-    for start, count in parts:
-        part = batch if len(parts) == 1 else batch.select(start, count)
-        part_rng = rng if shared is None else shared.view(start, count)
-        output = model(part, rng=part_rng)
-        terms = model.get_loss_dict(output, part)
-        share = count / rays
-        loss = sum(weights[name] * value for name, value in terms.items()) * share
-        # A batch whose samples were all culled (empty space) has a loss without gradient.
-        dr.backward(loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
-        for name, value in {"loss": loss, **{name: value * share for name, value in terms.items()}}.items():
-            totals[name] = dr.detach(value) if name not in totals else totals[name] + dr.detach(value)
-        samples[0] += output.coarse_samples
-        samples[1] += output.fine_samples
-        if len(parts) > 1:  # bound memory: finish this slice's gradients before the next one
-            dr.eval([value.grad for value in _parameter_values(optimizer)])
-    optimizer.step()
-    loss = totals.pop("loss")
-    return StepStats(loss, totals, (samples[0], samples[1]), len(parts), rays)
-
-
-def _parameter_values(optimizer: dr.opt.Adam) -> list:
-    return [state[0] for state in optimizer.state.values()]
-
-
-# --------------------------------------------------------------------------- data and runs
 
 
 @dataclasses.dataclass

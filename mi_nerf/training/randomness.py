@@ -75,5 +75,4 @@ class _GeneratorView:
         self.calls += 1
         if call == len(parent.draws):
             parent.draws.append(parent.generator.random(dtype, per_ray * parent.total_rays))
-        _, UInt32, _, _ = backend.array_types()
-        return dr.gather(dtype, parent.draws[call], dr.arange(UInt32, size) + self.start * per_ray)
+        return dr.gather(dtype, parent.draws[call], dr.arange(backend.UInt32, size) + self.start * per_ray)
