@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ from mi_nerf.data import files, splits
 from mi_nerf.data.rays import RayTable
 from mi_nerf.evaluation import metrics
 from mi_nerf.model import NeRFModel
-from mi_nerf.rendering.images import RenderedImage, render_split
+from mi_nerf.rendering.images import RenderedImage, render_split, render_view
 
 
 def score_view(image: RenderedImage, split: splits.Split, table: RayTable, index: int) -> dict:
@@ -25,16 +26,41 @@ def score_view(image: RenderedImage, split: splits.Split, table: RayTable, index
     return scores
 
 
+def score_views(model: NeRFModel, split: splits.Split, chunk: int, depth: str = "expected",
+                out: str | Path | None = None, progress: bool = False,
+                table: RayTable | None = None) -> tuple[list[dict], list[float]]:
+    """Render every view of ``split`` in chunks of ``chunk`` rays with the ``depth`` estimator
+    and score it (:func:`score_view`); with ``out``, the images are also written there
+    (mi_nerf.rendering.images.render_split, a progress bar when ``progress``).
+
+    Returns (the per-view scores, each view's seconds from the start of its render to its
+    image: the render, and with ``out`` the writing of its files). ``table``: the split's
+    rays, when the caller already built them.
+    """
+    table = RayTable(split) if table is None else table
+    if out is None:
+        images = ((index, render_view(model, table, index, split.intrinsics, chunk, depth))
+                  for index in range(len(split)))
+    else:
+        images = render_split(model, split, out, chunk, progress, table, depth)
+    scores, seconds = [], []
+    started = time.perf_counter()
+    for index, image in images:
+        seconds.append(time.perf_counter() - started)
+        scores.append(score_view(image, split, table, index))
+        started = time.perf_counter()
+    return scores, seconds
+
+
 def score_split(model: NeRFModel, split: splits.Split, out: str | Path, chunk: int, progress: bool = True,
                 depth: str = "expected") -> dict:
-    """Render every view of ``split`` into ``out``, score it, and write ``out/metrics.json``.
+    """Render every view of ``split`` into ``out``, score it (:func:`score_views`), and write
+    ``out/metrics.json``.
 
     Returns {"split", "depth": the estimator, "mean": :func:`summarise` of the views,
     "views": per-view scores}.
     """
-    table = RayTable(split)
-    views = [score_view(image, split, table, index)
-             for index, image in render_split(model, split, out, chunk, progress, table, depth)]
+    views, _ = score_views(model, split, chunk, depth, out, progress)
     result = {"split": split.name, "depth": depth, "mean": summarise(views), "views": views}
     files.write_json(Path(out) / "metrics.json", result)
     return result

@@ -15,26 +15,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from mi_nerf.training import checkpoint, loop
-from mi_nerf.data import splits, files, generate
+from mi_nerf.data import generate
 from mi_nerf.rendering import images
-from mi_nerf.evaluation import scoring
-from mi_nerf import memory
+from mi_nerf.studies.run_scores import score_run
 from mi_nerf import config as configuration
 
 COLUMNS = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "abs_rel", "{:.2%}"),
            ("δ<1.01", "delta_1.01", "{:.1%}"), ("A in mask", "opacity_in_mask", "{:.3f}"),
            ("A outside", "opacity_outside", "{:.3f}"))
-
-
-def score(run: Path, dataset: Path, depth: str, progress: bool = False) -> dict:
-    """The mean test metrics of a trained run with one depth estimator (``run/test-<depth>``),
-    rendered once and read back afterwards."""
-    out = run / f"test-{depth}"
-    if not (out / "metrics.json").exists():
-        model, config, _ = checkpoint.load_trained_model(run)
-        scoring.score_split(model, splits.load_split(dataset, "test"), out, memory.render_chunk(config), progress,
-                             depth)
-    return files.read_json(out / "metrics.json")["mean"]
 
 
 def training_seconds(run: Path) -> float | None:
@@ -46,7 +34,8 @@ def training_seconds(run: Path) -> float | None:
 def row(scene: str, preset: str, run: Path, dataset: Path) -> dict:
     """One table row: both estimators' metrics and the training seconds."""
     return {"scene": scene, "preset": preset, "run": str(run), "seconds": training_seconds(run),
-            **{depth: score(run, dataset, depth) for depth in images.DEPTH_ESTIMATORS}}
+            **{depth: score_run(run, dataset, "test", run / f"test-{depth}", depth=depth)["mean"]
+               for depth in images.DEPTH_ESTIMATORS}}
 
 
 def train_run(dataset: Path, run: Path, preset: str, overrides: list[str]) -> None:

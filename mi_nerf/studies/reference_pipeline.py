@@ -25,10 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mi_nerf import config as configuration
+from mi_nerf.studies.run_scores import score_run
 from mi_nerf.training import checkpoint, loop
-from mi_nerf.data import splits, files
-from mi_nerf.evaluation import scoring
-from mi_nerf import memory
 
 
 @dataclass(frozen=True)
@@ -104,15 +102,6 @@ def stage_config(scale: str, stage: Stage, extra: list[str]) -> configuration.Tr
                                  [*COMMON, f"optimisation.decay_steps={chosen.decay_steps}", *stage.overrides, *extra])
 
 
-def score(run: Path, dataset: Path, split_name: str = "val", views: int | None = None) -> dict:
-    """Render and score a finished run on a split; writes RUN/<split>/metrics.json."""
-    model, config, _ = checkpoint.load_trained_model(run)
-    split = splits.load_split(dataset, split_name)
-    if views:
-        split = splits.first_views(split, views)
-    return scoring.score_split(model, split, run / split_name, memory.render_chunk(config), progress=False)
-
-
 def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, previous: Path | None = None,
               views: int | None = None, progress: bool = True) -> dict:
     """Train one stage (resuming its own checkpoint, or starting from ``previous``'s parameters,
@@ -122,8 +111,7 @@ def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, pr
         resume = (folder / checkpoint.CHECKPOINT).exists()
         initialise = previous / checkpoint.CHECKPOINT if previous is not None and not resume else None
         loop.train_in_folder(dataset, folder, config, resume_run=resume, initialise=initialise, progress=progress)
-        score(folder, dataset, "val", views)
-    mean = files.read_json(folder / "val" / "metrics.json")["mean"]
+    mean = score_run(folder, dataset, "val", views=views)["mean"]
     return {"iterations": config.optimisation.iterations, "train_seconds": training_seconds(folder), **mean}
 
 

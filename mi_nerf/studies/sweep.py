@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import statistics
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +23,8 @@ from mi_nerf import config as configuration
 from mi_nerf.training import checkpoint, loop
 from mi_nerf.data import splits, files
 from mi_nerf import memory
-from mi_nerf.evaluation import plots
+from mi_nerf.evaluation import plots, scoring
 from mi_nerf.config import learning_rate_at
-from mi_nerf.evaluation.scoring import score_view
-from mi_nerf.rendering.images import render_view
 from mi_nerf.data.rays import RayTable
 
 VARIANTS: dict[str, tuple[str, list[str]]] = {
@@ -54,17 +51,12 @@ RECENT_STEPS = 50
 
 
 def evaluate_views(model, split: splits.Split, table: RayTable, chunk: int, depth: str = "expected") -> dict:
-    """Render the kept test views; mean PSNR, SSIM, depth AbsRel, delta < 1.01 and opacity in
-    the ground-truth mask (``depth``: the estimator), median seconds per image, and the
-    process's peak memory."""
-    scores, seconds = [], []
-    for index in range(len(split)):
-        start = time.perf_counter()
-        image = render_view(model, table, index, split.intrinsics, chunk, depth)
-        seconds.append(time.perf_counter() - start)
-        scores.append(score_view(image, split, table, index))
-    means = {key: float(np.nanmean([s[key] for s in scores]))
-             for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "opacity_in_mask")}
+    """Render the kept test views (mi_nerf.evaluation.scoring.score_views, no files written);
+    mean PSNR, SSIM, depth AbsRel, delta < 1.01 and opacity in the ground-truth mask
+    (``depth``: the estimator), median seconds per image, and the process's peak memory."""
+    scores, seconds = scoring.score_views(model, split, chunk, depth, table=table)
+    mean = scoring.summarise(scores)
+    means = {key: mean[key] for key in ("psnr", "ssim", "abs_rel", "delta_1.01", "opacity_in_mask")}
     return {**means, "render_seconds": float(np.median(seconds)), "peak_memory_gb": memory.peak_resident_gb()}
 
 

@@ -1,0 +1,29 @@
+"""The scores of a trained run folder on a split of its dataset, rendered once and read back
+afterwards (the staged pipeline's val scores, the depth table's test scores)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mi_nerf import memory
+from mi_nerf.data import files, splits
+from mi_nerf.evaluation import scoring
+from mi_nerf.training import checkpoint
+
+
+def score_run(run: Path, dataset: Path, split_name: str, out: Path | None = None, views: int | None = None,
+              depth: str = "expected", progress: bool = False) -> dict:
+    """The metrics.json of ``run``'s model on split ``split_name`` of ``dataset`` (its first
+    ``views`` views when given; ``depth``: the estimator), in ``out`` (default
+    ``run/<split_name>``) with the rendered images (mi_nerf.evaluation.scoring.score_split,
+    chunks from the run's memory budget). A folder that already holds a metrics.json is only
+    read back, so a rerun skips what is scored. Returns the file's content (non-finite
+    values as null)."""
+    out = run / split_name if out is None else out
+    if not (out / "metrics.json").exists():
+        model, config, _ = checkpoint.load_trained_model(run)
+        split = splits.load_split(dataset, split_name)
+        if views:
+            split = splits.first_views(split, views)
+        scoring.score_split(model, split, out, memory.render_chunk(config), progress, depth)
+    return files.read_json(out / "metrics.json")
