@@ -184,7 +184,7 @@ def _add_train(commands, parent) -> None:
 def _run_train(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf.training import checkpoint, loop
+    from mi_nerf.training import loop, run_folder
     from mi_nerf import config as configuration
     from mi_nerf.config import presets
 
@@ -192,13 +192,13 @@ def _run_train(arguments) -> None:
     overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
     downscale = arguments.downscale or 1
     if arguments.resume:
-        stored, _ = checkpoint.open_run(out)
+        stored, _ = run_folder.open_run(out)
         if arguments.preset or arguments.config or arguments.downscale:
             raise UserError("--resume continues the stored configuration; drop --preset, --config and --downscale")
         config = configuration.resolve(None, None, overrides, base=stored)
-        downscale = checkpoint.trained_downscale(out)
+        downscale = run_folder.trained_downscale(out)
     else:
-        if (out / checkpoint.CHECKPOINT).exists():
+        if (out / run_folder.CHECKPOINT).exists():
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
         config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
@@ -265,7 +265,7 @@ def _run_render(arguments) -> None:
     import time
     from pathlib import Path
 
-    from mi_nerf.training import checkpoint
+    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.rendering import images
     from mi_nerf import memory
@@ -275,7 +275,7 @@ def _run_render(arguments) -> None:
         return
 
     model, config, dataset = _load_for_rendering(arguments)
-    downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
+    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
     split = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     if arguments.views:
         split = splits.first_views(split, arguments.views)
@@ -294,7 +294,7 @@ def _run_render_path(arguments) -> None:
     import numpy as np
 
     from mi_nerf.geometry import camera_path, field_functions, video
-    from mi_nerf.training import checkpoint
+    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf import memory
 
@@ -304,7 +304,7 @@ def _run_render_path(arguments) -> None:
     files.make_output_folder(out.parent)
     model, config, dataset = _load_for_rendering(arguments)
     reference = splits.load_split(dataset, arguments.split, with_depth=False,
-                                downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
+                                downscale=arguments.downscale or run_folder.trained_downscale(arguments.run))
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
     up_axis = (splits.read_info(dataset) or {}).get("up_axis", "z")
     poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
@@ -392,14 +392,14 @@ def _add_eval(commands, parent) -> None:
 def _run_eval(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf.training import checkpoint
+    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.evaluation import scoring
     from mi_nerf import memory
 
     model, config, dataset = _load_for_rendering(arguments)
     split = splits.load_split(dataset, arguments.split,
-                            downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
+                            downscale=arguments.downscale or run_folder.trained_downscale(arguments.run))
     if arguments.views:
         split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mi_nerf.data import cameras, splits, files
-from mi_nerf.training import checkpoint
+from mi_nerf.training import run_folder
 from mi_nerf import cli
 
 
@@ -58,8 +58,8 @@ def test_train_render_and_eval_at_a_downscale(sphere_dataset, tmp_path, capsys):
     run = tmp_path / "run"
     assert cli.main(["train", str(sphere_dataset), "--out", str(run), "--preset", "tiny", "--iters", "3",
                      "--set", "logging.validate_every=0", "--downscale", "2"]) == 0
-    assert json.loads((run / checkpoint.CONFIG).read_text())["downscale"] == 2
-    assert checkpoint.trained_downscale(run) == 2
+    assert json.loads((run / run_folder.CONFIG).read_text())["downscale"] == 2
+    assert run_folder.trained_downscale(run) == 2
     assert cli.main(["eval", str(run), "--split", "test"]) == 0  # the run's own downscale
     assert files.read_exr(run / "test" / "r_0_depth.exr")["Z"].shape == (8, 12)
     assert cli.main(["render", str(run), "--split", "test", "--downscale", "1", "--out", str(tmp_path / "full")]) == 0

@@ -7,7 +7,7 @@ import numpy as np
 import plyfile
 import pytest
 
-from mi_nerf.training import checkpoint
+from mi_nerf.training import checkpoint, run_folder
 from mi_nerf import cli
 from mi_nerf.geometry import field_functions, mesh
 
@@ -91,7 +91,7 @@ def test_the_adapters_pad_every_field_call_to_one_size(tiny_run):
     colours = field_functions.colour_function(model, chunk=1024)(points, np.tile([0.0, 0.0, -1.0], (2500, 1)))
     assert colours.shape == (2500, 3) and np.all((colours >= 0) & (colours <= 1))
     density = field_functions.density_function(model)
-    points = field_functions.training_half_transmittance_points(model, checkpoint.open_run(tiny_run)[1], density)
+    points = field_functions.training_half_transmittance_points(model, run_folder.open_run(tiny_run)[1], density)
     assert len(points) > 100 and mesh.auto_threshold(density, points) > 0
 
 

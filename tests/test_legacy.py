@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from mi_nerf.training import checkpoint
+from mi_nerf.training import run_folder
 from mi_nerf import cli, config
 
 LEGACY = Path(__file__).parent / "data" / "legacy"
@@ -20,14 +20,14 @@ LEGACY = Path(__file__).parent / "data" / "legacy"
 def legacy_run(sphere_dataset, tmp_path, request):
     folder = tmp_path / request.param
     shutil.copytree(LEGACY / request.param, folder)
-    stored = json.loads((folder / checkpoint.CONFIG).read_text())
-    (folder / checkpoint.CONFIG).write_text(json.dumps({**stored, "dataset": str(sphere_dataset)}))
+    stored = json.loads((folder / run_folder.CONFIG).read_text())
+    (folder / run_folder.CONFIG).write_text(json.dumps({**stored, "dataset": str(sphere_dataset)}))
     return folder
 
 
 @pytest.mark.parametrize("legacy_run", ["mlp"], indirect=True)
 def test_a_flat_mlp_config_maps_to_the_nested_one(legacy_run):
-    stored, _ = checkpoint.open_run(legacy_run)
+    stored, _ = run_folder.open_run(legacy_run)
     expected = config.resolve("tiny", None, ["optimisation.iterations=4", "logging.validate_every=0",
                                              "sampling.samples_fine=8"])
     assert stored == expected
@@ -35,7 +35,7 @@ def test_a_flat_mlp_config_maps_to_the_nested_one(legacy_run):
 
 @pytest.mark.parametrize("legacy_run", ["hash"], indirect=True)
 def test_a_flat_hash_config_keeps_only_what_applied(legacy_run):
-    stored, _ = checkpoint.open_run(legacy_run)
+    stored, _ = run_folder.open_run(legacy_run)
     field = stored.field
     assert field.kind == "hash" and (field.levels, field.table_size_log2, field.finest_resolution) == (4, 10, 256)
     assert (field.hidden_width, field.colour_width) == (16, 16)  # the old `width` set both
@@ -48,11 +48,11 @@ def test_a_legacy_run_renders_and_resumes(legacy_run, tmp_path):
     assert cli.main(["render", str(legacy_run), "--split", "val", "--out", str(tmp_path / "val")]) == 0
     assert (tmp_path / "val" / "r_0_depth.exr").exists()
     steps = {"mlp": 6, "hash": 3}[legacy_run.name]
-    dataset = json.loads((legacy_run / checkpoint.CONFIG).read_text())["dataset"]
+    dataset = json.loads((legacy_run / run_folder.CONFIG).read_text())["dataset"]
     assert cli.main(["train", dataset, "--out", str(legacy_run), "--resume", "--iters", str(steps)]) == 0
-    resumed, _ = checkpoint.open_run(legacy_run)
+    resumed, _ = run_folder.open_run(legacy_run)
     assert resumed.optimisation.iterations == steps
-    assert "field" in json.loads((legacy_run / checkpoint.CONFIG).read_text())  # rewritten in the nested form
+    assert "field" in json.loads((legacy_run / run_folder.CONFIG).read_text())  # rewritten in the nested form
 
 
 # Parameters of deterministic runs made at commit 6bb976a, before the modules moved into
@@ -87,7 +87,7 @@ def test_a_deterministic_run_trains_to_the_parameters_of_before_the_move(name, t
         loop.train_in_folder(dataset, tmp_path / "run", resolved, progress=False)
     finally:
         dr.set_thread_count(previous)
-    with np.load(BEFORE_LAYERS / f"{name}.npz") as before, np.load(tmp_path / "run" / checkpoint.CHECKPOINT) as now:
+    with np.load(BEFORE_LAYERS / f"{name}.npz") as before, np.load(tmp_path / "run" / run_folder.CHECKPOINT) as now:
         assert sorted(before.files) == sorted(key for key in now.files if key.startswith("parameter/"))
         for key in before.files:
             np.testing.assert_array_equal(now[key], before[key], err_msg=key)

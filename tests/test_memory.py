@@ -12,7 +12,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf.training import checkpoint, loop, randomness, step  # noqa: E402
+from mi_nerf.training import checkpoint, loop, randomness, run_folder, step  # noqa: E402
 from mi_nerf import cli, config, memory
 from mi_nerf.errors import UserError  # noqa: E402
 
@@ -108,7 +108,7 @@ def test_training_says_its_memory_and_splits_under_a_small_budget(sphere_dataset
     assert cli.main(arguments) == 0
     out = capsys.readouterr().out
     assert "memory: about" in out and "2 micro-batches of 128 rays" in out
-    assert (run / checkpoint.CHECKPOINT).exists()
+    assert (run / run_folder.CHECKPOINT).exists()
 
 
 def test_training_refuses_a_step_that_cannot_fit_without_writing(sphere_dataset, tmp_path, capsys):

@@ -4,7 +4,7 @@ model is copied into coarse and fine."""
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint, loop
+from mi_nerf.training import loop, run_folder
 from mi_nerf import config
 from mi_nerf.studies import reference_pipeline
 
@@ -46,9 +46,9 @@ def test_single_model_is_copied_into_coarse_and_fine(sphere_dataset, tmp_path):
     single = config.resolve("tiny", None, ["optimisation.iterations=5", "logging.validate_every=0"])
     run, _ = loop.train_in_folder(sphere_dataset, tmp_path / "single", single, progress=False)
     double = config.resolve("tiny", None, ["optimisation.iterations=5", "sampling.samples_fine=8", "logging.validate_every=0"])
-    copied = loop.start(loop.load_training_data(sphere_dataset), double, tmp_path / "single" / checkpoint.CHECKPOINT)
+    copied = loop.start(loop.load_training_data(sphere_dataset), double, tmp_path / "single" / run_folder.CHECKPOINT)
     parameters = copied.model.to_numpy()
-    stored = np.load(tmp_path / "single" / checkpoint.CHECKPOINT)
+    stored = np.load(tmp_path / "single" / run_folder.CHECKPOINT)
     for name in run.model.coarse.parameter_shapes():
         np.testing.assert_array_equal(parameters[f"coarse.{name}"], stored[f"parameter/coarse.{name}"])
         np.testing.assert_array_equal(parameters[f"fine.{name}"], stored[f"parameter/coarse.{name}"])
@@ -67,14 +67,14 @@ def test_tiny_pipeline_and_ablations_run_and_chain(sphere_dataset, tmp_path):
     assert summaries[-1]["cumulative_seconds"] == pytest.approx(sum(s["train_seconds"] for s in summaries))
     assert [s["cumulative_iterations"] for s in ablations] == [8, 20]
     # Stage 2 starts from stage 1's final parameters, not from a fresh initialisation.
-    first, second = np.load(out / "1-single-augmented" / checkpoint.CHECKPOINT), np.load(out / "2-single" / checkpoint.CHECKPOINT)
+    first, second = np.load(out / "1-single-augmented" / run_folder.CHECKPOINT), np.load(out / "2-single" / run_folder.CHECKPOINT)
     name = "parameter/coarse.trunk.0.weight"
     change_within_stage = np.abs(second[name] - first[name]).max()
     assert 0 < change_within_stage < 0.5 * np.abs(first[name]).max()
     # The no-encoding ablation's first layer sees the raw 3-vector.
-    no_encoding = np.load(out / "no-encoding" / checkpoint.CHECKPOINT)
+    no_encoding = np.load(out / "no-encoding" / run_folder.CHECKPOINT)
     assert no_encoding[name].shape[1] == 3
     # A rerun reads the scored stages back without training again.
-    before = (out / "4-finetune" / checkpoint.METRICS).read_text()
+    before = (out / "4-finetune" / run_folder.METRICS).read_text()
     assert reference_pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False) == summaries
-    assert (out / "4-finetune" / checkpoint.METRICS).read_text() == before
+    assert (out / "4-finetune" / run_folder.METRICS).read_text() == before

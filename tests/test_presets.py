@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint
+from mi_nerf.training import checkpoint, run_folder
 from mi_nerf import cli, config
 from mi_nerf.config import presets
 from mi_nerf.data import splits
@@ -24,7 +24,7 @@ def test_preset_trains_two_steps_and_reloads(sphere_dataset, tmp_path, preset):
     assert cli.main(["train", str(sphere_dataset), "--out", str(run), "--preset", preset, "--iters", "2",
                      "--set", f"sampling.rays_per_step={rays}", "--set", "logging.log_every=1",
                      "--set", "logging.validate_every=0"]) == 0
-    records = [json.loads(line) for line in (run / checkpoint.METRICS).read_text().splitlines()]
+    records = [json.loads(line) for line in (run / run_folder.METRICS).read_text().splitlines()]
     assert [record["step"] for record in records] == [1, 2]
     assert all(np.isfinite(record["loss"]) for record in records)
     model, settings, _ = checkpoint.load_trained_model(run)
@@ -41,7 +41,7 @@ def test_the_default_preset_is_the_fast_one(sphere_dataset, tmp_path):
     run = tmp_path / "default"
     assert cli.main(["train", str(sphere_dataset), "--out", str(run), "--iters", "1",
                      "--set", "logging.validate_every=0"]) == 0
-    stored, _ = checkpoint.open_run(run)
+    stored, _ = run_folder.open_run(run)
     assert stored.field.kind == "hash" and presets.DEFAULT_PRESET == "fast"
 
 

@@ -30,7 +30,7 @@ Float, UInt32, TensorXf, Bool = backend.array_types()
 
 import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
 
-from mi_nerf.training import checkpoint, loop  # noqa: E402
+from mi_nerf.training import checkpoint, loop, run_folder  # noqa: E402
 from mi_nerf import cli, config, losses
 from mi_nerf.data import generate
 
@@ -74,7 +74,7 @@ def assert_refused(capsys, arguments, message, *watched):
 
 
 def read_metrics(run):
-    return [json.loads(line) for line in (run / checkpoint.METRICS).read_text().splitlines()]
+    return [json.loads(line) for line in (run / run_folder.METRICS).read_text().splitlines()]
 
 
 def temporaries(folder):
@@ -224,7 +224,7 @@ CORRUPT_CHECKPOINTS = {
 @pytest.mark.parametrize("case", sorted(CORRUPT_CHECKPOINTS))
 def test_resume_render_and_eval_refuse_a_corrupt_checkpoint(sphere_dataset, run_copy, tmp_path, capsys, case):
     damage, message = CORRUPT_CHECKPOINTS[case]
-    damage(run_copy / checkpoint.CHECKPOINT)
+    damage(run_copy / run_folder.CHECKPOINT)
     entry_points = [["train", sphere_dataset, "--out", run_copy, "--resume", "--iters", "8"]]
     if case not in ("no step", "no moments"):  # render and eval need the parameters only
         entry_points += [["render", run_copy, "--split", "val"], ["eval", run_copy, "--split", "val"]]
@@ -234,8 +234,8 @@ def test_resume_render_and_eval_refuse_a_corrupt_checkpoint(sphere_dataset, run_
 
 
 def test_resume_refuses_a_checkpoint_of_another_configuration(sphere_dataset, run_copy, tmp_path, capsys):
-    stored = json.loads((run_copy / checkpoint.CONFIG).read_text())
-    (run_copy / checkpoint.CONFIG).write_text(json.dumps({**stored, "field": {**stored["field"], "width": 8}}))
+    stored = json.loads((run_copy / run_folder.CONFIG).read_text())
+    (run_copy / run_folder.CONFIG).write_text(json.dumps({**stored, "field": {**stored["field"], "width": 8}}))
     assert_refused(capsys, ["train", sphere_dataset, "--out", run_copy, "--resume"],
                    "checkpoint parameters do not match this configuration", tmp_path)
 
@@ -252,13 +252,13 @@ def test_render_and_eval_refuse_a_folder_that_is_not_a_run(sphere_dataset, tmp_p
 
 @pytest.mark.parametrize("command", ["render", "eval"])
 def test_render_and_eval_refuse_a_broken_run_config(run_copy, tmp_path, capsys, command):
-    stored = json.loads((run_copy / checkpoint.CONFIG).read_text())
+    stored = json.loads((run_copy / run_folder.CONFIG).read_text())
     for config_text, message in ((json.dumps({key: v for key, v in stored.items() if key != "dataset"}),
                                   "no 'dataset' path"),
                                  (json.dumps({**stored, "dataset": str(tmp_path / "moved")}),
                                   "moved: dataset folder not found"),
                                  ("{", "config.json: not valid JSON")):
-        (run_copy / checkpoint.CONFIG).write_text(config_text)
+        (run_copy / run_folder.CONFIG).write_text(config_text)
         assert_refused(capsys, [command, run_copy, "--split", "val"], message, tmp_path)
 
 
@@ -323,15 +323,15 @@ def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_data
         # between checkpoints, with a metrics tail the resumed run must drop.
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and process.poll() is None:
-            lines = (killed / checkpoint.METRICS).read_text().splitlines() if (killed / checkpoint.METRICS).exists() else []
-            if (killed / checkpoint.CHECKPOINT).exists() and any('"step": 15' in line for line in lines):
+            lines = (killed / run_folder.METRICS).read_text().splitlines() if (killed / run_folder.METRICS).exists() else []
+            if (killed / run_folder.CHECKPOINT).exists() and any('"step": 15' in line for line in lines):
                 break
             time.sleep(0.002)
         process.send_signal(signal.SIGKILL)
     finally:
         process.wait()
     assert process.returncode == -signal.SIGKILL, f"the run ended (status {process.returncode}) before the kill"
-    with np.load(killed / checkpoint.CHECKPOINT) as stored:  # complete and readable, never half-written
+    with np.load(killed / run_folder.CHECKPOINT) as stored:  # complete and readable, never half-written
         killed_step = int(stored["step"])
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))
     assert killed_step in (10, 20, 30, 40, 50)
@@ -345,7 +345,7 @@ def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_data
     resumed, uninterrupted = read_metrics(killed), read_metrics(whole)
     assert [r["step"] for r in resumed] == [r["step"] for r in uninterrupted] == list(range(5, 65, 5))
     np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
-    with np.load(killed / checkpoint.CHECKPOINT) as first, np.load(whole / checkpoint.CHECKPOINT) as second:
+    with np.load(killed / run_folder.CHECKPOINT) as first, np.load(whole / run_folder.CHECKPOINT) as second:
         assert int(first["step"]) == int(second["step"]) == 60
     assert temporaries(killed) == [] and temporaries(whole) == []
 
@@ -381,7 +381,7 @@ def test_non_finite_training_stops_naming_the_step_and_keeps_the_last_good_check
     assert status == 2
     assert last_line.startswith("error: training diverged") and f"at step {stop_step}" in last_line, last_line
     assert "last good checkpoint" in last_line
-    with np.load(run / checkpoint.CHECKPOINT) as stored:
+    with np.load(run / run_folder.CHECKPOINT) as stored:
         assert int(stored["step"]) == 10
         for key in stored.files:
             if key.startswith(("parameter/", "adam_first/", "adam_second/")):
@@ -402,7 +402,7 @@ def test_an_absurd_learning_rate_never_writes_a_broken_checkpoint(small_dataset,
                       "--set", "logging.checkpoint_every=5", "--set", "logging.log_every=5"])
     error = capsys.readouterr().err
     assert status == 0 or (status == 2 and "training diverged" in error)
-    with np.load(run / checkpoint.CHECKPOINT) as stored:
+    with np.load(run / run_folder.CHECKPOINT) as stored:
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))
 
 
@@ -431,7 +431,7 @@ def test_deterministic_training_gives_bitwise_identical_losses(small_dataset, tm
     first = _train_losses(small_dataset, tmp_path / "a", settings)
     second = _train_losses(small_dataset, tmp_path / "b", settings)
     assert second == first
-    with np.load(tmp_path / "a" / checkpoint.CHECKPOINT) as one, np.load(tmp_path / "b" / checkpoint.CHECKPOINT) as two:
+    with np.load(tmp_path / "a" / run_folder.CHECKPOINT) as one, np.load(tmp_path / "b" / run_folder.CHECKPOINT) as two:
         for key in one.files:
             if key.startswith("parameter/"):
                 np.testing.assert_array_equal(one[key], two[key], err_msg=key)
@@ -525,5 +525,5 @@ def test_short_training_on_hard_scenes_stays_finite(tmp_path, scene):
     losses = [record["loss"] for record in records if "loss" in record]
     assert len(losses) == 4 and all(np.isfinite(losses))
     assert all(np.isfinite(record["val_psnr"]) for record in records if "val_psnr" in record)
-    with np.load(tmp_path / "run" / checkpoint.CHECKPOINT) as stored:
+    with np.load(tmp_path / "run" / run_folder.CHECKPOINT) as stored:
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint
+from mi_nerf.training import run_folder
 from mi_nerf import cli, config
 from mi_nerf.errors import UserError
 
@@ -93,7 +93,7 @@ def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
     assert all(later > earlier for earlier, later in zip(seconds, seconds[1:])), seconds
     # Multi-threaded float reductions on the LLVM backend vary in the last bits.
     np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
-    with np.load(whole / checkpoint.CHECKPOINT) as first, np.load(parts / checkpoint.CHECKPOINT) as second:
+    with np.load(whole / run_folder.CHECKPOINT) as first, np.load(parts / run_folder.CHECKPOINT) as second:
         assert int(first["step"]) == int(second["step"]) == 40
         for key in first.files:
             if key.startswith("parameter/"):

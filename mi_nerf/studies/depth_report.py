@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mi_nerf.training import checkpoint, loop
+from mi_nerf.training import loop, run_folder
 from mi_nerf.data import generate
 from mi_nerf.rendering import images
 from mi_nerf.studies.run_scores import score_run
@@ -25,25 +25,20 @@ COLUMNS = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "a
            ("A outside", "opacity_outside", "{:.3f}"))
 
 
-def training_seconds(run: Path) -> float | None:
-    """The training time the run logged last (validation excluded)."""
-    logged = [record["seconds"] for record in loop.read_metrics(run) if "seconds" in record]
-    return logged[-1] if logged else None
-
-
 def row(scene: str, preset: str, run: Path, dataset: Path) -> dict:
     """One table row: both estimators' metrics and the training seconds."""
-    return {"scene": scene, "preset": preset, "run": str(run), "seconds": training_seconds(run),
+    return {"scene": scene, "preset": preset, "run": str(run), "seconds": run_folder.training_seconds(run),
             **{depth: score_run(run, dataset, "test", run / f"test-{depth}", depth=depth)["mean"]
                for depth in images.DEPTH_ESTIMATORS}}
 
 
 def train_run(dataset: Path, run: Path, preset: str, overrides: list[str]) -> None:
     """Train (or finish) ``run`` with ``preset`` and ``overrides``."""
-    finished = (run / checkpoint.CHECKPOINT).exists()
+    finished = (run / run_folder.CHECKPOINT).exists()
     if finished:
-        stored, _ = checkpoint.open_run(run)
-        if loop.read_metrics(run) and loop.read_metrics(run)[-1].get("step") == stored.optimisation.iterations:
+        stored, _ = run_folder.open_run(run)
+        records = run_folder.read_metrics(run)
+        if records and records[-1].get("step") == stored.optimisation.iterations:
             return
     config = configuration.resolve(preset, None, overrides)
     loop.train_in_folder(dataset, run, config, resume_run=finished, progress=False)

@@ -28,7 +28,7 @@ import numpy as np
 from mi_nerf.data import splits, files, generate
 from mi_nerf.evaluation import metrics, plots
 from mi_nerf.studies import reference_pipeline
-from mi_nerf.training import loop
+from mi_nerf.training import run_folder
 from mi_nerf.data.rays import composite_on_white
 
 DEPTH_ERROR_SCALE = 0.1  # relative depth error shown at full colour
@@ -36,7 +36,7 @@ DEPTH_ERROR_SCALE = 0.1  # relative depth error shown at full colour
 
 def validation_curve(run: Path) -> tuple[list[int], list[float]]:
     """(steps, val PSNR) logged by a run."""
-    points = [(record["step"], record["val_psnr"]) for record in loop.read_metrics(run) if "val_psnr" in record]
+    points = [(record["step"], record["val_psnr"]) for record in run_folder.read_metrics(run) if "val_psnr" in record]
     return [step for step, _ in points], [value for _, value in points]
 
 

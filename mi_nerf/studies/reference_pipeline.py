@@ -26,7 +26,7 @@ from pathlib import Path
 
 from mi_nerf import config as configuration
 from mi_nerf.studies.run_scores import score_run
-from mi_nerf.training import checkpoint, loop
+from mi_nerf.training import loop, run_folder
 
 
 @dataclass(frozen=True)
@@ -108,17 +108,12 @@ def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, pr
     or from scratch), score it on the val split, and return the mean metrics with
     ``iterations`` and ``train_seconds``. A stage already scored is only read back."""
     if not (folder / "val" / "metrics.json").exists():
-        resume = (folder / checkpoint.CHECKPOINT).exists()
-        initialise = previous / checkpoint.CHECKPOINT if previous is not None and not resume else None
+        resume = (folder / run_folder.CHECKPOINT).exists()
+        initialise = previous / run_folder.CHECKPOINT if previous is not None and not resume else None
         loop.train_in_folder(dataset, folder, config, resume_run=resume, initialise=initialise, progress=progress)
     mean = score_run(folder, dataset, "val", views=views)["mean"]
-    return {"iterations": config.optimisation.iterations, "train_seconds": training_seconds(folder), **mean}
-
-
-def training_seconds(run: Path) -> float:
-    """The training time a run logged last (validation excluded), from its metrics.jsonl."""
-    logged = [record["seconds"] for record in loop.read_metrics(run) if "seconds" in record]
-    return logged[-1] if logged else 0.0
+    return {"iterations": config.optimisation.iterations, "train_seconds": run_folder.training_seconds(folder) or 0.0,
+            **mean}
 
 
 def run(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (), views: int | None = None,

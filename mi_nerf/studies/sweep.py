@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mi_nerf import config as configuration
-from mi_nerf.training import checkpoint, loop
+from mi_nerf.training import checkpoint, loop, run_folder
 from mi_nerf.data import splits, files
 from mi_nerf import memory
 from mi_nerf.evaluation import plots, scoring
@@ -127,8 +127,8 @@ def run_variant(name: str, dataset: str | Path, minutes: float, eval_at: list[fl
     loop.fit(run, [StretchSchedule(60.0 * minutes), evaluation], until=evaluation.done)
     if keep is not None:
         files.make_output_folder(keep)
-        checkpoint.write_config(keep, run.config, Path(dataset))
-        checkpoint.save(keep / checkpoint.CHECKPOINT, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+        run_folder.write_config(keep, run.config, Path(dataset))
+        checkpoint.save(keep / run_folder.CHECKPOINT, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
     return {"variant": name, "preset": preset, "overrides": own, "depth": depth, "points": evaluation.points}
 
 

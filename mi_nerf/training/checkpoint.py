@@ -1,7 +1,6 @@
-"""Run folders and checkpoints: save, load, initialise from another run, open a run.
+"""Checkpoints: save, load, initialise from another run, and the trained model of a run folder.
 
-A run folder holds ``config.json`` (the resolved configuration and the dataset path),
-``metrics.jsonl`` (mi_nerf.training.loop) and ``checkpoint.npz``:
+A run folder's ``checkpoint.npz`` (mi_nerf.training.run_folder) holds:
 
 - ``parameter/<name>``: every parameter of the model ('coarse.trunk.0.weight', ...);
 - ``adam_count/<name>``, ``adam_first/<name>``, ``adam_second/<name>``: Adam's state;
@@ -28,10 +27,7 @@ from mi_nerf.config import TrainConfig
 from mi_nerf.data.splits import scene_bounds
 from mi_nerf.errors import UserError
 from mi_nerf.model import NeRFModel
-
-CHECKPOINT = "checkpoint.npz"
-CONFIG = "config.json"
-METRICS = "metrics.jsonl"
+from mi_nerf.training import run_folder
 
 
 def new_optimizer(model: NeRFModel, learning_rate: float) -> dr.opt.Adam:
@@ -147,43 +143,14 @@ def _restore_grid(model: NeRFModel, arrays: dict) -> None:
         model.grid.load_state(arrays["grid_density"])
 
 
-# --- run folders ----------------------------------------------------------------------------
-
-
-def open_run(run: str | Path) -> tuple[TrainConfig, Path]:
-    """(config, dataset path) of an existing run folder, with clear errors. Reads the nested
-    config.json and the flat one of runs written before the config was nested."""
-    run = Path(run)
-    stored = files.read_json(run / CONFIG) if (run / CONFIG).exists() else None
-    if stored is None or not (run / CHECKPOINT).exists():
-        raise UserError(f"{run}: not a training run (needs {CONFIG} and {CHECKPOINT}); train one with mi-nerf train")
-    dataset = stored.pop("dataset", None)
-    stored.pop("downscale", None)
-    if not isinstance(dataset, str):
-        raise UserError(f"{run / CONFIG}: no 'dataset' path; is this a run folder written by mi-nerf train?")
-    return configuration.from_dict(stored, str(run / CONFIG)), Path(dataset)
-
-
-def trained_downscale(run: str | Path) -> int:
-    """The downscale factor the run's images were trained at (1 for runs that do not say)."""
-    value = files.read_json(Path(run) / CONFIG).get("downscale", 1)
-    if not isinstance(value, int) or value < 1:
-        raise UserError(f"{Path(run) / CONFIG}: downscale must be a positive integer, got {value!r}")
-    return value
-
-
-def write_config(run: Path, config: TrainConfig, dataset: Path, downscale: int = 1) -> None:
-    """Write the run's config.json: the dataset path and the downscale factor its images were
-    trained at, then the nested config."""
-    files.write_json(run / CONFIG, {"dataset": str(Path(dataset).resolve()), "downscale": downscale,
-                                    **configuration.as_dict(config)})
+# --- the trained model of a run folder ------------------------------------------------------
 
 
 def load_trained_model(run: str | Path) -> tuple[NeRFModel, TrainConfig, Path]:
     """The trained model of a run folder (for rendering and evaluation)."""
-    config, dataset = open_run(run)
+    config, dataset = run_folder.open_run(run)
     model = NeRFModel(config, scene_bounds(dataset))  # reads the train images only without dataset.json
-    path = Path(run) / CHECKPOINT
+    path = Path(run) / run_folder.CHECKPOINT
     arrays = read(path)
     model.from_numpy(parameters_of(arrays, model, path))
     _restore_grid(model, arrays)

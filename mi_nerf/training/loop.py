@@ -6,18 +6,13 @@
   logging to ``metrics.jsonl``, validation, checkpoints, time budgets and evaluations
   (mi_nerf.studies.sweep) are all hooks.
 - :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
-  its standard hooks, fresh, resumed or initialised from another run.
-
-``metrics.jsonl`` holds one JSON object a line: ``{"step", "loss", "psnr", "lr",
-"samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps (``seconds``:
-training time so far, validation and checkpoint writes excluded, carried across a resume;
-``terms``: each named loss term) and ``{"step", "val_psnr"}`` at each validation.
+  its standard hooks, fresh, resumed or initialised from another run; what the folder holds
+  is mi_nerf.training.run_folder's.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -27,7 +22,7 @@ from typing import Callable, Protocol, Sequence
 import drjit as dr
 import numpy as np
 
-from mi_nerf.training import checkpoint, randomness, sizing
+from mi_nerf.training import checkpoint, randomness, run_folder, sizing
 from mi_nerf.training.step import StepStats, train_step
 from mi_nerf.data import splits, files
 from mi_nerf import memory
@@ -215,13 +210,13 @@ class MetricsLog:
         loss = float(stats.loss.array[0])
         if not math.isfinite(loss):
             raise UserError(f"training diverged: the loss is {loss} at step {run.step}; the last good checkpoint "
-                            f"({self.path.parent / checkpoint.CHECKPOINT}) is kept. "
+                            f"({self.path.parent / run_folder.CHECKPOINT}) is kept. "
                             "Try a lower optimisation.learning_rate.")
         terms = {name: float(value.array[0]) for name, value in stats.terms.items()}
         self.last = {"step": run.step, "loss": loss, "psnr": metrics.psnr_from_mse(terms["colour"]),
                      "lr": run.learning_rate(run.step - 1), "samples_per_ray": stats.samples_per_ray,
                      "seconds": run.trained_seconds, "terms": terms}
-        append_metrics(self.path, self.last)
+        run_folder.append_metrics(self.path, self.last)
 
 
 class Validation:
@@ -236,7 +231,7 @@ class Validation:
         if training.validation is None or every == 0 or run.step % every:
             return
         self.last = {"step": run.step, "val_psnr": validation_psnr(run)}
-        append_metrics(self.path, self.last)
+        run_folder.append_metrics(self.path, self.last)
 
 
 class Checkpoints:
@@ -285,39 +280,6 @@ def validation_psnr(run: TrainingRun) -> float:
     return float(np.mean(values))
 
 
-def append_metrics(path: Path, record: dict) -> None:
-    """Append one strict-JSON line to a metrics.jsonl file and flush it."""
-    with open(path, "a") as handle:
-        handle.write(json.dumps(files.json_ready(record), allow_nan=False) + "\n")
-
-
-def read_metrics(run: str | Path) -> list[dict]:
-    """The records of a run's metrics.jsonl, in order; a line cut short by an interruption
-    is skipped."""
-    records = []
-    for line in (Path(run) / checkpoint.METRICS).read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return records
-
-
-def _truncate_metrics(folder: Path, step: int) -> None:
-    """Drop metrics.jsonl lines logged after the checkpoint (an interrupted run's tail), so
-    the resumed run's lines follow on without duplicates."""
-    if (folder / checkpoint.METRICS).exists():
-        kept = [record for record in read_metrics(folder) if record.get("step", 0) <= step]
-        files.write_text(folder / checkpoint.METRICS, "".join(json.dumps(record) + "\n" for record in kept))
-
-
-def _remove_stale_temporaries(folder: Path) -> None:
-    """Temporaries of a writer that was killed mid-write (mi_nerf.data.files.atomic_path)."""
-    for name in (checkpoint.CHECKPOINT, checkpoint.CONFIG, checkpoint.METRICS):
-        for stale in folder.glob(f".{name}.*.tmp{Path(name).suffix}"):
-            stale.unlink(missing_ok=True)
-
-
 def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
                     initialise: str | Path | None = None, progress: bool = True,
                     announce: Callable[[str], None] | None = None, downscale: int = 1) -> tuple[TrainingRun, dict]:
@@ -331,17 +293,17 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
                                   downscale)
     run = start(training, config, initialise)
     if resume_run:
-        resume(run, folder / checkpoint.CHECKPOINT)
+        resume(run, folder / run_folder.CHECKPOINT)
     if announce is not None:
         announce(run.plan.describe())
     files.make_output_folder(folder)
-    _remove_stale_temporaries(folder)
+    run_folder.remove_stale_temporaries(folder)
     if resume_run:
-        _truncate_metrics(folder, run.step)
-    checkpoint.write_config(folder, run.config, training.dataset, downscale)
-    log = MetricsLog(folder / checkpoint.METRICS)
-    validation = Validation(folder / checkpoint.METRICS)
-    hooks = [log, validation, Checkpoints(folder / checkpoint.CHECKPOINT)]
+        run_folder.truncate_metrics(folder, run.step)
+    run_folder.write_config(folder, run.config, training.dataset, downscale)
+    log = MetricsLog(folder / run_folder.METRICS)
+    validation = Validation(folder / run_folder.METRICS)
+    hooks = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT)]
     if progress:
         hooks.append(ProgressBar(run, log, validation))
     fit(run, hooks)
