@@ -256,12 +256,14 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class LoggingConfig:
-    """What a run writes, and how often."""
+    """What a run writes into its folder (mi_nerf.training.run_folder), and how often; every
+    interval counts optimisation steps."""
 
     log_every: int = 50
     """Steps between lines of metrics.jsonl (loss and training PSNR)."""
     validate_every: int = 500
-    """Steps between validation PSNRs on the val split (0 = never)."""
+    """Steps between validation PSNRs on the val split (0 = never); the time they take is not
+    counted as training time."""
     validation_views: int = 2
     """Val views rendered at each validation."""
     checkpoint_every: int = 500
