@@ -158,14 +158,14 @@ def _run_inspect(arguments) -> None:
 
 
 def _add_train(commands, parent) -> None:
-    from mi_nerf.config import DEFAULT_PRESET, PRESET_DESCRIPTIONS
+    from mi_nerf.config.presets import DEFAULT_PRESET, PRESETS
 
-    presets = "\n".join(f"  {name:<12} {text}" for name, text in PRESET_DESCRIPTIONS.items())
+    presets = "\n".join(f"  {name:<12} {preset.description}" for name, preset in PRESETS.items())
     command = commands.add_parser("train", parents=[parent], help="train a NeRF on a dataset",
                                   formatter_class=argparse.RawDescriptionHelpFormatter,
                                   description=f"Train a NeRF on a dataset folder.\n\npresets:\n{presets}\n\n"
                                               "Config keys are group.key (field, sampling, optimisation, loss, "
-                                              "logging) or seed, deterministic, chunk; see mi_nerf/config.py.")
+                                              "logging) or seed, deterministic, chunk; see mi_nerf/config/__init__.py.")
     command.add_argument("data", help="dataset folder")
     command.add_argument("--out", required=True, help="run folder (config, metrics.jsonl, checkpoint)")
     command.add_argument("--preset", help=f"named configuration (default: {DEFAULT_PRESET})")
@@ -184,22 +184,23 @@ def _add_train(commands, parent) -> None:
 def _run_train(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf.training import checkpoint, loop
+    from mi_nerf.training import loop, run_folder
     from mi_nerf import config as configuration
+    from mi_nerf.config import presets
 
     out = Path(arguments.out)
     overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
     downscale = arguments.downscale or 1
     if arguments.resume:
-        stored, _ = checkpoint.open_run(out)
+        stored, _ = run_folder.open_run(out)
         if arguments.preset or arguments.config or arguments.downscale:
             raise UserError("--resume continues the stored configuration; drop --preset, --config and --downscale")
         config = configuration.resolve(None, None, overrides, base=stored)
-        downscale = checkpoint.trained_downscale(out)
+        downscale = run_folder.trained_downscale(out)
     else:
-        if (out / checkpoint.CHECKPOINT).exists():
+        if (out / run_folder.CHECKPOINT).exists():
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
-        config = configuration.resolve(arguments.preset or configuration.DEFAULT_PRESET, arguments.config, overrides)
+        config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
                                       downscale=downscale)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
@@ -264,7 +265,7 @@ def _run_render(arguments) -> None:
     import time
     from pathlib import Path
 
-    from mi_nerf.training import checkpoint
+    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.rendering import images
     from mi_nerf import memory
@@ -274,7 +275,7 @@ def _run_render(arguments) -> None:
         return
 
     model, config, dataset = _load_for_rendering(arguments)
-    downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
+    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
     split = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     if arguments.views:
         split = splits.first_views(split, arguments.views)
@@ -293,7 +294,7 @@ def _run_render_path(arguments) -> None:
     import numpy as np
 
     from mi_nerf.geometry import camera_path, field_functions, video
-    from mi_nerf.training import checkpoint
+    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf import memory
 
@@ -303,7 +304,7 @@ def _run_render_path(arguments) -> None:
     files.make_output_folder(out.parent)
     model, config, dataset = _load_for_rendering(arguments)
     reference = splits.load_split(dataset, arguments.split, with_depth=False,
-                                downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
+                                downscale=arguments.downscale or run_folder.trained_downscale(arguments.run))
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
     up_axis = (splits.read_info(dataset) or {}).get("up_axis", "z")
     poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
@@ -391,14 +392,14 @@ def _add_eval(commands, parent) -> None:
 def _run_eval(arguments) -> None:
     from pathlib import Path
 
-    from mi_nerf.training import checkpoint
+    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.evaluation import scoring
     from mi_nerf import memory
 
     model, config, dataset = _load_for_rendering(arguments)
     split = splits.load_split(dataset, arguments.split,
-                            downscale=arguments.downscale or checkpoint.trained_downscale(arguments.run))
+                            downscale=arguments.downscale or run_folder.trained_downscale(arguments.run))
     if arguments.views:
         split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)

@@ -25,10 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mi_nerf import config as configuration
-from mi_nerf.training import checkpoint, loop
-from mi_nerf.data import splits, files
-from mi_nerf.evaluation import scoring
-from mi_nerf import memory
+from mi_nerf.studies.run_scores import score_run
+from mi_nerf.training import loop, run_folder
 
 
 @dataclass(frozen=True)
@@ -104,33 +102,18 @@ def stage_config(scale: str, stage: Stage, extra: list[str]) -> configuration.Tr
                                  [*COMMON, f"optimisation.decay_steps={chosen.decay_steps}", *stage.overrides, *extra])
 
 
-def score(run: Path, dataset: Path, split_name: str = "val", views: int | None = None) -> dict:
-    """Render and score a finished run on a split; writes RUN/<split>/metrics.json."""
-    model, config, _ = checkpoint.load_trained_model(run)
-    split = splits.load_split(dataset, split_name)
-    if views:
-        split = splits.first_views(split, views)
-    return scoring.score_split(model, split, run / split_name, memory.render_chunk(config), progress=False)
-
-
 def run_stage(dataset: Path, folder: Path, config: configuration.TrainConfig, previous: Path | None = None,
               views: int | None = None, progress: bool = True) -> dict:
     """Train one stage (resuming its own checkpoint, or starting from ``previous``'s parameters,
     or from scratch), score it on the val split, and return the mean metrics with
     ``iterations`` and ``train_seconds``. A stage already scored is only read back."""
     if not (folder / "val" / "metrics.json").exists():
-        resume = (folder / checkpoint.CHECKPOINT).exists()
-        initialise = previous / checkpoint.CHECKPOINT if previous is not None and not resume else None
+        resume = (folder / run_folder.CHECKPOINT).exists()
+        initialise = previous / run_folder.CHECKPOINT if previous is not None and not resume else None
         loop.train_in_folder(dataset, folder, config, resume_run=resume, initialise=initialise, progress=progress)
-        score(folder, dataset, "val", views)
-    mean = files.read_json(folder / "val" / "metrics.json")["mean"]
-    return {"iterations": config.optimisation.iterations, "train_seconds": training_seconds(folder), **mean}
-
-
-def training_seconds(run: Path) -> float:
-    """The training time a run logged last (validation excluded), from its metrics.jsonl."""
-    logged = [record["seconds"] for record in loop.read_metrics(run) if "seconds" in record]
-    return logged[-1] if logged else 0.0
+    mean = score_run(folder, dataset, "val", views=views)["mean"]
+    return {"iterations": config.optimisation.iterations, "train_seconds": run_folder.training_seconds(folder) or 0.0,
+            **mean}
 
 
 def run(dataset: str | Path, out: str | Path, scale: str = "cpu", extra: list[str] = (), views: int | None = None,

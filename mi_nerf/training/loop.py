@@ -1,29 +1,18 @@
-"""Training: a pure step, and a loop with hooks.
+"""Training: the loop around the step, with hooks.
 
-- :func:`train_step` is one optimisation step on one batch of rays: the model renders the
-  batch, names its loss terms (:meth:`~mi_nerf.model.NeRFModel.get_loss_dict`), the step
-  weighs and sums them (:func:`~mi_nerf.model.loss_weights`), back-propagates and takes one
-  Adam step. A batch too large for the memory budget is split into micro-batches whose
-  gradients add up to the whole batch's (mi_nerf.memory); their random numbers are the
-  whole batch's too (:class:`~mi_nerf.training.randomness.SlicedGenerator`), so the split step is the
-  same step up to float rounding.
-- :func:`fit` repeats it: it draws each step's pixels and random numbers from (seed, step)
-  (mi_nerf.training.randomness), sets the scheduled learning rate, refreshes the occupancy grid, and
-  calls its hooks after every step: logging to ``metrics.jsonl``, validation, checkpoints,
-  time budgets and evaluations (mi_nerf.studies.sweep) are all hooks.
+- :func:`fit` repeats :func:`mi_nerf.training.step.train_step`: it draws each step's pixels
+  and random numbers from (seed, step) (mi_nerf.training.randomness), sets the scheduled
+  learning rate, refreshes the occupancy grid, and calls its hooks after every step:
+  logging to ``metrics.jsonl``, validation, checkpoints, time budgets and evaluations
+  (mi_nerf.studies.sweep) are all hooks.
 - :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
-  its standard hooks, fresh, resumed or initialised from another run.
-
-``metrics.jsonl`` holds one JSON object a line: ``{"step", "loss", "psnr", "lr",
-"samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps (``seconds``:
-training time so far, validation and checkpoint writes excluded, carried across a resume;
-``terms``: each named loss term) and ``{"step", "val_psnr"}`` at each validation.
+  its standard hooks, fresh, resumed or initialised from another run; what the folder holds
+  is mi_nerf.training.run_folder's.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -33,82 +22,17 @@ from typing import Callable, Protocol, Sequence
 import drjit as dr
 import numpy as np
 
-from mi_nerf.training import checkpoint, randomness, sizing
+from mi_nerf.training import checkpoint, randomness, run_folder, sizing
+from mi_nerf.training.step import StepStats, train_step
 from mi_nerf.data import splits, files
 from mi_nerf import memory
 from mi_nerf.evaluation import metrics
 from mi_nerf import config as configuration
 from mi_nerf.config import TrainConfig, learning_rate_at
 from mi_nerf.errors import UserError
-from mi_nerf.model import NeRFModel, loss_weights
+from mi_nerf.model import NeRFModel
 from mi_nerf.data.rays import RayBatch, RayTable
 
-
-@dataclasses.dataclass
-class StepStats:
-    """What one step measured (Floats are detached and unevaluated until read)."""
-
-    loss: object
-    """Float (1): the weighted sum of the loss terms."""
-    terms: dict
-    """Name -> Float (1): each unweighted loss term, averaged over the whole batch."""
-    samples: tuple[int, int]
-    """Samples the coarse and the fine field were evaluated at."""
-    micro_batches: int
-    """Slices the batch was rendered and back-propagated in."""
-    rays: int
-    """Rays in the batch."""
-
-    @property
-    def samples_per_ray(self) -> float:
-        """Evaluated samples per ray (both fields)."""
-        return sum(self.samples) / self.rays
-
-
-def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config: TrainConfig, rng,
-               micro_batch_rays: int | None = None, progress: float = 0.0) -> StepStats:
-    """One optimisation step on ``batch``; returns its :class:`StepStats`.
-
-    loss = sum over terms of weight * term, each term a mean over the batch's rays, with the
-    weights of :func:`mi_nerf.model.loss_weights` at ``progress`` (step / iterations). With
-    ``micro_batch_rays`` smaller than the batch, the batch is rendered and back-propagated in
-    consecutive slices of that many rays, each slice's loss scaled by its share of the rays,
-    so the summed gradient is the whole batch's. ``rng``: the step's ``drjit.rng`` generator.
-    The learning rate is the optimizer's (set by the caller).
-    """
-    rays = len(batch)
-    size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
-    parts = [(start, min(size, rays - start)) for start in range(0, rays, size)]
-    weights = loss_weights(config.loss, progress)
-    shared = randomness.SlicedGenerator(rng, rays) if len(parts) > 1 and rng is not None else None
-    model.load_parameters(optimizer)
-    totals: dict = {}
-    samples = [0, 0]
-    for start, count in parts:
-        part = batch if len(parts) == 1 else batch.select(start, count)
-        part_rng = rng if shared is None else shared.view(start, count)
-        output = model(part, rng=part_rng)
-        terms = model.get_loss_dict(output, part)
-        share = count / rays
-        loss = sum(weights[name] * value for name, value in terms.items()) * share
-        # A batch whose samples were all culled (empty space) has a loss without gradient.
-        dr.backward(loss, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
-        for name, value in {"loss": loss, **{name: value * share for name, value in terms.items()}}.items():
-            totals[name] = dr.detach(value) if name not in totals else totals[name] + dr.detach(value)
-        samples[0] += output.coarse_samples
-        samples[1] += output.fine_samples
-        if len(parts) > 1:  # bound memory: finish this slice's gradients before the next one
-            dr.eval([value.grad for value in _parameter_values(optimizer)])
-    optimizer.step()
-    loss = totals.pop("loss")
-    return StepStats(loss, totals, (samples[0], samples[1]), len(parts), rays)
-
-
-def _parameter_values(optimizer: dr.opt.Adam) -> list:
-    return [state[0] for state in optimizer.state.values()]
-
-
-# --------------------------------------------------------------------------- data and runs
 
 
 @dataclasses.dataclass
@@ -286,13 +210,13 @@ class MetricsLog:
         loss = float(stats.loss.array[0])
         if not math.isfinite(loss):
             raise UserError(f"training diverged: the loss is {loss} at step {run.step}; the last good checkpoint "
-                            f"({self.path.parent / checkpoint.CHECKPOINT}) is kept. "
+                            f"({self.path.parent / run_folder.CHECKPOINT}) is kept. "
                             "Try a lower optimisation.learning_rate.")
         terms = {name: float(value.array[0]) for name, value in stats.terms.items()}
         self.last = {"step": run.step, "loss": loss, "psnr": metrics.psnr_from_mse(terms["colour"]),
                      "lr": run.learning_rate(run.step - 1), "samples_per_ray": stats.samples_per_ray,
                      "seconds": run.trained_seconds, "terms": terms}
-        append_metrics(self.path, self.last)
+        run_folder.append_metrics(self.path, self.last)
 
 
 class Validation:
@@ -307,7 +231,7 @@ class Validation:
         if training.validation is None or every == 0 or run.step % every:
             return
         self.last = {"step": run.step, "val_psnr": validation_psnr(run)}
-        append_metrics(self.path, self.last)
+        run_folder.append_metrics(self.path, self.last)
 
 
 class Checkpoints:
@@ -356,39 +280,6 @@ def validation_psnr(run: TrainingRun) -> float:
     return float(np.mean(values))
 
 
-def append_metrics(path: Path, record: dict) -> None:
-    """Append one strict-JSON line to a metrics.jsonl file and flush it."""
-    with open(path, "a") as handle:
-        handle.write(json.dumps(files.json_ready(record), allow_nan=False) + "\n")
-
-
-def read_metrics(run: str | Path) -> list[dict]:
-    """The records of a run's metrics.jsonl, in order; a line cut short by an interruption
-    is skipped."""
-    records = []
-    for line in (Path(run) / checkpoint.METRICS).read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return records
-
-
-def _truncate_metrics(folder: Path, step: int) -> None:
-    """Drop metrics.jsonl lines logged after the checkpoint (an interrupted run's tail), so
-    the resumed run's lines follow on without duplicates."""
-    if (folder / checkpoint.METRICS).exists():
-        kept = [record for record in read_metrics(folder) if record.get("step", 0) <= step]
-        files.write_text(folder / checkpoint.METRICS, "".join(json.dumps(record) + "\n" for record in kept))
-
-
-def _remove_stale_temporaries(folder: Path) -> None:
-    """Temporaries of a writer that was killed mid-write (mi_nerf.data.files.atomic_path)."""
-    for name in (checkpoint.CHECKPOINT, checkpoint.CONFIG, checkpoint.METRICS):
-        for stale in folder.glob(f".{name}.*.tmp{Path(name).suffix}"):
-            stale.unlink(missing_ok=True)
-
-
 def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
                     initialise: str | Path | None = None, progress: bool = True,
                     announce: Callable[[str], None] | None = None, downscale: int = 1) -> tuple[TrainingRun, dict]:
@@ -402,17 +293,17 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
                                   downscale)
     run = start(training, config, initialise)
     if resume_run:
-        resume(run, folder / checkpoint.CHECKPOINT)
+        resume(run, folder / run_folder.CHECKPOINT)
     if announce is not None:
         announce(run.plan.describe())
     files.make_output_folder(folder)
-    _remove_stale_temporaries(folder)
+    run_folder.remove_stale_temporaries(folder)
     if resume_run:
-        _truncate_metrics(folder, run.step)
-    checkpoint.write_config(folder, run.config, training.dataset, downscale)
-    log = MetricsLog(folder / checkpoint.METRICS)
-    validation = Validation(folder / checkpoint.METRICS)
-    hooks = [log, validation, Checkpoints(folder / checkpoint.CHECKPOINT)]
+        run_folder.truncate_metrics(folder, run.step)
+    run_folder.write_config(folder, run.config, training.dataset, downscale)
+    log = MetricsLog(folder / run_folder.METRICS)
+    validation = Validation(folder / run_folder.METRICS)
+    hooks = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT)]
     if progress:
         hooks.append(ProgressBar(run, log, validation))
     fit(run, hooks)
