@@ -91,11 +91,19 @@ def _backend_options(suppress: bool) -> argparse.ArgumentParser:
     return parent
 
 
+def _command(commands, name: str, handler, uses_drjit: bool = True, **options) -> argparse.ArgumentParser:
+    """Add sub-command ``name`` (``options`` go to argparse's add_parser) that runs ``handler(arguments)``;
+    ``uses_drjit=False`` for a command that only reads files (Dr.Jit is then not loaded)."""
+    command = commands.add_parser(name, **options)
+    command.set_defaults(handler=handler, uses_drjit=uses_drjit)
+    return command
+
+
 def _add_generate(commands, parent) -> None:
     from mi_nerf.data import scenes, surface
 
-    command = commands.add_parser(
-        "generate", parents=[parent], help="render a Blender-style dataset with exact depth",
+    command = _command(commands, "generate", _run_generate, parents=[parent],
+        help="render a Blender-style dataset with exact depth",
         description="Render posed RGBA images and exact ground-truth depth (EXR) of a built-in "
                     f"scene ({', '.join(scenes.SCENES)}) or a Mitsuba XML scene file.")
     command.add_argument("scene", help="built-in scene name or path of a Mitsuba .xml scene")
@@ -112,7 +120,6 @@ def _add_generate(commands, parent) -> None:
                          help="ground-truth surface points for mesh-eval, written to surface.npz "
                               f"(default {surface.DEFAULT_POINTS}; 0 = none)")
     command.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
-    command.set_defaults(handler=_run_generate)
 
 
 def _run_generate(arguments) -> None:
@@ -129,11 +136,10 @@ def _run_generate(arguments) -> None:
 
 
 def _add_inspect(commands, parent) -> None:
-    command = commands.add_parser("inspect", parents=[parent], help="validate a dataset and summarise it",
-                                  description="Load every split of a dataset, checking every file, "
-                                              "and print what it holds.")
+    command = _command(commands, "inspect", _run_inspect, parents=[parent],
+        help="validate a dataset and summarise it",
+        description="Load every split of a dataset, checking every file, and print what it holds.")
     command.add_argument("data", help="dataset folder")
-    command.set_defaults(handler=_run_inspect)
 
 
 def _run_inspect(arguments) -> None:
@@ -161,11 +167,12 @@ def _add_train(commands, parent) -> None:
     from mi_nerf.config.presets import DEFAULT_PRESET, PRESETS
 
     presets = "\n".join(f"  {name:<12} {preset.description}" for name, preset in PRESETS.items())
-    command = commands.add_parser("train", parents=[parent], help="train a NeRF on a dataset",
-                                  formatter_class=argparse.RawDescriptionHelpFormatter,
-                                  description=f"Train a NeRF on a dataset folder.\n\npresets:\n{presets}\n\n"
-                                              "Config keys are group.key (field, sampling, optimisation, loss, "
-                                              "logging) or seed, deterministic, chunk; see mi_nerf/config/__init__.py.")
+    command = _command(commands, "train", _run_train, parents=[parent],
+        help="train a NeRF on a dataset",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=f"Train a NeRF on a dataset folder.\n\npresets:\n{presets}\n\n"
+                    "Config keys are group.key (field, sampling, optimisation, loss, "
+                    "logging) or seed, deterministic, chunk; see mi_nerf/config/__init__.py.")
     command.add_argument("data", help="dataset folder")
     command.add_argument("--out", required=True, help="run folder (config, metrics.jsonl, checkpoint)")
     command.add_argument("--preset", help=f"named configuration (default: {DEFAULT_PRESET})")
@@ -178,7 +185,6 @@ def _add_train(commands, parent) -> None:
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "
                               "run keeps its own)")
-    command.set_defaults(handler=_run_train)
 
 
 def _run_train(arguments) -> None:
@@ -199,7 +205,8 @@ def _run_train(arguments) -> None:
         downscale = run_folder.trained_downscale(out)
     else:
         if (out / run_folder.CHECKPOINT).exists():
-            raise UserError(f"{out}: already holds a training run; pass --resume to continue it or choose another --out")
+            raise UserError(f"{out}: already holds a training run; pass --resume to continue it "
+                            "or choose another --out")
         config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
                                       downscale=downscale)
@@ -207,10 +214,14 @@ def _run_train(arguments) -> None:
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
 
-def _add_run_arguments(command, out_help: str) -> None:
-    """The arguments of the commands that use a trained run: RUN, --split, --out, --chunk, --depth."""
+def _run_command(commands, parent, name: str, handler, help: str, description: str, out_help: str,
+                 views_help: str) -> argparse.ArgumentParser:
+    """Add sub-command ``name`` that renders a trained run, with the arguments every such command takes:
+    RUN, --split, --views, --out, --chunk, --depth, --downscale, --render-threshold."""
+    command = _command(commands, name, handler, parents=[parent], help=help, description=description)
     command.add_argument("run", help="run folder written by mi-nerf train")
     command.add_argument("--split", default="test", choices=("train", "val", "test"))
+    command.add_argument("--views", type=positive_int, help=views_help)
     command.add_argument("--out", help=out_help)
     command.add_argument("--chunk", type=positive_int, help="rays per chunk (default: what the memory budget allows)")
     command.add_argument("--depth", choices=("expected", "median"), default="expected",
@@ -221,6 +232,7 @@ def _add_run_arguments(command, out_help: str) -> None:
     command.add_argument("--render-threshold", type=_unit_interval, metavar="E",
                          help="a single-field model's rays stop below transmittance E and samples lighter than E "
                               "go uncoloured; 0 = the full evaluation (default: the run's sampling.render_threshold)")
+    return command
 
 
 def _load_for_rendering(arguments):
@@ -247,18 +259,17 @@ def _unit_interval(text: str) -> float:
 
 
 def _add_render(commands, parent) -> None:
-    command = commands.add_parser("render", parents=[parent], help="render a split with a trained model",
-                                  description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = z-depth of the --depth "
-                                              "estimator, A = accumulated opacity) for every view, and render.json.")
-    _add_run_arguments(command, "output folder (default RUN/SPLIT); with --path, the video FILE.mp4")
-    command.add_argument("--views", type=positive_int, help="render only the first N views")
+    command = _run_command(commands, parent, "render", _run_render, help="render a split with a trained model",
+        description="Write r_{i}.png (RGB on white) and r_{i}_depth.exr (Z = z-depth of the --depth "
+                    "estimator, A = accumulated opacity) for every view, and render.json.",
+        out_help="output folder (default RUN/SPLIT); with --path, the video FILE.mp4",
+        views_help="render only the first N views")
     command.add_argument("--path", choices=("orbit", "spiral"),
                          help="render a video along this camera path instead of the split's views: FILE.mp4, "
                               "FILE_depth.mp4 and the frames in FILE.frames/ (an interrupted run resumes); the "
                               "path takes the distance and elevation of the --split cameras")
     command.add_argument("--frames", type=positive_int, default=120, help="frames of the --path video (default 120)")
     command.add_argument("--fps", type=positive_int, default=30, help="frames per second of the video (default 30)")
-    command.set_defaults(handler=_run_render)
 
 
 def _run_render(arguments) -> None:
@@ -329,8 +340,8 @@ def _threshold(text: str):
 def _add_mesh(commands, parent) -> None:
     from mi_nerf.geometry import mesh
 
-    command = commands.add_parser(
-        "mesh", parents=[parent], help="extract a coloured triangle mesh from a trained model",
+    command = _command(commands, "mesh", _run_mesh, parents=[parent],
+        help="extract a coloured triangle mesh from a trained model",
         description="Evaluate the trained density on a lattice over the scene box (skipping cells the "
                     "occupancy grid marks empty), run marching cubes at the threshold, colour each vertex as "
                     "seen along its normal, and write a binary PLY.")
@@ -346,7 +357,6 @@ def _add_mesh(commands, parent) -> None:
     command.add_argument("--cull", action="store_true",
                          help="keep only the faces a training camera sees (drops interior sheets the field was "
                               "never told about)")
-    command.set_defaults(handler=_run_mesh)
 
 
 def _run_mesh(arguments) -> None:
@@ -381,12 +391,11 @@ def _run_mesh(arguments) -> None:
 
 
 def _add_eval(commands, parent) -> None:
-    command = commands.add_parser("eval", parents=[parent], help="score a trained model on a split",
-                                  description="Render a split and write metrics.json: per-view and mean PSNR, "
-                                              "SSIM and depth errors on the ground-truth hit mask.")
-    _add_run_arguments(command, "output folder for images and metrics.json (default RUN/SPLIT)")
-    command.add_argument("--views", type=positive_int, help="score only the first N views")
-    command.set_defaults(handler=_run_eval)
+    _run_command(commands, parent, "eval", _run_eval, help="score a trained model on a split",
+        description="Render a split and write metrics.json: per-view and mean PSNR, "
+                    "SSIM and depth errors on the ground-truth hit mask.",
+        out_help="output folder for images and metrics.json (default RUN/SPLIT)",
+        views_help="score only the first N views")
 
 
 def _run_eval(arguments) -> None:
@@ -422,8 +431,8 @@ def _positive_float(text: str) -> float:
 
 
 def _add_depth_eval(commands) -> None:
-    command = commands.add_parser(
-        "depth-eval", help="score predicted depth EXRs against ground truth",
+    command = _command(commands, "depth-eval", _run_depth_eval, uses_drjit=False,
+        help="score predicted depth EXRs against ground truth",
         description="Depth metrics (AbsRel, SqRel, RMSE, RMSE-log, MAE, delta < 1.01/1.05/1.25, mask IoU) "
                     "of predicted r_{i}_depth.exr files against ground-truth ones, per view and mean. "
                     "NaN, inf and <= 0 depths in the mask are counted and excluded.")
@@ -438,7 +447,6 @@ def _add_depth_eval(commands) -> None:
     command.add_argument("--no-plots", action="store_true", help="write no plots, even with --json")
     command.add_argument("--plot-max", type=_positive_float, default=0.1, metavar="X",
                          help="relative error at the top of the heat maps' colour scale (default 0.1 = 10%%)")
-    command.set_defaults(handler=_run_depth_eval, uses_drjit=False)  # files only: Dr.Jit is not loaded
 
 
 def _run_depth_eval(arguments) -> None:
@@ -461,8 +469,8 @@ def _run_depth_eval(arguments) -> None:
 
 
 def _add_mesh_eval(commands, parent) -> None:
-    command = commands.add_parser(
-        "mesh-eval", parents=[parent], help="score a mesh against a dataset's ground-truth surface",
+    command = _command(commands, "mesh-eval", _run_mesh_eval, parents=[parent],
+        help="score a mesh against a dataset's ground-truth surface",
         description="Accuracy, completeness, Chamfer-L1, precision/recall/F-score at 0.5%% and 1%% of the box "
                     "diagonal and normal consistency of a PLY mesh against DATA/surface.npz (written by "
                     "mi-nerf generate), on points sampled uniformly by area on the mesh; by default only the "
@@ -476,7 +484,6 @@ def _add_mesh_eval(commands, parent) -> None:
     command.add_argument("--seed", type=int, default=0, help="seed of the mesh samples (default 0)")
     command.add_argument("--no-cull", action="store_true",
                          help="score every mesh sample, also those no training camera sees (interior sheets)")
-    command.set_defaults(handler=_run_mesh_eval)
 
 
 def _run_mesh_eval(arguments) -> None:
@@ -491,7 +498,6 @@ def _run_mesh_eval(arguments) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.", parents=[_backend_options(False)])
-    parser.set_defaults(uses_drjit=True)
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     parent = _backend_options(True)
     _add_generate(commands, parent)
