@@ -13,6 +13,7 @@ Every module that needs Mitsuba or Dr.Jit calls :func:`use` (directly or through
 from __future__ import annotations
 
 import glob
+import importlib
 import os
 import re
 import sys
@@ -50,6 +51,7 @@ LLVM_FIX = (
 )
 
 _active_backend: str | None = None
+_autodiff = None  # drjit.<backend>.ad once a backend is active (_autodiff_module)
 
 
 class BackendError(UserError):
@@ -119,7 +121,7 @@ def use(backend: str = "llvm", threads: int | None = None):
     worker threads on the CPU (``drjit.set_thread_count``; Dr.Jit reads no environment
     variable for it); None keeps Dr.Jit's default, one per core.
     """
-    global _active_backend
+    global _active_backend, _autodiff
     if backend not in VARIANTS:
         raise BackendError(f"unknown backend {backend!r}; choose one of: {', '.join(VARIANTS)}")
     if _active_backend is not None and _active_backend != backend:
@@ -138,6 +140,7 @@ def use(backend: str = "llvm", threads: int | None = None):
     if threads is not None:
         drjit.set_thread_count(threads)
     _active_backend = backend
+    _autodiff = importlib.import_module(f"drjit.{backend}.ad")
     return mitsuba
 
 
@@ -154,10 +157,12 @@ def mitsuba():
 
 
 def _autodiff_module():
-    """``drjit.cuda.ad`` or ``drjit.llvm.ad``: the active backend's array types with autodiff."""
-    import importlib
-
-    return importlib.import_module(f"drjit.{active()}.ad")
+    """``drjit.cuda.ad`` or ``drjit.llvm.ad``: the active backend's array types with autodiff
+    (loading the default backend when none was chosen yet). Kept from :func:`use`, so that
+    ``backend.Float`` etc. cost a dictionary look-up."""
+    if _autodiff is None:
+        use(active())
+    return _autodiff
 
 
 def array_types():
@@ -169,3 +174,19 @@ def array_types():
 def array3f_type():
     """The Array3f type (with autodiff) of the active backend."""
     return _autodiff_module().Array3f
+
+
+def as_columns(vectors):
+    """A Dr.Jit vector of C components and width N (an Array3f, a hash grid's ArrayXf of
+    features) as the TensorXf (C, N) the fields take: row c holds component c, column j entry j.
+    Example: an Array3f of the entries (1, 2, 3) and (4, 5, 6) -> [[1, 4], [2, 5], [3, 6]]."""
+    import drjit
+
+    return _autodiff_module().TensorXf(drjit.ravel(vectors, order="C"), (len(vectors), drjit.width(vectors)))
+
+
+def as_array3f(columns):
+    """The reverse of :func:`as_columns` for three rows: TensorXf (3, N) -> Array3f of width N."""
+    import drjit
+
+    return drjit.unravel(_autodiff_module().Array3f, columns.array, order="C")

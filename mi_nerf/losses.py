@@ -14,9 +14,7 @@ def colour_mse(colour, target):
         colour: TensorXf (3, R), e.g. ``RenderedRays.colour``.
         target: Array3f (R).
     """
-    _, _, TensorXf, _ = backend.array_types()
-    flat_target = TensorXf(dr.ravel(target, order="C"), (3, dr.width(target)))
-    return dr.mean(dr.square(colour - flat_target), axis=None)
+    return dr.mean(dr.square(colour - backend.as_columns(target)), axis=None)
 
 
 def opacity_mse(opacity, alpha):

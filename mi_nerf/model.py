@@ -123,7 +123,6 @@ class NeRFModel:
         pass) are, and with ``march`` only those of rays not yet opaque (:meth:`_march`); the
         others count as empty space (density 0).
         """
-        _, _, TensorXf, _ = backend.array_types()
         samples = edges.shape[1] - 1
         midpoints = sampling.interval_midpoints(edges)
         points = sampling.sample_positions(rays.origins, rays.directions, midpoints)
@@ -145,13 +144,12 @@ class NeRFModel:
     def _evaluate_kept(self, field: RadianceField, points, directions, keep):
         """(sigma (1, N), colour (3, N), kept count): ``field`` run on the columns of
         ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.rendering.culling)."""
-        _, _, TensorXf, _ = backend.array_types()
         index, inverse, kept = culling.compact(keep)
         if kept == 0:
-            return dr.zeros(TensorXf, (1, dr.width(keep))), dr.zeros(TensorXf, (3, dr.width(keep))), 0
+            return dr.zeros(backend.TensorXf, (1, dr.width(keep))), dr.zeros(backend.TensorXf, (3, dr.width(keep))), 0
         sigma, colour = self._field_at(field, culling.select_columns(points, index),
                                        culling.select_columns(directions, index))
-        sigma = culling.expand_columns(dr.reshape(TensorXf, sigma, (1, dr.width(index))), inverse, keep)
+        sigma = culling.expand_columns(dr.reshape(backend.TensorXf, sigma, (1, dr.width(index))), inverse, keep)
         return sigma, culling.expand_columns(colour, inverse, keep), kept
 
     def _march(self, field: RadianceField, points, directions, keep, edges):
@@ -162,15 +160,14 @@ class NeRFModel:
         evaluated so far, is still at least ``sampling.termination_threshold``; the live
         rays' samples are compacted, so the field runs only on them. A skipped sample would
         have had weight below the threshold. Returns (sigma (1, N), colour (3, N), kept count)."""
-        Float, UInt32, TensorXf, _ = backend.array_types()
         ray_count, samples = edges.shape[0], edges.shape[1] - 1
         limit = -math.log(self.config.sampling.termination_threshold)
         segment = self.config.sampling.segment_samples
         lengths = dr.detach(sampling.interval_lengths(edges).array)
-        rank = UInt32(dr.block_prefix_sum(Float(keep), samples, exclusive=True))  # among the ray's kept samples
-        optical_depth = dr.zeros(Float, ray_count)
-        sigma = dr.zeros(TensorXf, (1, ray_count * samples))
-        colour = dr.zeros(TensorXf, (3, ray_count * samples))
+        rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))  # among the ray's kept samples
+        optical_depth = dr.zeros(backend.Float, ray_count)
+        sigma = dr.zeros(backend.TensorXf, (1, ray_count * samples))
+        colour = dr.zeros(backend.TensorXf, (3, ray_count * samples))
         kept_total, first = 0, 0
         while first < samples:
             alive = dr.repeat(optical_depth < limit, samples)

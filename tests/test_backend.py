@@ -73,3 +73,15 @@ def test_dr_eval_traverses_a_record_dataclass():
     assert all(value.state == dr.VarState.Evaluated for value in (batch.origins.x, batch.z_scale, batch.alpha))
     with pytest.raises(AttributeError, match="no attribute 'Float64'"):
         backend.Float64
+
+
+def test_vectors_and_columns_convert_both_ways():
+    """An Array3f of R entries is the (3, R) tensor whose column j is entry j, and back."""
+    import numpy as np
+
+    vectors = backend.Array3f([1, 4], [2, 5], [3, 6])  # the entries (1, 2, 3) and (4, 5, 6)
+    columns = backend.as_columns(vectors)
+    assert type(columns) is backend.TensorXf
+    np.testing.assert_array_equal(columns.numpy(), [[1, 4], [2, 5], [3, 6]])
+    np.testing.assert_array_equal(backend.as_array3f(columns).numpy(), vectors.numpy())
+    assert backend._autodiff_module() is backend._autodiff_module()

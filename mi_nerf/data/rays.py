@@ -53,19 +53,21 @@ class RayBatch:
 
     def select(self, start: int, count: int) -> "RayBatch":
         """The rays [start, start + count) of the batch (a micro-batch)."""
-        _, UInt32, _, _ = backend.array_types()
-        index = dr.arange(UInt32, count) + start
+        index = dr.arange(backend.UInt32, count) + start
         values = (self.origins, self.directions, self.z_scale, self.target, self.alpha, self.background)
         return RayBatch(*(None if value is None else dr.gather(type(value), value, index) for value in values))
 
     def with_background(self, background: np.ndarray) -> "RayBatch":
         """The batch with its targets on per-ray backgrounds b ((R, 3) RGB in [0, 1])
         instead of white: target_b = c a + (1 - a) b = target_white + (1 - a)(b - 1)."""
-        Float, _, _, _ = backend.array_types()
-        Array3f = backend.array3f_type()
-        colours = Array3f(*(Float(np.ascontiguousarray(column, dtype=np.float32)) for column in background.T))
+        colours = device_vectors(background)
         return RayBatch(self.origins, self.directions, self.z_scale,
                         dr.fma(1.0 - self.alpha, colours - 1.0, self.target), self.alpha, colours)
+
+
+def device_vectors(values: np.ndarray):
+    """(R, 3) host values as an Array3f of width R on the device (float32)."""
+    return backend.Array3f(*(backend.Float(np.ascontiguousarray(column, dtype=np.float32)) for column in values.T))
 
 
 def composite_on_white(images: np.ndarray) -> np.ndarray:
@@ -136,15 +138,10 @@ class RayTable:
 
     def gather(self, indices: np.ndarray) -> RayBatch:
         """The rays at ``indices`` (an integer array of length R), as device arrays."""
-        Float, _, _, _ = backend.array_types()
-        Array3f = backend.array3f_type()
         origins, directions, z_scale = self.rays(indices)
         target, alpha = self.targets(indices)
-
-        def vectors(values):
-            return Array3f(*(Float(np.ascontiguousarray(column)) for column in values.T))
-
-        return RayBatch(vectors(origins), vectors(directions), Float(z_scale), vectors(target), Float(alpha))
+        return RayBatch(device_vectors(origins), device_vectors(directions), backend.Float(z_scale),
+                        device_vectors(target), backend.Float(alpha))
 
     def target_image(self, view_index: int, intrinsics: cameras.Intrinsics) -> np.ndarray:
         """The (H, W, 3) target colour (on white) of image ``view_index``."""

@@ -89,6 +89,5 @@ class ParameterSet:
 
     def from_numpy(self, arrays: Mapping[str, np.ndarray]) -> None:
         """Load parameters from numpy arrays (shapes as in :meth:`parameter_shapes`)."""
-        _, _, TensorXf, _ = backend.array_types()
-        self.load_parameters({name: TensorXf(np.ascontiguousarray(array, dtype=np.float32))
+        self.load_parameters({name: backend.TensorXf(np.ascontiguousarray(array, dtype=np.float32))
                               for name, array in arrays.items()})

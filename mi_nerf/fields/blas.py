@@ -98,7 +98,7 @@ def _eligible(a, b) -> bool:
     """The host route is possible: LLVM, float32 2-D tensors, and no symbolic/frozen region."""
     if backend.active() != "llvm":
         return False
-    tensor = backend.array_types()[2]
+    tensor = backend.TensorXf
     if type(a) is not tensor or type(b) is not tensor or len(a.shape) != 2 or len(b.shape) != 2:
         return False
     if a.shape[1] != b.shape[0]:
@@ -173,7 +173,7 @@ def _product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = Fal
 
 def _host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = False):
     """op(a) @ op(b) for detached TensorXf a, b, computed by numpy's BLAS into a new tensor."""
-    tensor = backend.array_types()[2]
+    tensor = backend.TensorXf
     if _hook is not None:
         _hook("before", role)
     start = time.perf_counter()

@@ -76,14 +76,13 @@ def normalize_to_box(points, box_min: Sequence[float], box_max: Sequence[float])
     Returns:
         TensorXf (3, N), unitless; points inside the box land in [-1, 1].
     """
-    _, _, TensorXf, _ = backend.array_types()
     low = [float(value) for value in box_min]
     high = [float(value) for value in box_max]
     if len(low) != 3 or len(high) != 3 or any(h <= l for l, h in zip(low, high)):
         raise ValueError(f"invalid scene box {box_min} .. {box_max}")
     scale = [2.0 / (h - l) for l, h in zip(low, high)]
     offset = [-1.0 - l * s for l, s in zip(low, scale)]
-    return dr.fma(points, TensorXf(scale, shape=(3, 1)), TensorXf(offset, shape=(3, 1)))
+    return dr.fma(points, backend.TensorXf(scale, shape=(3, 1)), backend.TensorXf(offset, shape=(3, 1)))
 
 
 def encode_positions(points, box_min: Sequence[float], box_max: Sequence[float], frequencies: int):

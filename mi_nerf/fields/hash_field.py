@@ -32,10 +32,9 @@ class HashGridField(ParameterSet):
     """Hash-grid radiance field, a :class:`mi_nerf.fields.base_field.RadianceField`; see the module docstring."""
 
     def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
-        Float, _, _, _ = backend.array_types()
         self.config = config
         self.encoding = dr.nn.HashGridEncoding(
-            Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
+            backend.Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
             hashmap_size=2**config.table_size_log2, base_resolution=config.base_resolution,
             per_level_scale=config.per_level_scale, init_scale=1e-4, rng=dr.rng(seed))
         self._table_size = self.encoding.n_params
@@ -72,13 +71,9 @@ class HashGridField(ParameterSet):
 
     def _grid_features(self, points):
         """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
-        Float, UInt32, TensorXf, _ = backend.array_types()
-        count = points.shape[1]
         self.encoding.data = self._parameters["hash.table"].array
-        unit = dr.clip(0.5 * (points.array + 1.0), 0.0, 1.0)
-        rows = [dr.gather(Float, unit, dr.arange(UInt32, count) + axis * count) for axis in range(3)]
-        features = self.encoding(rows)
-        return TensorXf(dr.ravel(features, order="C"), (self.config.grid_features, count))
+        unit = dr.clip(0.5 * (points + 1.0), 0.0, 1.0)
+        return backend.as_columns(self.encoding(backend.as_array3f(unit)))
 
     def _density_and_geometry(self, points):
         hidden = relu(affine(self._parameters, "density.0", self._grid_features(points)))

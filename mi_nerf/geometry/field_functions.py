@@ -35,13 +35,13 @@ THRESHOLD_SAMPLES = 256  # samples per marched ray
 def _evaluate_in_chunks(function, inputs: list[np.ndarray], chunk: int) -> np.ndarray:
     """``function(*tensors)`` over (N, C) numpy ``inputs`` as (C, chunk) TensorXf, ``chunk``
     rows at a time; returns its (chunk,) or (K, chunk) results as (N,) or (N, K) numpy."""
-    _, _, TensorXf, _ = backend.array_types()
     count = len(inputs[0])
     parts = []
     for start in range(0, count, chunk):
         rows = np.minimum(np.arange(start, start + chunk), count - 1)  # pad by repeating the last point
         with dr.suspend_grad():
-            result = function(*(TensorXf(np.ascontiguousarray(values[rows].T, dtype=np.float32)) for values in inputs))
+            tensors = (backend.TensorXf(np.ascontiguousarray(values[rows].T, dtype=np.float32)) for values in inputs)
+            result = function(*tensors)
             values = np.asarray(result.numpy())
         parts.append(values[..., :min(chunk, count - start)])
     return np.concatenate(parts, axis=-1).T if parts else np.zeros(0)

@@ -31,12 +31,11 @@ MIN_OPACITY = 1e-6
 
 def _per_sample(values, shape):
     """``values`` as a (R, S) tensor (accepts (R, S) or flat (R * S,))."""
-    _, _, TensorXf, _ = backend.array_types()
     if tuple(values.shape) == tuple(shape):
         return values
     if dr.width(values) != shape[0] * shape[1]:
         raise ValueError(f"per-sample values of shape {tuple(values.shape)} do not fit {tuple(shape)}")
-    return dr.reshape(TensorXf, values, tuple(shape))
+    return dr.reshape(backend.TensorXf, values, tuple(shape))
 
 
 def _flat_colours(values, shape):
@@ -69,10 +68,9 @@ def transmittance(sigmas, deltas):
     Args / shapes as :func:`alphas`. Returns TensorXf (R, S) in (0, 1], T_0 = 1.
     Example: sigma (1, 2), delta 0.5 -> (1, exp(-0.5)) = (1, 0.606531).
     """
-    _, _, TensorXf, _ = backend.array_types()
     optical_depth = _per_sample(sigmas, deltas.shape) * deltas
     before = dr.block_prefix_sum(optical_depth.array, deltas.shape[1], exclusive=True)
-    return TensorXf(dr.exp(-before), deltas.shape)
+    return backend.TensorXf(dr.exp(-before), deltas.shape)
 
 
 def compositing_weights(sigmas, deltas):
@@ -105,15 +103,14 @@ def composite_colour(weights, colours, background=1.0):
         TensorXf (3, R). Example: w = (0.393469, 0.383400), c = (red, blue) on white gives
         (0.393469 + 0.223131, 0.223131, 0.383400 + 0.223131).
     """
-    _, _, TensorXf, _ = backend.array_types()
     ray_count, sample_count = weights.shape
     # dr.concat, not dr.tile: the adjoint of dr.tile is a scatter-add whose order of atomic
     # adds between threads varies, which made the density gradients, and so whole trainings,
     # differ from run to run (by up to 6e-4 in the loss after 40 tiny steps); concat's
     # adjoint is three slices.
     weighted = _flat_colours(colours, weights.shape) * dr.concat([weights.array] * 3)
-    summed = TensorXf(dr.block_sum(weighted, sample_count), (3, ray_count))
-    uncovered = TensorXf(dr.concat([1.0 - accumulated_opacity(weights)] * 3), (3, ray_count))
+    summed = backend.TensorXf(dr.block_sum(weighted, sample_count), (3, ray_count))
+    uncovered = backend.TensorXf(dr.concat([1.0 - accumulated_opacity(weights)] * 3), (3, ray_count))
     return dr.fma(uncovered, background, summed)
 
 
@@ -180,10 +177,9 @@ def over_background(colour, opacity, background):
     Returns:
         TensorXf (3, R). Differentiable in ``colour`` and ``opacity``.
     """
-    _, _, TensorXf, _ = backend.array_types()
     ray_count = dr.width(opacity)
-    shift = TensorXf(dr.ravel(background - 1.0, order="C"), (3, ray_count))
-    uncovered = TensorXf(dr.concat([1.0 - opacity] * 3), (3, ray_count))
+    shift = backend.as_columns(background - 1.0)
+    uncovered = backend.TensorXf(dr.concat([1.0 - opacity] * 3), (3, ray_count))
     return dr.fma(uncovered, shift, colour)
 
 

@@ -45,42 +45,39 @@ def compact(mask):
     ``mask[j]``).
     Example: mask (F, T, T, F) -> index (1, 2), inverse (0, 0, 1, 2), M = 2.
     """
-    _, UInt32, _, _ = backend.array_types()
     index = dr.compress(mask)
     kept = dr.width(index)
-    inverse = dr.prefix_sum(UInt32(mask))  # exclusive scan
+    inverse = dr.prefix_sum(backend.UInt32(mask))  # exclusive scan
     padded = bucket_size(kept)
     if padded > kept:
-        last = dr.opaque(UInt32, kept - 1)
-        index = dr.gather(UInt32, index, dr.minimum(dr.arange(UInt32, padded), last))
+        last = dr.opaque(backend.UInt32, kept - 1)
+        index = dr.gather(backend.UInt32, index, dr.minimum(dr.arange(backend.UInt32, padded), last))
     return index, inverse, kept
 
 
 def select_columns(tensor, index):
     """Columns ``index`` (UInt32 of width M) of a (C, N) tensor: TensorXf (C, M)."""
-    _, UInt32, TensorXf, _ = backend.array_types()
     rows, columns = tensor.shape
     kept = dr.width(index)
-    flat = dr.arange(UInt32, rows * kept)
+    flat = dr.arange(backend.UInt32, rows * kept)
     # The kept count changes every step: an opaque value keeps it out of the kernel's code,
     # so the kernel compiles once instead of at every step.
-    kept_opaque = dr.opaque(UInt32, kept)
+    kept_opaque = dr.opaque(backend.UInt32, kept)
     row = flat // kept_opaque
-    source = row * columns + dr.gather(UInt32, index, flat - row * kept_opaque)
-    return TensorXf(dr.gather(type(tensor.array), tensor.array, source), (rows, kept))
+    source = row * columns + dr.gather(backend.UInt32, index, flat - row * kept_opaque)
+    return backend.TensorXf(dr.gather(type(tensor.array), tensor.array, source), (rows, kept))
 
 
 def expand_columns(values, inverse, mask):
     """Put (C, M) ``values`` back at their N positions: TensorXf (C, N), 0 where not ``mask``."""
-    _, UInt32, TensorXf, _ = backend.array_types()
     rows, kept = values.shape  # kept may include padding columns, which are never read
     count = dr.width(mask)
-    flat = dr.arange(UInt32, rows * count)
+    flat = dr.arange(backend.UInt32, rows * count)
     row = flat // count
     column = flat - row * count
     active = dr.gather(type(mask), mask, column)
-    source = row * dr.opaque(UInt32, kept) + dr.gather(UInt32, inverse, column, active)
-    return TensorXf(dr.gather(type(values.array), values.array, source, active), (rows, count))
+    source = row * dr.opaque(backend.UInt32, kept) + dr.gather(backend.UInt32, inverse, column, active)
+    return backend.TensorXf(dr.gather(type(values.array), values.array, source, active), (rows, count))
 
 
 def stop_distance(edges, weights, threshold: float):
@@ -90,11 +87,10 @@ def stop_distance(edges, weights, threshold: float):
     Transmittance after interval i is T_(i+1) = 1 - sum_(j <= i) w_j.
     Example: edges (0, 1, 2, 3), weights (0, 0.99999, 0) and threshold 1e-4 give 2.
     """
-    Float, UInt32, _, _ = backend.array_types()
     ray_count, interval_count = weights.shape
-    flat = dr.arange(UInt32, ray_count * interval_count)
+    flat = dr.arange(backend.UInt32, ray_count * interval_count)
     ray = flat // interval_count
-    far_edge = dr.gather(Float, dr.detach(edges.array), flat + ray + 1)
+    far_edge = dr.gather(backend.Float, dr.detach(edges.array), flat + ray + 1)
     remaining = 1.0 - dr.block_prefix_sum(dr.detach(weights.array), interval_count, exclusive=False)
     candidate = dr.select(remaining < threshold, far_edge, float("inf"))
     return dr.block_reduce(dr.ReduceOp.Min, candidate, interval_count)

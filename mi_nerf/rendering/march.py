@@ -58,9 +58,7 @@ def segment_bounds(count: int, first_segment: int) -> list[tuple[int, int]]:
 
 def _columns(values, index, count: int):
     """The entries ``index`` (UInt32 (P)) of an Array3f as a (3, P) TensorXf (the field's input)."""
-    _, _, TensorXf, _ = backend.array_types()
-    Array3f = backend.array3f_type()
-    return TensorXf(dr.ravel(dr.gather(Array3f, values, index), order="C"), (3, count))
+    return backend.TensorXf(dr.ravel(dr.gather(backend.Array3f, values, index), order="C"), (3, count))
 
 
 def march(model, rays) -> tuple[compositing.RenderedRays, int]:
@@ -73,8 +71,6 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
     The result's ``weights`` is None: no per-sample layout exists. Rays that miss the box
     or whose intervals are all culled come out white with opacity and depth 0.
     """
-    Float, UInt32, TensorXf, _ = backend.array_types()
-    Array3f = backend.array3f_type()
     settings = model.config.sampling
     sample_count = settings.samples_coarse
     threshold = settings.render_threshold
@@ -87,9 +83,9 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
 
         def interval_of(ray, sample):
             """(near edge, midpoint, length) of interval ``sample`` of ``ray`` (the dense path's edges)."""
-            start, span = dr.gather(Float, t_start, ray), dr.gather(Float, length, ray)
-            near_edge = dr.fma(Float(sample) / sample_count, span, start)
-            far_edge = dr.fma(Float(sample + 1) / sample_count, span, start)
+            start, span = dr.gather(backend.Float, t_start, ray), dr.gather(backend.Float, length, ray)
+            near_edge = dr.fma(backend.Float(sample) / sample_count, span, start)
+            far_edge = dr.fma(backend.Float(sample + 1) / sample_count, span, start)
             return near_edge, 0.5 * (far_edge + near_edge), far_edge - near_edge
 
         # Every ray's kept intervals, packed: flat ids ray * S + sample in order, the ray's
@@ -98,33 +94,33 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
         _, midpoint, delta = interval_of(ray, sample)
         keep = delta > 0
         if model.grid is not None:
-            points = dr.fma(dr.gather(Array3f, directions, ray), midpoint, dr.gather(Array3f, origins, ray))
-            keep &= model.grid.query(TensorXf(dr.ravel(points, order="C"), (3, ray_count * sample_count)))
+            points = dr.fma(dr.gather(backend.Array3f, directions, ray), midpoint, dr.gather(backend.Array3f, origins, ray))
+            keep &= model.grid.query(backend.TensorXf(dr.ravel(points, order="C"), (3, ray_count * sample_count)))
         kept_ids = dr.compress(keep)
-        kept_count = dr.block_sum(UInt32(keep), sample_count)
+        kept_count = dr.block_sum(backend.UInt32(keep), sample_count)
         offset = dr.prefix_sum(kept_count)
         most = int(dr.max(kept_count)[0]) if ray_count else 0
         alive = kept_count > 0
 
-        optical_depth, opacity = dr.zeros(Float, ray_count), dr.zeros(Float, ray_count)
-        weighted_colour, weighted_t = dr.zeros(Array3f, ray_count), dr.zeros(Float, ray_count)
-        median = dr.zeros(Float, ray_count)
+        optical_depth, opacity = dr.zeros(backend.Float, ray_count), dr.zeros(backend.Float, ray_count)
+        weighted_colour, weighted_t = dr.zeros(backend.Array3f, ray_count), dr.zeros(backend.Float, ray_count)
+        median = dr.zeros(backend.Float, ray_count)
 
         def march_segment(live, first: int, size: int) -> int:
-            """Composite ranks [first, first + size) of the rays ``live`` (UInt32 (L)) into the
+            """Composite ranks [first, first + size) of the rays ``live`` (backend.UInt32 (L)) into the
             sums; returns the samples the field was evaluated at."""
             live_count = dr.width(live)
-            slot = dr.arange(UInt32, live_count * size)
-            ray = dr.gather(UInt32, live, slot // size)
+            slot = dr.arange(backend.UInt32, live_count * size)
+            ray = dr.gather(backend.UInt32, live, slot // size)
             rank = first + slot % size
-            valid = rank < dr.gather(UInt32, kept_count, ray)
-            flat_id = dr.gather(UInt32, kept_ids, dr.gather(UInt32, offset, ray) + rank, valid)
+            valid = rank < dr.gather(backend.UInt32, kept_count, ray)
+            flat_id = dr.gather(backend.UInt32, kept_ids, dr.gather(backend.UInt32, offset, ray) + rank, valid)
             sample = dr.select(valid, flat_id - ray * sample_count, 0)
             near_edge, midpoint, delta = interval_of(ray, sample)
             delta = dr.select(valid, delta, 0.0)
-            points = dr.fma(dr.gather(Array3f, directions, ray), midpoint, dr.gather(Array3f, origins, ray))
+            points = dr.fma(dr.gather(backend.Array3f, directions, ray), midpoint, dr.gather(backend.Array3f, origins, ray))
             index, inverse, kept = culling.compact(valid)
-            sigma = dr.zeros(Float, live_count * size)
+            sigma = dr.zeros(backend.Float, live_count * size)
             field_sigma, features = model.coarse.density_and_features(
                 normalize_to_box(_columns(points, index, dr.width(index)), model.box_min, model.box_max))
             # The field's outputs are evaluated once here (and the colours below): left lazy,
@@ -133,24 +129,24 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
             # The padding repeats the last kept index with its own value: the scatter is exact.
             dr.scatter(sigma, field_sigma.array, index)
             depth = sigma * delta
-            tau = dr.gather(Float, optical_depth, ray) + dr.block_prefix_sum(depth, size, exclusive=True)
+            tau = dr.gather(backend.Float, optical_depth, ray) + dr.block_prefix_sum(depth, size, exclusive=True)
             weight = dr.exp(-tau) * (1.0 - dr.exp(-depth))
-            colour = dr.zeros(Array3f, live_count * size)
+            colour = dr.zeros(backend.Array3f, live_count * size)
             shown, _, coloured = culling.compact(valid & (weight >= threshold))
             if coloured > 0:
-                rgb = model.coarse.colour_from(culling.select_columns(features, dr.gather(UInt32, inverse, shown)),
-                                               _columns(directions, dr.gather(UInt32, ray, shown), dr.width(shown)))
+                rgb = model.coarse.colour_from(culling.select_columns(features, dr.gather(backend.UInt32, inverse, shown)),
+                                               _columns(directions, dr.gather(backend.UInt32, ray, shown), dr.width(shown)))
                 dr.eval(rgb)
-                dr.scatter(colour, dr.unravel(Array3f, rgb.array, order="C"), shown)
+                dr.scatter(colour, dr.unravel(backend.Array3f, rgb.array, order="C"), shown)
             # Transmittance as 1 - sum of weights, the form compositing.median_distance crosses 1/2 in.
-            before = 1.0 - dr.gather(Float, opacity, ray) - dr.block_prefix_sum(weight, size, exclusive=True)
+            before = 1.0 - dr.gather(backend.Float, opacity, ray) - dr.block_prefix_sum(weight, size, exclusive=True)
             after = dr.maximum(before - weight, 0.0)
             crossing = (before >= 0.5) & (after < 0.5)
             fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
             dr.scatter_add(median, dr.block_sum(dr.select(crossing, dr.fma(fraction, delta, near_edge), 0.0), size), live)
             dr.scatter_add(opacity, dr.block_sum(weight, size), live)
             dr.scatter_add(weighted_t, dr.block_sum(weight * midpoint, size), live)
-            dr.scatter_add(weighted_colour, Array3f(*(dr.block_sum(weight * colour[axis], size) for axis in range(3))),
+            dr.scatter_add(weighted_colour, backend.Array3f(*(dr.block_sum(weight * colour[axis], size) for axis in range(3))),
                            live)
             dr.scatter_add(optical_depth, dr.block_sum(depth, size), live)
             dr.eval(median, opacity, weighted_t, weighted_colour, optical_depth)
@@ -165,12 +161,12 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
             group = max(1, most_candidates // size)
             for group_first in range(0, live_count, group):
                 members = min(group, live_count - group_first)
-                part = live if members == live_count else dr.gather(UInt32, live, dr.arange(UInt32, members) + group_first)
+                part = live if members == live_count else dr.gather(backend.UInt32, live, dr.arange(backend.UInt32, members) + group_first)
                 evaluated += march_segment(part, first, size)
             alive &= optical_depth < limit
         colour = weighted_colour + (1.0 - opacity)  # on white (compositing.composite_colour)
         distance = dr.select(opacity > compositing.MIN_OPACITY, weighted_t / dr.maximum(opacity, compositing.MIN_OPACITY), 0.0)
-        return compositing.RenderedRays(colour=TensorXf(dr.ravel(colour, order="C"), (3, ray_count)), opacity=opacity,
+        return compositing.RenderedRays(colour=backend.TensorXf(dr.ravel(colour, order="C"), (3, ray_count)), opacity=opacity,
                                    distance=distance, median_distance=median,
                                    z_depth=None if rays.z_scale is None else distance * dr.detach(rays.z_scale),
                                    weights=None), evaluated

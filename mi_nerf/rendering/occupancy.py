@@ -37,7 +37,6 @@ class OccupancyGrid:
 
     def __init__(self, box_min, box_max, resolution: int, delta: float, alpha_threshold: float = 0.01,
                  decay: float = 0.95):
-        Float, _, _, _ = backend.array_types()
         self.box_min = np.asarray(box_min, dtype=np.float64)
         self.box_max = np.asarray(box_max, dtype=np.float64)
         self.resolution = int(resolution)
@@ -48,8 +47,8 @@ class OccupancyGrid:
         resolution = self.resolution
         self._lattice = np.stack([index // (resolution * resolution), (index // resolution) % resolution,
                                   index % resolution]).astype(np.float64)  # (3, G^3) cell coordinates
-        self.density = dr.full(Float, math.inf, cells)  # unknown: occupied until measured
-        self.occupied = dr.full(dr.mask_t(Float), True, cells)
+        self.density = dr.full(backend.Float, math.inf, cells)  # unknown: occupied until measured
+        self.occupied = dr.full(dr.mask_t(backend.Float), True, cells)
 
     @property
     def cell_count(self) -> int:
@@ -63,17 +62,15 @@ class OccupancyGrid:
     def cell_points(self, generator: np.random.Generator | None):
         """One point per cell, TensorXf (3, G^3) in scene units: uniform in the cell with a
         generator, else the cell centre."""
-        _, _, TensorXf, _ = backend.array_types()
         offset = 0.5 if generator is None else generator.random(self._lattice.shape)
         size = (self.box_max - self.box_min) / self.resolution
         points = self.box_min[:, None] + (self._lattice + offset) * size[:, None]
-        return TensorXf(points.astype(np.float32))
+        return backend.TensorXf(points.astype(np.float32))
 
     def update(self, density_function, generator: np.random.Generator | None) -> None:
         """Refresh every cell from ``density_function(points (3, N)) -> TensorXf (N,)``."""
-        Float, _, _, _ = backend.array_types()
         with dr.suspend_grad():
-            sigma = Float(density_function(self.cell_points(generator)).array)
+            sigma = backend.Float(density_function(self.cell_points(generator)).array)
         measured = dr.select(dr.isinf(self.density), sigma, dr.maximum(self.decay * self.density, sigma))
         self.density = dr.select(dr.isfinite(measured), measured, 0.0)
         self.occupied = self.density > self.threshold
@@ -81,17 +78,15 @@ class OccupancyGrid:
 
     def cell_index(self, points):
         """Flat cell index (UInt32 (N)) of (3, N) points in scene units, and whether each is in the box."""
-        Float, UInt32, _, Bool = backend.array_types()
         resolution = self.resolution
-        count = points.shape[1]
-        inside = dr.full(Bool, True, count)
+        inside = dr.full(backend.Bool, True, points.shape[1])
+        components = backend.as_array3f(dr.detach(points))
         coordinates = []
         for axis in range(3):
             scale = resolution / float(self.box_max[axis] - self.box_min[axis])
-            row = dr.gather(Float, dr.detach(points.array), dr.arange(UInt32, count) + axis * count)
-            value = (row - float(self.box_min[axis])) * scale
+            value = (components[axis] - float(self.box_min[axis])) * scale
             inside &= (value >= 0) & (value < resolution)
-            coordinates.append(UInt32(dr.clip(value, 0, resolution - 1)))
+            coordinates.append(backend.UInt32(dr.clip(value, 0, resolution - 1)))
         return (coordinates[0] * resolution + coordinates[1]) * resolution + coordinates[2], inside
 
     def query(self, points):
@@ -105,9 +100,8 @@ class OccupancyGrid:
 
     def load_state(self, density: np.ndarray) -> None:
         """Restore :meth:`state`."""
-        Float, _, _, _ = backend.array_types()
         if density.shape != (self.cell_count,):
             raise ValueError(f"occupancy grid of {density.shape} cells, expected {self.cell_count}")
-        self.density = Float(density)
+        self.density = backend.Float(density)
         self.occupied = self.density > self.threshold
         dr.eval(self.density, self.occupied)

@@ -31,8 +31,7 @@ TINY_DIRECTION = 1e-12
 
 def sample_indices(ray_count: int, sample_count: int):
     """(ray, sample) UInt32 index pair of every entry of an (R, S) layout, each R * S wide."""
-    _, UInt32, _, _ = backend.array_types()
-    flat = dr.arange(UInt32, ray_count * sample_count)
+    flat = dr.arange(backend.UInt32, ray_count * sample_count)
     ray = flat // sample_count
     return ray, flat - ray * sample_count
 
@@ -55,17 +54,15 @@ def clip_to_box(origins, directions, box_min: Sequence[float], box_max: Sequence
         (or whose segment is empty) get hits = False and t_start = t_end = near, a
         zero-length segment whose samples all get zero weight.
     """
-    Float, _, _, _ = backend.array_types()
-    Array3f = backend.array3f_type()
     safe = dr.select(dr.abs(directions) < TINY_DIRECTION, dr.select(directions < 0, -TINY_DIRECTION, TINY_DIRECTION), directions)
     inverse = dr.rcp(safe)
-    t_low = (Array3f(*[float(value) for value in box_min]) - origins) * inverse
-    t_high = (Array3f(*[float(value) for value in box_max]) - origins) * inverse
+    t_low = (backend.Array3f(*[float(value) for value in box_min]) - origins) * inverse
+    t_high = (backend.Array3f(*[float(value) for value in box_max]) - origins) * inverse
     t_enter = dr.minimum(t_low, t_high)
     t_exit = dr.maximum(t_low, t_high)
-    near = Float(near)
+    near = backend.Float(near)
     t_start = dr.maximum(dr.max(t_enter), near)
-    t_end = dr.minimum(dr.min(t_exit), Float(far))
+    t_end = dr.minimum(dr.min(t_exit), backend.Float(far))
     hits = t_end > t_start
     return dr.select(hits, t_start, near), dr.select(hits, t_end, near), hits
 
@@ -89,17 +86,16 @@ def stratified_edges(t_start, t_end, sample_count: int, rng=None):
     Returns:
         TensorXf (R, S + 1), non-decreasing along axis 1.
     """
-    Float, _, TensorXf, _ = backend.array_types()
     ray_count = dr.width(t_start)
     ray, edge = sample_indices(ray_count, sample_count + 1)
-    position = Float(edge)
+    position = backend.Float(edge)
     if rng is not None:
         interior = (edge > 0) & (edge < sample_count)
-        jitter = rng.random(Float, ray_count * (sample_count + 1)) - 0.5
+        jitter = rng.random(backend.Float, ray_count * (sample_count + 1)) - 0.5
         position += dr.select(interior, jitter, 0.0)
-    start = dr.gather(Float, dr.detach(t_start), ray)
-    length = dr.gather(Float, dr.detach(t_end), ray) - start
-    return TensorXf(dr.fma(position / sample_count, length, start), (ray_count, sample_count + 1))
+    start = dr.gather(backend.Float, dr.detach(t_start), ray)
+    length = dr.gather(backend.Float, dr.detach(t_end), ray) - start
+    return backend.TensorXf(dr.fma(position / sample_count, length, start), (ray_count, sample_count + 1))
 
 
 def interval_midpoints(edges):
@@ -143,7 +139,6 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     Returns:
         TensorXf (R, K) of t values in [e_0, e_S], sorted along axis 1.
     """
-    Float, _, TensorXf, _ = backend.array_types()
     ray_count, interval_count = weights.shape
     if tuple(edges.shape) != (ray_count, interval_count + 1):
         raise ValueError(f"edges {tuple(edges.shape)} do not match weights {tuple(weights.shape)}")
@@ -153,10 +148,10 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
 
     # Uniform share of each interval, delta_k / ray length (1 / S for zero-length rays).
     ray, interval = sample_indices(ray_count, interval_count)
-    lower_edge = dr.gather(Float, edge_values, ray * edge_count + interval)
-    upper_edge = dr.gather(Float, edge_values, ray * edge_count + interval + 1)
-    first_edge = dr.gather(Float, edge_values, ray * edge_count)
-    ray_length = dr.gather(Float, edge_values, ray * edge_count + interval_count) - first_edge
+    lower_edge = dr.gather(backend.Float, edge_values, ray * edge_count + interval)
+    upper_edge = dr.gather(backend.Float, edge_values, ray * edge_count + interval + 1)
+    first_edge = dr.gather(backend.Float, edge_values, ray * edge_count)
+    ray_length = dr.gather(backend.Float, edge_values, ray * edge_count + interval_count) - first_edge
     uniform_share = dr.select(ray_length > 0, (upper_edge - lower_edge) / ray_length, 1.0 / interval_count)
     weight_sum = dr.repeat(dr.block_sum(weight_values, interval_count), interval_count)
     # A NaN or inf weight (a diverged field) carries no information: such a ray is sampled
@@ -168,24 +163,24 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     mass = dr.fma(uniform_mass, uniform_share, weight_values)
     cumulative = dr.block_prefix_sum(mass, interval_count, exclusive=False)
     # Divide by the last entry of the scan itself, so the CDF ends at exactly 1.
-    total = dr.gather(Float, cumulative, ray * interval_count + interval_count - 1)
+    total = dr.gather(backend.Float, cumulative, ray * interval_count + interval_count - 1)
     cdf = cumulative / total
 
     sample_ray, sample = sample_indices(ray_count, sample_count)
-    level = Float(sample)
-    level += 0.5 if rng is None else rng.random(Float, ray_count * sample_count)
+    level = backend.Float(sample)
+    level += 0.5 if rng is None else rng.random(backend.Float, ray_count * sample_count)
     level *= 1.0 / sample_count
     base = sample_ray * interval_count
-    chosen = dr.binary_search(0, interval_count - 1, lambda index: dr.gather(Float, cdf, base + index) <= level)
-    cdf_high = dr.gather(Float, cdf, base + chosen)
-    cdf_low = dr.gather(Float, cdf, base + chosen - 1, chosen > 0)
-    edge_low = dr.gather(Float, edge_values, sample_ray * edge_count + chosen)
-    edge_high = dr.gather(Float, edge_values, sample_ray * edge_count + chosen + 1)
+    chosen = dr.binary_search(0, interval_count - 1, lambda index: dr.gather(backend.Float, cdf, base + index) <= level)
+    cdf_high = dr.gather(backend.Float, cdf, base + chosen)
+    cdf_low = dr.gather(backend.Float, cdf, base + chosen - 1, chosen > 0)
+    edge_low = dr.gather(backend.Float, edge_values, sample_ray * edge_count + chosen)
+    edge_high = dr.gather(backend.Float, edge_values, sample_ray * edge_count + chosen + 1)
     spread = cdf_high - cdf_low
     fraction = dr.clip(dr.select(spread > 0, (level - cdf_low) / spread, 0.0), 0.0, 1.0)
     # The clamp keeps rounding from pushing a sample past the next interval's start.
     samples = dr.minimum(dr.fma(fraction, edge_high - edge_low, edge_low), edge_high)
-    return TensorXf(samples, (ray_count, sample_count))
+    return backend.TensorXf(samples, (ray_count, sample_count))
 
 
 def merge_sorted(first, second):
@@ -208,7 +203,6 @@ def merge_sorted(first, second):
     Returns:
         TensorXf (R, A + B), sorted along axis 1.
     """
-    Float, _, TensorXf, _ = backend.array_types()
     ray_count, first_count = first.shape
     second_count = second.shape[1]
     if second.shape[0] != ray_count:
@@ -216,18 +210,18 @@ def merge_sorted(first, second):
     merged_count = first_count + second_count
     first_values = dr.detach(first.array)
     second_values = dr.detach(second.array)
-    merged = dr.zeros(Float, ray_count * merged_count)
+    merged = dr.zeros(backend.Float, ray_count * merged_count)
 
     ray, index = sample_indices(ray_count, first_count)
     base = ray * second_count
-    rank = dr.binary_search(0, second_count, lambda k: dr.gather(Float, second_values, base + k) < first_values)
+    rank = dr.binary_search(0, second_count, lambda k: dr.gather(backend.Float, second_values, base + k) < first_values)
     dr.scatter(merged, first_values, ray * merged_count + index + rank)
 
     ray, index = sample_indices(ray_count, second_count)
     base = ray * first_count
-    rank = dr.binary_search(0, first_count, lambda k: dr.gather(Float, first_values, base + k) <= second_values)
+    rank = dr.binary_search(0, first_count, lambda k: dr.gather(backend.Float, first_values, base + k) <= second_values)
     dr.scatter(merged, second_values, ray * merged_count + index + rank)
-    return TensorXf(merged, (ray_count, merged_count))
+    return backend.TensorXf(merged, (ray_count, merged_count))
 
 
 def sample_positions(origins, directions, t):
@@ -240,21 +234,15 @@ def sample_positions(origins, directions, t):
     Returns:
         TensorXf (3, R * S) in scene units; column ray * S + sample.
     """
-    _, _, TensorXf, _ = backend.array_types()
-    Array3f = backend.array3f_type()
     ray_count, sample_count = t.shape
     ray, _ = sample_indices(ray_count, sample_count)
-    origin = dr.gather(Array3f, dr.detach(origins), ray)
-    direction = dr.gather(Array3f, dr.detach(directions), ray)
-    points = dr.fma(direction, dr.detach(t.array), origin)
-    return TensorXf(dr.ravel(points, order="C"), (3, ray_count * sample_count))
+    origin = dr.gather(backend.Array3f, dr.detach(origins), ray)
+    direction = dr.gather(backend.Array3f, dr.detach(directions), ray)
+    return backend.as_columns(dr.fma(direction, dr.detach(t.array), origin))
 
 
 def sample_directions(directions, sample_count: int):
     """Each ray's direction repeated for its S samples: Array3f (R) -> TensorXf (3, R * S)."""
-    _, _, TensorXf, _ = backend.array_types()
-    Array3f = backend.array3f_type()
     ray_count = dr.width(directions)
     ray, _ = sample_indices(ray_count, sample_count)
-    repeated = dr.gather(Array3f, dr.detach(directions), ray)
-    return TensorXf(dr.ravel(repeated, order="C"), (3, ray_count * sample_count))
+    return backend.as_columns(dr.gather(backend.Array3f, dr.detach(directions), ray))
