@@ -84,6 +84,21 @@ def test_median_depth_of_a_sharp_surface_is_its_front_edge():
     assert compositing.median_distance(weights, tensor(edges)).numpy()[0] == pytest.approx(3.2, abs=1e-3)
 
 
+@pytest.mark.parametrize("case", sorted(MEDIAN_CASES))
+def test_median_crossing_of_a_ray_in_two_runs_is_its_median(case):
+    """Packed marching finds the crossing segment by segment: each run starts at the
+    transmittance the earlier runs left, and exactly one run (or none) has the crossing."""
+    weights, edges, expected = MEDIAN_CASES[case]
+    weights, edges = np.asarray(weights, np.float32), np.asarray(edges, np.float32)
+    total, split = 0.0, len(weights) // 2
+    for part in (slice(0, split), slice(split, len(weights))):
+        count = len(weights[part])
+        start = Float(np.full(count, 1.0 - weights[:part.start].sum(), np.float32))
+        total += compositing.median_crossing(Float(weights[part]), Float(edges[:-1][part]),
+                                             Float(np.diff(edges)[part]), count, start).numpy()[0]
+    assert total == pytest.approx(expected, abs=1e-5)
+
+
 # --------------------------------------------------------------------------- distortion
 
 

@@ -127,8 +127,21 @@ def expected_distance(weights, t, min_opacity: float = MIN_OPACITY):
         Float (R), scene units. Example: w = (0.393469, 0.383400), t = (2.25, 2.75) ->
         (0.885305 + 1.054350) / 0.776869 = 2.496759.
     """
-    opacity = accumulated_opacity(weights)
     weighted_sum = dr.block_sum((weights * t).array, weights.shape[1])
+    return mean_distance(weighted_sum, accumulated_opacity(weights), min_opacity)
+
+
+def mean_distance(weighted_sum, opacity, min_opacity: float = MIN_OPACITY):
+    """The expected distance from a ray's sums: sum_i w_i t_i / a, 0 where a <= min_opacity.
+
+    Args:
+        weighted_sum: Float (R), sum_i w_i t_i in scene units.
+        opacity: Float (R), a = sum_i w_i.
+        min_opacity: see :func:`expected_distance`.
+
+    Returns:
+        Float (R), scene units. Example: 1.939655 / 0.776869 = 2.496759.
+    """
     return dr.select(opacity > min_opacity, weighted_sum / dr.maximum(opacity, min_opacity), 0.0)
 
 
@@ -154,15 +167,31 @@ def median_distance(weights, edges):
         T = (1, 0.606531, 0.223131), the crossing is in interval 1:
         2.5 + 0.5 ln(1.213061) / ln(2.718282) = 2.596574.
     """
-    ray_count, count = weights.shape
-    values = dr.detach(weights.array)
-    before = 1.0 - dr.block_prefix_sum(values, count, exclusive=True)
-    after = dr.maximum(before - values, 0.0)
-    crossing = (before >= 0.5) & (after < 0.5)
-    fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
     near = dr.detach(edges[:, :-1].array)
     length = dr.detach(interval_lengths(edges).array)
-    return dr.block_sum(dr.select(crossing, dr.fma(fraction, length, near), 0.0), count)
+    return median_crossing(dr.detach(weights.array), near, length, weights.shape[1])
+
+
+def median_crossing(weights, near_edges, lengths, count: int, start_transmittance=1.0):
+    """Per ray, where the transmittance crosses 1/2 within a run of ``count`` consecutive
+    intervals of each ray (all of them, or a segment of packed marching), 0 where it does not:
+    :func:`median_distance`'s formula, with T_k = T_start - sum_(j < k) w_j over the run.
+
+    Args:
+        weights: Float (R * count), w_k of each interval, the intervals of a ray contiguous.
+        near_edges, lengths: Float (R * count), e_k and delta_k in scene units.
+        count: intervals per ray in the run.
+        start_transmittance: 1.0, or Float (R * count) the ray's transmittance before the run
+            (1 - its opacity so far), repeated for its intervals.
+
+    Returns:
+        Float (R), scene units; 0 for a ray whose crossing is not in the run.
+    """
+    before = start_transmittance - dr.block_prefix_sum(weights, count, exclusive=True)
+    after = dr.maximum(before - weights, 0.0)
+    crossing = (before >= 0.5) & (after < 0.5)
+    fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
+    return dr.block_sum(dr.select(crossing, dr.fma(fraction, lengths, near_edges), 0.0), count)
 
 
 def over_background(colour, opacity, background):

@@ -37,6 +37,7 @@ whose (R, S) weights the distortion loss needs.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import drjit as dr
 
@@ -56,11 +57,6 @@ def segment_bounds(count: int, first_segment: int) -> list[tuple[int, int]]:
     return bounds
 
 
-def _columns(values, index, count: int):
-    """The entries ``index`` (UInt32 (P)) of an Array3f as a (3, P) TensorXf (the field's input)."""
-    return backend.TensorXf(dr.ravel(dr.gather(backend.Array3f, values, index), order="C"), (3, count))
-
-
 def march(model, rays) -> tuple[compositing.RenderedRays, int]:
     """Render ``rays`` (a :class:`~mi_nerf.data.rays.RayBatch` of width R) with ``model``'s coarse
     field, packed (module docstring); returns (rendered rays, samples the field evaluated).
@@ -71,102 +67,166 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
     The result's ``weights`` is None: no per-sample layout exists. Rays that miss the box
     or whose intervals are all culled come out white with opacity and depth 0.
     """
-    settings = model.config.sampling
-    sample_count = settings.samples_coarse
-    threshold = settings.render_threshold
-    limit = -math.log(threshold) if threshold > 0 else math.inf
     with dr.suspend_grad():
-        origins, directions = dr.detach(rays.origins), dr.detach(rays.directions)
-        t_start, t_end, _ = sampling.clip_to_box(origins, directions, model.box_min, model.box_max, model.near, model.far)
-        length = t_end - t_start
-        ray_count = dr.width(t_start)
+        marching = _PackedMarch(model, rays)
+        evaluated = marching.run()
+        return marching.rendered(rays.z_scale), evaluated
 
-        def interval_of(ray, sample):
-            """(near edge, midpoint, length) of interval ``sample`` of ``ray`` (the dense path's edges)."""
-            start, span = dr.gather(backend.Float, t_start, ray), dr.gather(backend.Float, length, ray)
-            near_edge = dr.fma(backend.Float(sample) / sample_count, span, start)
-            far_edge = dr.fma(backend.Float(sample + 1) / sample_count, span, start)
-            return near_edge, 0.5 * (far_edge + near_edge), far_edge - near_edge
 
-        # Every ray's kept intervals, packed: flat ids ray * S + sample in order, the ray's
-        # count and the offset of its first one.
-        ray, sample = sampling.sample_indices(ray_count, sample_count)
-        _, midpoint, delta = interval_of(ray, sample)
+class _Candidates(NamedTuple):
+    """The s candidate intervals (ranks first .. first + s - 1) of each of L live rays in a
+    segment: flat arrays of width L s, the candidates of a ray contiguous."""
+
+    ray: backend.UInt32
+    """The ray of each candidate."""
+    valid: backend.Bool
+    """The candidate is one of its ray's kept intervals (the ray has that many)."""
+    near_edge: backend.Float
+    """Near edge e_k, scene units."""
+    midpoint: backend.Float
+    """Midpoint t_k, where the field is evaluated, scene units."""
+    delta: backend.Float
+    """Length delta_k, scene units (0 where not valid)."""
+
+
+class _PackedMarch:
+    """One packed render of R rays: their box segments, their kept intervals, packed (flat ids
+    ray * S + sample in order, per ray their count and the offset of the first), and the
+    running per-ray sums of the compositing (module docstring, step 3), Float or Array3f (R)."""
+
+    def __init__(self, model, rays):
+        self.model = model
+        settings = model.config.sampling
+        self.sample_count, self.threshold = settings.samples_coarse, settings.render_threshold
+        self.origins, self.directions = dr.detach(rays.origins), dr.detach(rays.directions)
+        self.t_start, t_end, _ = sampling.clip_to_box(self.origins, self.directions, model.box_min, model.box_max,
+                                                      model.near, model.far)
+        self.length = t_end - self.t_start
+        self.ray_count = dr.width(self.t_start)
+        self.kept_ids, self.kept_count, self.offset = self._pack_kept_intervals()
+        self.optical_depth, self.opacity, self.weighted_t, self.median = (
+            dr.zeros(backend.Float, self.ray_count) for _ in range(4))
+        self.weighted_colour = dr.zeros(backend.Array3f, self.ray_count)
+
+    def _interval(self, ray, sample):
+        """(near edge, midpoint, length) of uniform interval ``sample`` (UInt32) of ``ray``
+        (UInt32), as the dense path's edges (:func:`mi_nerf.rendering.sampling.uniform_edge`)."""
+        start, span = dr.gather(backend.Float, self.t_start, ray), dr.gather(backend.Float, self.length, ray)
+        near_edge = sampling.uniform_edge(start, span, backend.Float(sample), self.sample_count)
+        far_edge = sampling.uniform_edge(start, span, backend.Float(sample + 1), self.sample_count)
+        return near_edge, 0.5 * (far_edge + near_edge), far_edge - near_edge
+
+    def _points(self, ray, t):
+        """Array3f o + t d of ``ray`` (UInt32) at distances ``t`` (Float), scene units."""
+        origin, direction = (dr.gather(backend.Array3f, vectors, ray) for vectors in (self.origins, self.directions))
+        return dr.fma(direction, t, origin)
+
+    def _pack_kept_intervals(self):
+        """(kept ids UInt32 (K), kept count UInt32 (R), offset UInt32 (R)) of the non-empty
+        intervals in occupied grid cells (module docstring, step 1)."""
+        ray, sample = sampling.sample_indices(self.ray_count, self.sample_count)
+        _, midpoint, delta = self._interval(ray, sample)
         keep = delta > 0
-        if model.grid is not None:
-            points = dr.fma(dr.gather(backend.Array3f, directions, ray), midpoint, dr.gather(backend.Array3f, origins, ray))
-            keep &= model.grid.query(backend.TensorXf(dr.ravel(points, order="C"), (3, ray_count * sample_count)))
-        kept_ids = dr.compress(keep)
-        kept_count = dr.block_sum(backend.UInt32(keep), sample_count)
-        offset = dr.prefix_sum(kept_count)
-        most = int(dr.max(kept_count)[0]) if ray_count else 0
-        alive = kept_count > 0
+        if self.model.grid is not None:
+            keep &= self.model.grid.query(backend.as_columns(self._points(ray, midpoint)))
+        kept_count = dr.block_sum(backend.UInt32(keep), self.sample_count)
+        return dr.compress(keep), kept_count, dr.prefix_sum(kept_count)
 
-        optical_depth, opacity = dr.zeros(backend.Float, ray_count), dr.zeros(backend.Float, ray_count)
-        weighted_colour, weighted_t = dr.zeros(backend.Array3f, ray_count), dr.zeros(backend.Float, ray_count)
-        median = dr.zeros(backend.Float, ray_count)
-
-        def march_segment(live, first: int, size: int) -> int:
-            """Composite ranks [first, first + size) of the rays ``live`` (backend.UInt32 (L)) into the
-            sums; returns the samples the field was evaluated at."""
-            live_count = dr.width(live)
-            slot = dr.arange(backend.UInt32, live_count * size)
-            ray = dr.gather(backend.UInt32, live, slot // size)
-            rank = first + slot % size
-            valid = rank < dr.gather(backend.UInt32, kept_count, ray)
-            flat_id = dr.gather(backend.UInt32, kept_ids, dr.gather(backend.UInt32, offset, ray) + rank, valid)
-            sample = dr.select(valid, flat_id - ray * sample_count, 0)
-            near_edge, midpoint, delta = interval_of(ray, sample)
-            delta = dr.select(valid, delta, 0.0)
-            points = dr.fma(dr.gather(backend.Array3f, directions, ray), midpoint, dr.gather(backend.Array3f, origins, ray))
-            index, inverse, kept = culling.compact(valid)
-            sigma = dr.zeros(backend.Float, live_count * size)
-            field_sigma, features = model.coarse.density_and_features(
-                normalize_to_box(_columns(points, index, dr.width(index)), model.box_min, model.box_max))
-            # The field's outputs are evaluated once here (and the colours below): left lazy,
-            # every kernel reading them recomputed their last layers (800 px view: 5.7 -> 4.4 s).
-            dr.eval(field_sigma, features)
-            # The padding repeats the last kept index with its own value: the scatter is exact.
-            dr.scatter(sigma, field_sigma.array, index)
-            depth = sigma * delta
-            tau = dr.gather(backend.Float, optical_depth, ray) + dr.block_prefix_sum(depth, size, exclusive=True)
-            weight = dr.exp(-tau) * (1.0 - dr.exp(-depth))
-            colour = dr.zeros(backend.Array3f, live_count * size)
-            shown, _, coloured = culling.compact(valid & (weight >= threshold))
-            if coloured > 0:
-                rgb = model.coarse.colour_from(culling.select_columns(features, dr.gather(backend.UInt32, inverse, shown)),
-                                               _columns(directions, dr.gather(backend.UInt32, ray, shown), dr.width(shown)))
-                dr.eval(rgb)
-                dr.scatter(colour, dr.unravel(backend.Array3f, rgb.array, order="C"), shown)
-            # Transmittance as 1 - sum of weights, the form compositing.median_distance crosses 1/2 in.
-            before = 1.0 - dr.gather(backend.Float, opacity, ray) - dr.block_prefix_sum(weight, size, exclusive=True)
-            after = dr.maximum(before - weight, 0.0)
-            crossing = (before >= 0.5) & (after < 0.5)
-            fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
-            dr.scatter_add(median, dr.block_sum(dr.select(crossing, dr.fma(fraction, delta, near_edge), 0.0), size), live)
-            dr.scatter_add(opacity, dr.block_sum(weight, size), live)
-            dr.scatter_add(weighted_t, dr.block_sum(weight * midpoint, size), live)
-            dr.scatter_add(weighted_colour, backend.Array3f(*(dr.block_sum(weight * colour[axis], size) for axis in range(3))),
-                           live)
-            dr.scatter_add(optical_depth, dr.block_sum(depth, size), live)
-            dr.eval(median, opacity, weighted_t, weighted_colour, optical_depth)
-            return kept
-
-        # Bounds the field's batch, and so its activations' memory, whatever the chunk.
-        most_candidates = memory.packed_segment_samples(model.config)
+    def run(self) -> int:
+        """March the rays through their kept intervals in growing segments, each on the rays
+        still live (module docstring, step 2); returns the samples the field was evaluated at."""
+        settings = self.model.config.sampling
+        limit = -math.log(self.threshold) if self.threshold > 0 else math.inf
+        most = int(dr.max(self.kept_count)[0]) if self.ray_count else 0
+        alive = self.kept_count > 0
         evaluated = 0
         for first, end in segment_bounds(most, settings.segment_samples):
-            live = dr.compress(alive & (kept_count > first))
-            live_count, size = dr.width(live), end - first
-            group = max(1, most_candidates // size)
-            for group_first in range(0, live_count, group):
-                members = min(group, live_count - group_first)
-                part = live if members == live_count else dr.gather(backend.UInt32, live, dr.arange(backend.UInt32, members) + group_first)
-                evaluated += march_segment(part, first, size)
-            alive &= optical_depth < limit
-        colour = weighted_colour + (1.0 - opacity)  # on white (compositing.composite_colour)
-        distance = dr.select(opacity > compositing.MIN_OPACITY, weighted_t / dr.maximum(opacity, compositing.MIN_OPACITY), 0.0)
-        return compositing.RenderedRays(colour=backend.TensorXf(dr.ravel(colour, order="C"), (3, ray_count)), opacity=opacity,
-                                   distance=distance, median_distance=median,
-                                   z_depth=None if rays.z_scale is None else distance * dr.detach(rays.z_scale),
-                                   weights=None), evaluated
+            for group in self._groups(dr.compress(alive & (self.kept_count > first)), end - first):
+                evaluated += self._segment(group, first, end - first)
+            alive &= self.optical_depth < limit
+        return evaluated
+
+    def _groups(self, live, size: int):
+        """``live`` (UInt32 (L)) in groups of rays whose ``size`` candidates each stay within
+        :func:`mi_nerf.memory.packed_segment_samples`: this bounds the field's batch, and so
+        its activations' memory, whatever the chunk."""
+        group = max(1, memory.packed_segment_samples(self.model.config) // size)
+        live_count = dr.width(live)
+        for group_first in range(0, live_count, group):
+            members = min(group, live_count - group_first)
+            yield live if members == live_count else dr.gather(backend.UInt32, live,
+                                                               dr.arange(backend.UInt32, members) + group_first)
+
+    def _segment(self, live, first: int, size: int) -> int:
+        """Composite ranks [first, first + size) of the rays ``live`` (UInt32 (L)) into the
+        sums; returns the samples the field was evaluated at."""
+        candidates = self._candidates(live, first, size)
+        sigma, features, inverse, kept = self._densities(candidates)
+        depth = sigma * candidates.delta
+        before = dr.gather(backend.Float, self.optical_depth, candidates.ray)
+        tau = before + dr.block_prefix_sum(depth, size, exclusive=True)
+        weight = dr.exp(-tau) * (1.0 - dr.exp(-depth))
+        colour = self._colours(candidates, weight, features, inverse)
+        self._accumulate(live, candidates, depth, weight, colour, size)
+        return kept
+
+    def _candidates(self, live, first: int, size: int) -> _Candidates:
+        """The intervals of ranks [first, first + size) among the kept ones of the rays ``live``."""
+        slot = dr.arange(backend.UInt32, dr.width(live) * size)
+        ray = dr.gather(backend.UInt32, live, slot // size)
+        rank = first + slot % size
+        valid = rank < dr.gather(backend.UInt32, self.kept_count, ray)
+        flat_id = dr.gather(backend.UInt32, self.kept_ids, dr.gather(backend.UInt32, self.offset, ray) + rank, valid)
+        near_edge, midpoint, delta = self._interval(ray, dr.select(valid, flat_id - ray * self.sample_count, 0))
+        return _Candidates(ray, valid, near_edge, midpoint, dr.select(valid, delta, 0.0))
+
+    def _densities(self, candidates: _Candidates):
+        """The field at the valid candidates: (sigma Float (L s), 0 at the others; features
+        TensorXf (C, P) of the P compacted ones; inverse UInt32 (L s) into them; their count)."""
+        index, inverse, kept = culling.compact(candidates.valid)
+        points = dr.gather(backend.Array3f, self._points(candidates.ray, candidates.midpoint), index)
+        model = self.model
+        field_sigma, features = model.coarse.density_and_features(
+            normalize_to_box(backend.as_columns(points), model.box_min, model.box_max))
+        # The field's outputs are evaluated once here (and the colours below): left lazy,
+        # every kernel reading them recomputed their last layers (800 px view: 5.7 -> 4.4 s).
+        dr.eval(field_sigma, features)
+        sigma = dr.zeros(backend.Float, dr.width(candidates.valid))
+        # The padding repeats the last kept index with its own value: the scatter is exact.
+        dr.scatter(sigma, field_sigma.array, index)
+        return sigma, features, inverse, kept
+
+    def _colours(self, candidates: _Candidates, weight, features, inverse):
+        """Array3f (L s): the colour head's rgb at the valid candidates of weight >= the
+        threshold, from their ``features`` (see :meth:`_densities`); 0 at the others."""
+        colour = dr.zeros(backend.Array3f, dr.width(weight))
+        shown, _, coloured = culling.compact(candidates.valid & (weight >= self.threshold))
+        if coloured > 0:
+            directions = dr.gather(backend.Array3f, self.directions, dr.gather(backend.UInt32, candidates.ray, shown))
+            shown_features = culling.select_columns(features, dr.gather(backend.UInt32, inverse, shown))
+            rgb = self.model.coarse.colour_from(shown_features, backend.as_columns(directions))
+            dr.eval(rgb)
+            dr.scatter(colour, backend.as_array3f(rgb), shown)
+        return colour
+
+    def _accumulate(self, live, candidates: _Candidates, depth, weight, colour, size: int) -> None:
+        """Add a segment's optical depths, weights and colours (Float / Array3f (L s)) to the
+        sums of the rays ``live`` (UInt32 (L)), and its median crossing where it has one."""
+        start_transmittance = 1.0 - dr.gather(backend.Float, self.opacity, candidates.ray)
+        median = compositing.median_crossing(weight, candidates.near_edge, candidates.delta, size, start_transmittance)
+        dr.scatter_add(self.median, median, live)
+        dr.scatter_add(self.opacity, dr.block_sum(weight, size), live)
+        dr.scatter_add(self.weighted_t, dr.block_sum(weight * candidates.midpoint, size), live)
+        weighted_colour = backend.Array3f(*(dr.block_sum(weight * colour[axis], size) for axis in range(3)))
+        dr.scatter_add(self.weighted_colour, weighted_colour, live)
+        dr.scatter_add(self.optical_depth, dr.block_sum(depth, size), live)
+        dr.eval(self.median, self.opacity, self.weighted_t, self.weighted_colour, self.optical_depth)
+
+    def rendered(self, z_scale) -> compositing.RenderedRays:
+        """The rays' colour on white (:func:`~mi_nerf.rendering.compositing.composite_colour`),
+        opacity and depths from the sums; ``z_scale``: Float (R) or None."""
+        colour = self.weighted_colour + (1.0 - self.opacity)
+        distance = compositing.mean_distance(self.weighted_t, self.opacity)
+        z_depth = None if z_scale is None else distance * dr.detach(z_scale)
+        return compositing.RenderedRays(colour=backend.as_columns(colour), opacity=self.opacity, distance=distance,
+                                        median_distance=self.median, z_depth=z_depth, weights=None)

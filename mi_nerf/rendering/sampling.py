@@ -54,7 +54,8 @@ def clip_to_box(origins, directions, box_min: Sequence[float], box_max: Sequence
         (or whose segment is empty) get hits = False and t_start = t_end = near, a
         zero-length segment whose samples all get zero weight.
     """
-    safe = dr.select(dr.abs(directions) < TINY_DIRECTION, dr.select(directions < 0, -TINY_DIRECTION, TINY_DIRECTION), directions)
+    tiny = dr.select(directions < 0, -TINY_DIRECTION, TINY_DIRECTION)
+    safe = dr.select(dr.abs(directions) < TINY_DIRECTION, tiny, directions)
     inverse = dr.rcp(safe)
     t_low = (backend.Array3f(*[float(value) for value in box_min]) - origins) * inverse
     t_high = (backend.Array3f(*[float(value) for value in box_max]) - origins) * inverse
@@ -95,7 +96,17 @@ def stratified_edges(t_start, t_end, sample_count: int, rng=None):
         position += dr.select(interior, jitter, 0.0)
     start = dr.gather(backend.Float, dr.detach(t_start), ray)
     length = dr.gather(backend.Float, dr.detach(t_end), ray) - start
-    return backend.TensorXf(dr.fma(position / sample_count, length, start), (ray_count, sample_count + 1))
+    return backend.TensorXf(uniform_edge(start, length, position, sample_count), (ray_count, sample_count + 1))
+
+
+def uniform_edge(start, length, position, sample_count: int):
+    """Edge number ``position`` of S equal intervals over [t_start, t_start + length]:
+    e = t_start + (position / S) length, position = 0..S (fractional when jittered).
+
+    Args: start, length, position: Float (N) (scene units; position unitless); sample_count: S.
+    Returns Float (N), scene units. Example: start 2, length 2, position 1, S 4 -> 2.5.
+    """
+    return dr.fma(position / sample_count, length, start)
 
 
 def interval_midpoints(edges):
