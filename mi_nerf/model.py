@@ -113,21 +113,21 @@ class NeRFModel:
     def _field_at(self, field: RadianceField, points, directions):
         return field.evaluate(normalize_to_box(points, self.box_min, self.box_max), directions)
 
-    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, march: bool = False
+    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, in_segments: bool = False
                   ) -> tuple[compositing.RenderedRays, int]:
         """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
 
-        Without a grid, ``stop`` or ``march`` every sample is evaluated. Otherwise only the
-        samples of non-empty intervals in occupied grid cells (with a grid) whose midpoint
+        Without a grid, ``stop`` or ``in_segments`` every sample is evaluated. Otherwise only
+        the samples of non-empty intervals in occupied grid cells (with a grid) whose midpoint
         lies before the ray's ``stop`` distance (Float (R), early termination from an earlier
-        pass) are, and with ``march`` only those of rays not yet opaque (:meth:`_march`); the
-        others count as empty space (density 0).
+        pass) are, and with ``in_segments`` only those of rays not yet opaque
+        (:meth:`_evaluate_in_segments`); the others count as empty space (density 0).
         """
         samples = edges.shape[1] - 1
         midpoints = sampling.interval_midpoints(edges)
         points = sampling.sample_positions(rays.origins, rays.directions, midpoints)
         directions = sampling.sample_directions(rays.directions, samples)
-        if self.grid is None and stop is None and not march:
+        if self.grid is None and stop is None and not in_segments:
             sigma, colour = self._field_at(field, points, directions)
             return compositing.composite_rays(sigma, colour, edges, rays.z_scale), dr.width(midpoints.array)
         keep = dr.detach(sampling.interval_lengths(edges).array) > 0
@@ -135,8 +135,8 @@ class NeRFModel:
             keep &= self.grid.query(points)
         if stop is not None:
             keep &= midpoints.array <= dr.repeat(stop, samples)
-        if march:
-            sigma, colour, kept = self._march(field, points, directions, keep, edges)
+        if in_segments:
+            sigma, colour, kept = self._evaluate_in_segments(field, points, directions, keep, edges)
         else:
             sigma, colour, kept = self._evaluate_kept(field, points, directions, keep)
         return compositing.composite_rays(sigma, colour, edges, rays.z_scale), kept
@@ -146,13 +146,14 @@ class NeRFModel:
         ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.rendering.culling)."""
         index, inverse, kept = culling.compact(keep)
         if kept == 0:
-            return dr.zeros(backend.TensorXf, (1, dr.width(keep))), dr.zeros(backend.TensorXf, (3, dr.width(keep))), 0
+            count = dr.width(keep)
+            return dr.zeros(backend.TensorXf, (1, count)), dr.zeros(backend.TensorXf, (3, count)), 0
         sigma, colour = self._field_at(field, culling.select_columns(points, index),
                                        culling.select_columns(directions, index))
         sigma = culling.expand_columns(dr.reshape(backend.TensorXf, sigma, (1, dr.width(index))), inverse, keep)
         return sigma, culling.expand_columns(colour, inverse, keep), kept
 
-    def _march(self, field: RadianceField, points, directions, keep, edges):
+    def _evaluate_in_segments(self, field: RadianceField, points, directions, keep, edges):
         """Early termination in a single pass (instant-ngp, nerfacc): evaluate each ray's kept
         samples in order, in segments of ``sampling.segment_samples``, then twice, four times
         as many (each segment costs a fixed amount of tracing, so they grow), each segment only
@@ -162,22 +163,21 @@ class NeRFModel:
         have had weight below the threshold. Returns (sigma (1, N), colour (3, N), kept count)."""
         ray_count, samples = edges.shape[0], edges.shape[1] - 1
         limit = -math.log(self.config.sampling.termination_threshold)
-        segment = self.config.sampling.segment_samples
         lengths = dr.detach(sampling.interval_lengths(edges).array)
-        rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))  # among the ray's kept samples
+        # Each sample's rank among its ray's kept samples.
+        rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))
         optical_depth = dr.zeros(backend.Float, ray_count)
         sigma = dr.zeros(backend.TensorXf, (1, ray_count * samples))
         colour = dr.zeros(backend.TensorXf, (3, ray_count * samples))
-        kept_total, first = 0, 0
-        while first < samples:
+        kept_total = 0
+        for first, end in march.segment_bounds(samples, self.config.sampling.segment_samples):
             alive = dr.repeat(optical_depth < limit, samples)
             part_sigma, part_colour, kept = self._evaluate_kept(
-                field, points, directions, keep & alive & (rank >= first) & (rank < first + segment))
+                field, points, directions, keep & alive & (rank >= first) & (rank < end))
             if kept == 0:  # every live ray has run out of kept samples (or none is live)
                 break
             sigma, colour, kept_total = sigma + part_sigma, colour + part_colour, kept_total + kept
             optical_depth += dr.block_sum(dr.detach(part_sigma.array) * lengths, samples)
-            first, segment = first + segment, 2 * segment
         return sigma, colour, kept_total
 
     def __call__(self, rays: RayBatch, rng=None) -> ModelOutput:
@@ -187,7 +187,7 @@ class NeRFModel:
                                                  self.near, self.far)
         edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
         terminate = sampling_config.termination_threshold > 0
-        coarse, coarse_count = self._evaluate(self.coarse, rays, edges, march=terminate and self.fine is None)
+        coarse, coarse_count = self._evaluate(self.coarse, rays, edges, in_segments=terminate and self.fine is None)
         if self.fine is None:
             return ModelOutput(coarse, None, coarse_count, 0, edges)
         fine_t = sampling.importance_samples(edges, coarse.weights, sampling_config.samples_fine, rng)
