@@ -75,7 +75,9 @@ class HashGridField(ParameterSet):
         unit = dr.clip(0.5 * (points + 1.0), 0.0, 1.0)
         return backend.as_columns(self.encoding(backend.as_array3f(unit)))
 
-    def _density_and_geometry(self, points):
+    def density_and_features(self, points):
+        """(sigma (N,), geometry features g (geometry_features, N)) at (3, N) box-normalised
+        points: the density MLP's outputs (s, g), sigma = exp(clip(s, -15, 11))."""
         hidden = relu(affine(self._parameters, "density.0", self._grid_features(points)))
         output = affine(self._parameters, "density.1", hidden)
         sigma = dr.exp(dr.clip(output[0], *LOG_DENSITY_RANGE))
@@ -83,11 +85,7 @@ class HashGridField(ParameterSet):
 
     def density_at(self, points):
         """sigma (N,) at (3, N) box-normalised points."""
-        return self._density_and_geometry(points)[0]
-
-    def density_and_features(self, points):
-        """(sigma (N,), geometry features (geometry_features, N)) at (3, N) box-normalised points."""
-        return self._density_and_geometry(points)
+        return self.density_and_features(points)[0]
 
     def colour_from(self, features, directions):
         """rgb (3, N) from :meth:`density_and_features`' (geometry_features, N) features seen
@@ -99,5 +97,5 @@ class HashGridField(ParameterSet):
 
     def evaluate(self, points, directions):
         """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points seen along unit directions."""
-        sigma, geometry = self._density_and_geometry(points)
+        sigma, geometry = self.density_and_features(points)
         return sigma, self.colour_from(geometry, directions)
