@@ -287,12 +287,12 @@ def test_cuda_and_unsupported_inputs_fall_back_to_drjit(monkeypatch):
 
     a, b = TensorXf(random((64, 64), 33)), TensorXf(random((64, 5000), 34))
     with monkeypatch.context() as patch:
-        patch.setattr(blas, "_host_product", no_host)
+        patch.setattr(blas, "host_product", no_host)
         patch.setattr(backend, "active", lambda: "cuda")
         with blas.force(True):
             np.testing.assert_array_equal(blas.matmul(a, b).numpy(), (a @ b).numpy())
     with monkeypatch.context() as patch:
-        patch.setattr(blas, "_host_product", no_host)
+        patch.setattr(blas, "host_product", no_host)
         with blas.force(True), dr.scoped_set_flag(dr.JitFlag.ForbidSynchronization, True):
             product = blas.matmul(a, b)
         np.testing.assert_array_equal(product.numpy(), (a @ b).numpy())

@@ -118,7 +118,7 @@ def matmul(a, b):
     if not host_pays(a.shape[0], a.shape[1], b.shape[1], differentiated=any(needs)):
         return a @ b
     if not any(needs):
-        return _host_product(dr.detach(a), dr.detach(b), "forward")
+        return host_product(dr.detach(a), dr.detach(b), "forward")
     return dr.custom(_HostMatMul, a, b, needs)
 
 
@@ -127,7 +127,7 @@ class _HostMatMul(dr.CustomOp):
 
     def eval(self, a, b, needs):
         self.a, self.b, self.needs = a, b, needs
-        return _host_product(a, b, "forward")
+        return host_product(a, b, "forward")
 
     def backward(self):
         grad = self.grad_out()
@@ -158,7 +158,7 @@ def _product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = Fal
     inner = a.shape[0] if transpose_a else a.shape[1]
     columns = b.shape[0] if transpose_b else b.shape[1]
     if host_pays(rows, inner, columns):
-        return _host_product(a, b, role, transpose_a, transpose_b)
+        return host_product(a, b, role, transpose_a, transpose_b)
     if inner == 1 and _forced is None:
         # An outer product (the density head's input gradient, w^T g): one multiply per
         # entry, which Dr.Jit fuses into its consumer; dr.matmul took 1.8x as long alone.
@@ -171,9 +171,23 @@ def _product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = Fal
 # ---------------------------------------------------------------------- the host product
 
 
-def _host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = False):
-    """op(a) @ op(b) for detached TensorXf a, b, computed by numpy's BLAS into a new tensor."""
-    tensor = backend.TensorXf
+def host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = False):
+    """op(a) @ op(b) on the host's sgemm, always (no route rule, no autodiff): the product
+    :func:`matmul` takes on the host route, and what ``scripts/bench_gemm.py`` times.
+
+    Evaluates ``a`` and ``b`` and waits for Dr.Jit's threads (one host synchronisation), then
+    numpy's BLAS writes the product into a new Dr.Jit-allocated tensor (transposes are BLAS
+    flags on zero-copy views). LLVM backend only.
+
+    Args:
+        a, b: detached 2-D float32 TensorXf; op(a) is (m, k) and op(b) (k, n), with op(x) = x^T
+            where ``transpose_a`` / ``transpose_b``, else x.
+        role: what the product is for ('forward', 'grad_a', 'grad_b', 'tangent', or a
+            benchmark's label), passed to the hook and the :func:`profile` records.
+
+    Returns:
+        TensorXf (m, n) (zeros when m, k or n is 0).
+    """
     if _hook is not None:
         _hook("before", role)
     start = time.perf_counter()
@@ -190,12 +204,12 @@ def _host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool 
     rows, inner, columns = left.shape[0], left.shape[1], right.shape[1]
     computed = synced
     if rows == 0 or columns == 0 or inner == 0:
-        result = dr.zeros(tensor, (rows, columns))
+        result = dr.zeros(backend.TensorXf, (rows, columns))
     else:
         # The output lives in Dr.Jit's caching allocator: a fresh numpy array of this size
         # is a new mmap whose first touch page-faults (measured: ~10 ms of kernel time for a
         # 128 x 131072 product, 20% of its sgemm); Dr.Jit reuses its freed blocks.
-        result = dr.empty(tensor, (rows, columns))
+        result = dr.empty(backend.TensorXf, (rows, columns))
         dr.make_opaque(result)
         out = result.numpy()
         _set_threads()
