@@ -155,15 +155,29 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
         raise ValueError(f"edges {tuple(edges.shape)} do not match weights {tuple(weights.shape)}")
     edge_values = dr.detach(edges.array)
     weight_values = dr.maximum(dr.detach(weights.array), 0.0)
-    edge_count = interval_count + 1
+    cdf = _padded_cdf(edge_values, weight_values, ray_count, interval_count, padding)
+    sample_ray, sample = sample_indices(ray_count, sample_count)
+    level = _levels(sample, sample_count, rng)
+    return backend.TensorXf(_invert_cdf(cdf, edge_values, sample_ray, level, interval_count),
+                            (ray_count, sample_count))
 
-    # Uniform share of each interval, delta_k / ray length (1 / S for zero-length rays).
+
+def _uniform_shares(edge_values, ray_count: int, interval_count: int):
+    """Each interval's share of its ray, delta_k / (e_S - e_0) (1 / S on a zero-length ray):
+    Float (R * S) from the flat (R * (S + 1)) edges."""
+    edge_count = interval_count + 1
     ray, interval = sample_indices(ray_count, interval_count)
     lower_edge = dr.gather(backend.Float, edge_values, ray * edge_count + interval)
     upper_edge = dr.gather(backend.Float, edge_values, ray * edge_count + interval + 1)
     first_edge = dr.gather(backend.Float, edge_values, ray * edge_count)
     ray_length = dr.gather(backend.Float, edge_values, ray * edge_count + interval_count) - first_edge
-    uniform_share = dr.select(ray_length > 0, (upper_edge - lower_edge) / ray_length, 1.0 / interval_count)
+    return dr.select(ray_length > 0, (upper_edge - lower_edge) / ray_length, 1.0 / interval_count)
+
+
+def _padded_cdf(edge_values, weight_values, ray_count: int, interval_count: int, padding: float):
+    """The CDF c_k = sum_(j <= k) m_j / sum_j m_j of :func:`importance_samples`' masses
+    m_k = w_k + (padding + max(1e-5 - sum_j w_j, 0)) delta_k / (e_S - e_0): Float (R * S),
+    from the flat edges (R * (S + 1)) and weights w_k >= 0 (R * S); c_(S-1) = 1 exactly."""
     weight_sum = dr.repeat(dr.block_sum(weight_values, interval_count), interval_count)
     # A NaN or inf weight (a diverged field) carries no information: such a ray is sampled
     # like an empty one, uniformly in t (its sum is non-finite, also when it overflows).
@@ -171,16 +185,28 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     weight_values = dr.select(finite, weight_values, 0.0)
     weight_sum = dr.select(finite, weight_sum, 0.0)
     uniform_mass = padding + dr.maximum(EMPTY_RAY_WEIGHT - weight_sum, 0.0)
-    mass = dr.fma(uniform_mass, uniform_share, weight_values)
+    mass = dr.fma(uniform_mass, _uniform_shares(edge_values, ray_count, interval_count), weight_values)
     cumulative = dr.block_prefix_sum(mass, interval_count, exclusive=False)
     # Divide by the last entry of the scan itself, so the CDF ends at exactly 1.
-    total = dr.gather(backend.Float, cumulative, ray * interval_count + interval_count - 1)
-    cdf = cumulative / total
+    ray, _ = sample_indices(ray_count, interval_count)
+    return cumulative / dr.gather(backend.Float, cumulative, ray * interval_count + interval_count - 1)
 
-    sample_ray, sample = sample_indices(ray_count, sample_count)
+
+def _levels(sample, sample_count: int, rng):
+    """The CDF levels u_k of samples k = ``sample`` (UInt32 (R * K)) of K: (k + 1/2) / K
+    without ``rng``, stratified (k + r_k) / K, r_k ~ U[0, 1), with it. Float (R * K)."""
     level = backend.Float(sample)
-    level += 0.5 if rng is None else rng.random(backend.Float, ray_count * sample_count)
+    level += 0.5 if rng is None else rng.random(backend.Float, dr.width(sample))
     level *= 1.0 / sample_count
+    return level
+
+
+def _invert_cdf(cdf, edge_values, sample_ray, level, interval_count: int):
+    """t of each ``level`` (Float (R * K)) of the ray ``sample_ray`` (UInt32 (R * K)): in the
+    interval j with c_(j-1) <= u < c_j (binary search), t = e_j + (u - c_(j-1)) /
+    (c_j - c_(j-1)) delta_j, clamped to [e_j, e_(j+1)]. ``cdf``: Float (R * S); the edges
+    flat (R * (S + 1)). Returns Float (R * K), scene units."""
+    edge_count = interval_count + 1
     base = sample_ray * interval_count
     chosen = dr.binary_search(0, interval_count - 1, lambda index: dr.gather(backend.Float, cdf, base + index) <= level)
     cdf_high = dr.gather(backend.Float, cdf, base + chosen)
@@ -190,8 +216,7 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     spread = cdf_high - cdf_low
     fraction = dr.clip(dr.select(spread > 0, (level - cdf_low) / spread, 0.0), 0.0, 1.0)
     # The clamp keeps rounding from pushing a sample past the next interval's start.
-    samples = dr.minimum(dr.fma(fraction, edge_high - edge_low, edge_low), edge_high)
-    return backend.TensorXf(samples, (ray_count, sample_count))
+    return dr.minimum(dr.fma(fraction, edge_high - edge_low, edge_low), edge_high)
 
 
 def merge_sorted(first, second):
