@@ -38,10 +38,14 @@ def __getattr__(name: str):
     """``backend.Float`` etc. at run time: the active backend's type (:func:`_autodiff_module`).
 
     mi_nerf's record dataclasses (RayBatch, ...) annotate their fields with these names, and
-    Dr.Jit resolves a dataclass's annotations when it traverses one (``dr.eval(batch)``)."""
+    Dr.Jit resolves a dataclass's annotations when it traverses one (``dr.eval(batch)``).
+    The type is then kept as a module attribute (the backend cannot change once active), so
+    later look-ups are plain ones and do not come here."""
     if name not in ARRAY_TYPES:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(_autodiff_module(), name)
+    value = getattr(_autodiff_module(), name)
+    globals()[name] = value
+    return value
 
 MINIMUM_LLVM = 17
 VARIANTS = {"llvm": "llvm_ad_rgb", "cuda": "cuda_ad_rgb"}
