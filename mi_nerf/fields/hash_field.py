@@ -32,10 +32,9 @@ class HashGridField(ParameterSet):
     """Hash-grid radiance field, a :class:`mi_nerf.fields.base_field.RadianceField`; see the module docstring."""
 
     def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
-        Float, _, _, _ = backend.array_types()
         self.config = config
         self.encoding = dr.nn.HashGridEncoding(
-            Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
+            backend.Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
             hashmap_size=2**config.table_size_log2, base_resolution=config.base_resolution,
             per_level_scale=config.per_level_scale, init_scale=1e-4, rng=dr.rng(seed))
         self._table_size = self.encoding.n_params
@@ -72,15 +71,13 @@ class HashGridField(ParameterSet):
 
     def _grid_features(self, points):
         """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
-        Float, UInt32, TensorXf, _ = backend.array_types()
-        count = points.shape[1]
         self.encoding.data = self._parameters["hash.table"].array
-        unit = dr.clip(0.5 * (points.array + 1.0), 0.0, 1.0)
-        rows = [dr.gather(Float, unit, dr.arange(UInt32, count) + axis * count) for axis in range(3)]
-        features = self.encoding(rows)
-        return TensorXf(dr.ravel(features, order="C"), (self.config.grid_features, count))
+        unit = dr.clip(0.5 * (points + 1.0), 0.0, 1.0)
+        return backend.as_columns(self.encoding(backend.as_array3f(unit)))
 
-    def _density_and_geometry(self, points):
+    def density_and_features(self, points):
+        """(sigma (N,), geometry features g (geometry_features, N)) at (3, N) box-normalised
+        points: the density MLP's outputs (s, g), sigma = exp(clip(s, -15, 11))."""
         hidden = relu(affine(self._parameters, "density.0", self._grid_features(points)))
         output = affine(self._parameters, "density.1", hidden)
         sigma = dr.exp(dr.clip(output[0], *LOG_DENSITY_RANGE))
@@ -88,11 +85,7 @@ class HashGridField(ParameterSet):
 
     def density_at(self, points):
         """sigma (N,) at (3, N) box-normalised points."""
-        return self._density_and_geometry(points)[0]
-
-    def density_and_features(self, points):
-        """(sigma (N,), geometry features (geometry_features, N)) at (3, N) box-normalised points."""
-        return self._density_and_geometry(points)
+        return self.density_and_features(points)[0]
 
     def colour_from(self, features, directions):
         """rgb (3, N) from :meth:`density_and_features`' (geometry_features, N) features seen
@@ -104,5 +97,5 @@ class HashGridField(ParameterSet):
 
     def evaluate(self, points, directions):
         """(sigma (N,), rgb (3, N)) at (3, N) box-normalised points seen along unit directions."""
-        sigma, geometry = self._density_and_geometry(points)
+        sigma, geometry = self.density_and_features(points)
         return sigma, self.colour_from(geometry, directions)

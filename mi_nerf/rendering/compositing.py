@@ -31,12 +31,11 @@ MIN_OPACITY = 1e-6
 
 def _per_sample(values, shape):
     """``values`` as a (R, S) tensor (accepts (R, S) or flat (R * S,))."""
-    _, _, TensorXf, _ = backend.array_types()
     if tuple(values.shape) == tuple(shape):
         return values
     if dr.width(values) != shape[0] * shape[1]:
         raise ValueError(f"per-sample values of shape {tuple(values.shape)} do not fit {tuple(shape)}")
-    return dr.reshape(TensorXf, values, tuple(shape))
+    return dr.reshape(backend.TensorXf, values, tuple(shape))
 
 
 def _flat_colours(values, shape):
@@ -69,10 +68,9 @@ def transmittance(sigmas, deltas):
     Args / shapes as :func:`alphas`. Returns TensorXf (R, S) in (0, 1], T_0 = 1.
     Example: sigma (1, 2), delta 0.5 -> (1, exp(-0.5)) = (1, 0.606531).
     """
-    _, _, TensorXf, _ = backend.array_types()
     optical_depth = _per_sample(sigmas, deltas.shape) * deltas
     before = dr.block_prefix_sum(optical_depth.array, deltas.shape[1], exclusive=True)
-    return TensorXf(dr.exp(-before), deltas.shape)
+    return backend.TensorXf(dr.exp(-before), deltas.shape)
 
 
 def compositing_weights(sigmas, deltas):
@@ -105,15 +103,14 @@ def composite_colour(weights, colours, background=1.0):
         TensorXf (3, R). Example: w = (0.393469, 0.383400), c = (red, blue) on white gives
         (0.393469 + 0.223131, 0.223131, 0.383400 + 0.223131).
     """
-    _, _, TensorXf, _ = backend.array_types()
     ray_count, sample_count = weights.shape
     # dr.concat, not dr.tile: the adjoint of dr.tile is a scatter-add whose order of atomic
     # adds between threads varies, which made the density gradients, and so whole trainings,
     # differ from run to run (by up to 6e-4 in the loss after 40 tiny steps); concat's
     # adjoint is three slices.
     weighted = _flat_colours(colours, weights.shape) * dr.concat([weights.array] * 3)
-    summed = TensorXf(dr.block_sum(weighted, sample_count), (3, ray_count))
-    uncovered = TensorXf(dr.concat([1.0 - accumulated_opacity(weights)] * 3), (3, ray_count))
+    summed = backend.TensorXf(dr.block_sum(weighted, sample_count), (3, ray_count))
+    uncovered = backend.TensorXf(dr.concat([1.0 - accumulated_opacity(weights)] * 3), (3, ray_count))
     return dr.fma(uncovered, background, summed)
 
 
@@ -130,8 +127,21 @@ def expected_distance(weights, t, min_opacity: float = MIN_OPACITY):
         Float (R), scene units. Example: w = (0.393469, 0.383400), t = (2.25, 2.75) ->
         (0.885305 + 1.054350) / 0.776869 = 2.496759.
     """
-    opacity = accumulated_opacity(weights)
     weighted_sum = dr.block_sum((weights * t).array, weights.shape[1])
+    return mean_distance(weighted_sum, accumulated_opacity(weights), min_opacity)
+
+
+def mean_distance(weighted_sum, opacity, min_opacity: float = MIN_OPACITY):
+    """The expected distance from a ray's sums: sum_i w_i t_i / a, 0 where a <= min_opacity.
+
+    Args:
+        weighted_sum: Float (R), sum_i w_i t_i in scene units.
+        opacity: Float (R), a = sum_i w_i.
+        min_opacity: see :func:`expected_distance`.
+
+    Returns:
+        Float (R), scene units. Example: 1.939655 / 0.776869 = 2.496759.
+    """
     return dr.select(opacity > min_opacity, weighted_sum / dr.maximum(opacity, min_opacity), 0.0)
 
 
@@ -157,15 +167,31 @@ def median_distance(weights, edges):
         T = (1, 0.606531, 0.223131), the crossing is in interval 1:
         2.5 + 0.5 ln(1.213061) / ln(2.718282) = 2.596574.
     """
-    ray_count, count = weights.shape
-    values = dr.detach(weights.array)
-    before = 1.0 - dr.block_prefix_sum(values, count, exclusive=True)
-    after = dr.maximum(before - values, 0.0)
-    crossing = (before >= 0.5) & (after < 0.5)
-    fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
     near = dr.detach(edges[:, :-1].array)
     length = dr.detach(interval_lengths(edges).array)
-    return dr.block_sum(dr.select(crossing, dr.fma(fraction, length, near), 0.0), count)
+    return median_crossing(dr.detach(weights.array), near, length, weights.shape[1])
+
+
+def median_crossing(weights, near_edges, lengths, count: int, start_transmittance=1.0):
+    """Per ray, where the transmittance crosses 1/2 within a run of ``count`` consecutive
+    intervals of each ray (all of them, or a segment of packed marching), 0 where it does not:
+    :func:`median_distance`'s formula, with T_k = T_start - sum_(j < k) w_j over the run.
+
+    Args:
+        weights: Float (R * count), w_k of each interval, the intervals of a ray contiguous.
+        near_edges, lengths: Float (R * count), e_k and delta_k in scene units.
+        count: intervals per ray in the run.
+        start_transmittance: 1.0, or Float (R * count) the ray's transmittance before the run
+            (1 - its opacity so far), repeated for its intervals.
+
+    Returns:
+        Float (R), scene units; 0 for a ray whose crossing is not in the run.
+    """
+    before = start_transmittance - dr.block_prefix_sum(weights, count, exclusive=True)
+    after = dr.maximum(before - weights, 0.0)
+    crossing = (before >= 0.5) & (after < 0.5)
+    fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
+    return dr.block_sum(dr.select(crossing, dr.fma(fraction, lengths, near_edges), 0.0), count)
 
 
 def over_background(colour, opacity, background):
@@ -180,10 +206,9 @@ def over_background(colour, opacity, background):
     Returns:
         TensorXf (3, R). Differentiable in ``colour`` and ``opacity``.
     """
-    _, _, TensorXf, _ = backend.array_types()
     ray_count = dr.width(opacity)
-    shift = TensorXf(dr.ravel(background - 1.0, order="C"), (3, ray_count))
-    uncovered = TensorXf(dr.concat([1.0 - opacity] * 3), (3, ray_count))
+    shift = backend.as_columns(background - 1.0)
+    uncovered = backend.TensorXf(dr.concat([1.0 - opacity] * 3), (3, ray_count))
     return dr.fma(uncovered, shift, colour)
 
 

@@ -31,8 +31,7 @@ TINY_DIRECTION = 1e-12
 
 def sample_indices(ray_count: int, sample_count: int):
     """(ray, sample) UInt32 index pair of every entry of an (R, S) layout, each R * S wide."""
-    _, UInt32, _, _ = backend.array_types()
-    flat = dr.arange(UInt32, ray_count * sample_count)
+    flat = dr.arange(backend.UInt32, ray_count * sample_count)
     ray = flat // sample_count
     return ray, flat - ray * sample_count
 
@@ -55,17 +54,16 @@ def clip_to_box(origins, directions, box_min: Sequence[float], box_max: Sequence
         (or whose segment is empty) get hits = False and t_start = t_end = near, a
         zero-length segment whose samples all get zero weight.
     """
-    Float, _, _, _ = backend.array_types()
-    Array3f = backend.array3f_type()
-    safe = dr.select(dr.abs(directions) < TINY_DIRECTION, dr.select(directions < 0, -TINY_DIRECTION, TINY_DIRECTION), directions)
+    tiny = dr.select(directions < 0, -TINY_DIRECTION, TINY_DIRECTION)
+    safe = dr.select(dr.abs(directions) < TINY_DIRECTION, tiny, directions)
     inverse = dr.rcp(safe)
-    t_low = (Array3f(*[float(value) for value in box_min]) - origins) * inverse
-    t_high = (Array3f(*[float(value) for value in box_max]) - origins) * inverse
+    t_low = (backend.Array3f(*[float(value) for value in box_min]) - origins) * inverse
+    t_high = (backend.Array3f(*[float(value) for value in box_max]) - origins) * inverse
     t_enter = dr.minimum(t_low, t_high)
     t_exit = dr.maximum(t_low, t_high)
-    near = Float(near)
+    near = backend.Float(near)
     t_start = dr.maximum(dr.max(t_enter), near)
-    t_end = dr.minimum(dr.min(t_exit), Float(far))
+    t_end = dr.minimum(dr.min(t_exit), backend.Float(far))
     hits = t_end > t_start
     return dr.select(hits, t_start, near), dr.select(hits, t_end, near), hits
 
@@ -89,17 +87,26 @@ def stratified_edges(t_start, t_end, sample_count: int, rng=None):
     Returns:
         TensorXf (R, S + 1), non-decreasing along axis 1.
     """
-    Float, _, TensorXf, _ = backend.array_types()
     ray_count = dr.width(t_start)
     ray, edge = sample_indices(ray_count, sample_count + 1)
-    position = Float(edge)
+    position = backend.Float(edge)
     if rng is not None:
         interior = (edge > 0) & (edge < sample_count)
-        jitter = rng.random(Float, ray_count * (sample_count + 1)) - 0.5
+        jitter = rng.random(backend.Float, ray_count * (sample_count + 1)) - 0.5
         position += dr.select(interior, jitter, 0.0)
-    start = dr.gather(Float, dr.detach(t_start), ray)
-    length = dr.gather(Float, dr.detach(t_end), ray) - start
-    return TensorXf(dr.fma(position / sample_count, length, start), (ray_count, sample_count + 1))
+    start = dr.gather(backend.Float, dr.detach(t_start), ray)
+    length = dr.gather(backend.Float, dr.detach(t_end), ray) - start
+    return backend.TensorXf(uniform_edge(start, length, position, sample_count), (ray_count, sample_count + 1))
+
+
+def uniform_edge(start, length, position, sample_count: int):
+    """Edge number ``position`` of S equal intervals over [t_start, t_start + length]:
+    e = t_start + (position / S) length, position = 0..S (fractional when jittered).
+
+    Args: start, length, position: Float (N) (scene units; position unitless); sample_count: S.
+    Returns Float (N), scene units. Example: start 2, length 2, position 1, S 4 -> 2.5.
+    """
+    return dr.fma(position / sample_count, length, start)
 
 
 def interval_midpoints(edges):
@@ -143,21 +150,34 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     Returns:
         TensorXf (R, K) of t values in [e_0, e_S], sorted along axis 1.
     """
-    Float, _, TensorXf, _ = backend.array_types()
     ray_count, interval_count = weights.shape
     if tuple(edges.shape) != (ray_count, interval_count + 1):
         raise ValueError(f"edges {tuple(edges.shape)} do not match weights {tuple(weights.shape)}")
     edge_values = dr.detach(edges.array)
     weight_values = dr.maximum(dr.detach(weights.array), 0.0)
-    edge_count = interval_count + 1
+    cdf = _padded_cdf(edge_values, weight_values, ray_count, interval_count, padding)
+    sample_ray, sample = sample_indices(ray_count, sample_count)
+    level = _levels(sample, sample_count, rng)
+    return backend.TensorXf(_invert_cdf(cdf, edge_values, sample_ray, level, interval_count),
+                            (ray_count, sample_count))
 
-    # Uniform share of each interval, delta_k / ray length (1 / S for zero-length rays).
+
+def _uniform_shares(edge_values, ray_count: int, interval_count: int):
+    """Each interval's share of its ray, delta_k / (e_S - e_0) (1 / S on a zero-length ray):
+    Float (R * S) from the flat (R * (S + 1)) edges."""
+    edge_count = interval_count + 1
     ray, interval = sample_indices(ray_count, interval_count)
-    lower_edge = dr.gather(Float, edge_values, ray * edge_count + interval)
-    upper_edge = dr.gather(Float, edge_values, ray * edge_count + interval + 1)
-    first_edge = dr.gather(Float, edge_values, ray * edge_count)
-    ray_length = dr.gather(Float, edge_values, ray * edge_count + interval_count) - first_edge
-    uniform_share = dr.select(ray_length > 0, (upper_edge - lower_edge) / ray_length, 1.0 / interval_count)
+    lower_edge = dr.gather(backend.Float, edge_values, ray * edge_count + interval)
+    upper_edge = dr.gather(backend.Float, edge_values, ray * edge_count + interval + 1)
+    first_edge = dr.gather(backend.Float, edge_values, ray * edge_count)
+    ray_length = dr.gather(backend.Float, edge_values, ray * edge_count + interval_count) - first_edge
+    return dr.select(ray_length > 0, (upper_edge - lower_edge) / ray_length, 1.0 / interval_count)
+
+
+def _padded_cdf(edge_values, weight_values, ray_count: int, interval_count: int, padding: float):
+    """The CDF c_k = sum_(j <= k) m_j / sum_j m_j of :func:`importance_samples`' masses
+    m_k = w_k + (padding + max(1e-5 - sum_j w_j, 0)) delta_k / (e_S - e_0): Float (R * S),
+    from the flat edges (R * (S + 1)) and weights w_k >= 0 (R * S); c_(S-1) = 1 exactly."""
     weight_sum = dr.repeat(dr.block_sum(weight_values, interval_count), interval_count)
     # A NaN or inf weight (a diverged field) carries no information: such a ray is sampled
     # like an empty one, uniformly in t (its sum is non-finite, also when it overflows).
@@ -165,27 +185,38 @@ def importance_samples(edges, weights, sample_count: int, rng=None, padding: flo
     weight_values = dr.select(finite, weight_values, 0.0)
     weight_sum = dr.select(finite, weight_sum, 0.0)
     uniform_mass = padding + dr.maximum(EMPTY_RAY_WEIGHT - weight_sum, 0.0)
-    mass = dr.fma(uniform_mass, uniform_share, weight_values)
+    mass = dr.fma(uniform_mass, _uniform_shares(edge_values, ray_count, interval_count), weight_values)
     cumulative = dr.block_prefix_sum(mass, interval_count, exclusive=False)
     # Divide by the last entry of the scan itself, so the CDF ends at exactly 1.
-    total = dr.gather(Float, cumulative, ray * interval_count + interval_count - 1)
-    cdf = cumulative / total
+    ray, _ = sample_indices(ray_count, interval_count)
+    return cumulative / dr.gather(backend.Float, cumulative, ray * interval_count + interval_count - 1)
 
-    sample_ray, sample = sample_indices(ray_count, sample_count)
-    level = Float(sample)
-    level += 0.5 if rng is None else rng.random(Float, ray_count * sample_count)
+
+def _levels(sample, sample_count: int, rng):
+    """The CDF levels u_k of samples k = ``sample`` (UInt32 (R * K)) of K: (k + 1/2) / K
+    without ``rng``, stratified (k + r_k) / K, r_k ~ U[0, 1), with it. Float (R * K)."""
+    level = backend.Float(sample)
+    level += 0.5 if rng is None else rng.random(backend.Float, dr.width(sample))
     level *= 1.0 / sample_count
+    return level
+
+
+def _invert_cdf(cdf, edge_values, sample_ray, level, interval_count: int):
+    """t of each ``level`` (Float (R * K)) of the ray ``sample_ray`` (UInt32 (R * K)): in the
+    interval j with c_(j-1) <= u < c_j (binary search), t = e_j + (u - c_(j-1)) /
+    (c_j - c_(j-1)) delta_j, clamped to [e_j, e_(j+1)]. ``cdf``: Float (R * S); the edges
+    flat (R * (S + 1)). Returns Float (R * K), scene units."""
+    edge_count = interval_count + 1
     base = sample_ray * interval_count
-    chosen = dr.binary_search(0, interval_count - 1, lambda index: dr.gather(Float, cdf, base + index) <= level)
-    cdf_high = dr.gather(Float, cdf, base + chosen)
-    cdf_low = dr.gather(Float, cdf, base + chosen - 1, chosen > 0)
-    edge_low = dr.gather(Float, edge_values, sample_ray * edge_count + chosen)
-    edge_high = dr.gather(Float, edge_values, sample_ray * edge_count + chosen + 1)
+    chosen = dr.binary_search(0, interval_count - 1, lambda index: dr.gather(backend.Float, cdf, base + index) <= level)
+    cdf_high = dr.gather(backend.Float, cdf, base + chosen)
+    cdf_low = dr.gather(backend.Float, cdf, base + chosen - 1, chosen > 0)
+    edge_low = dr.gather(backend.Float, edge_values, sample_ray * edge_count + chosen)
+    edge_high = dr.gather(backend.Float, edge_values, sample_ray * edge_count + chosen + 1)
     spread = cdf_high - cdf_low
     fraction = dr.clip(dr.select(spread > 0, (level - cdf_low) / spread, 0.0), 0.0, 1.0)
     # The clamp keeps rounding from pushing a sample past the next interval's start.
-    samples = dr.minimum(dr.fma(fraction, edge_high - edge_low, edge_low), edge_high)
-    return TensorXf(samples, (ray_count, sample_count))
+    return dr.minimum(dr.fma(fraction, edge_high - edge_low, edge_low), edge_high)
 
 
 def merge_sorted(first, second):
@@ -208,7 +239,6 @@ def merge_sorted(first, second):
     Returns:
         TensorXf (R, A + B), sorted along axis 1.
     """
-    Float, _, TensorXf, _ = backend.array_types()
     ray_count, first_count = first.shape
     second_count = second.shape[1]
     if second.shape[0] != ray_count:
@@ -216,18 +246,18 @@ def merge_sorted(first, second):
     merged_count = first_count + second_count
     first_values = dr.detach(first.array)
     second_values = dr.detach(second.array)
-    merged = dr.zeros(Float, ray_count * merged_count)
+    merged = dr.zeros(backend.Float, ray_count * merged_count)
 
     ray, index = sample_indices(ray_count, first_count)
     base = ray * second_count
-    rank = dr.binary_search(0, second_count, lambda k: dr.gather(Float, second_values, base + k) < first_values)
+    rank = dr.binary_search(0, second_count, lambda k: dr.gather(backend.Float, second_values, base + k) < first_values)
     dr.scatter(merged, first_values, ray * merged_count + index + rank)
 
     ray, index = sample_indices(ray_count, second_count)
     base = ray * first_count
-    rank = dr.binary_search(0, first_count, lambda k: dr.gather(Float, first_values, base + k) <= second_values)
+    rank = dr.binary_search(0, first_count, lambda k: dr.gather(backend.Float, first_values, base + k) <= second_values)
     dr.scatter(merged, second_values, ray * merged_count + index + rank)
-    return TensorXf(merged, (ray_count, merged_count))
+    return backend.TensorXf(merged, (ray_count, merged_count))
 
 
 def sample_positions(origins, directions, t):
@@ -240,21 +270,15 @@ def sample_positions(origins, directions, t):
     Returns:
         TensorXf (3, R * S) in scene units; column ray * S + sample.
     """
-    _, _, TensorXf, _ = backend.array_types()
-    Array3f = backend.array3f_type()
     ray_count, sample_count = t.shape
     ray, _ = sample_indices(ray_count, sample_count)
-    origin = dr.gather(Array3f, dr.detach(origins), ray)
-    direction = dr.gather(Array3f, dr.detach(directions), ray)
-    points = dr.fma(direction, dr.detach(t.array), origin)
-    return TensorXf(dr.ravel(points, order="C"), (3, ray_count * sample_count))
+    origin = dr.gather(backend.Array3f, dr.detach(origins), ray)
+    direction = dr.gather(backend.Array3f, dr.detach(directions), ray)
+    return backend.as_columns(dr.fma(direction, dr.detach(t.array), origin))
 
 
 def sample_directions(directions, sample_count: int):
     """Each ray's direction repeated for its S samples: Array3f (R) -> TensorXf (3, R * S)."""
-    _, _, TensorXf, _ = backend.array_types()
-    Array3f = backend.array3f_type()
     ray_count = dr.width(directions)
     ray, _ = sample_indices(ray_count, sample_count)
-    repeated = dr.gather(Array3f, dr.detach(directions), ray)
-    return TensorXf(dr.ravel(repeated, order="C"), (3, ray_count * sample_count))
+    return backend.as_columns(dr.gather(backend.Array3f, dr.detach(directions), ray))
