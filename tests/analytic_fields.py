@@ -3,10 +3,11 @@
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, config
+from mi_nerf import config
+from mi_nerf.backend import Array3f, Float
+from mi_nerf.data.rays import RayBatch
 from mi_nerf.data.splits import SceneBounds
 from mi_nerf.model import NeRFModel
-from mi_nerf.data.rays import RayBatch
 
 
 class SolidSphere:
@@ -44,8 +45,6 @@ def sphere_model(*overrides: str, field=None) -> NeRFModel:
 def rays_at_sphere(count: int = 400, spread: float = 0.6, seed: int = 0) -> RayBatch:
     """Rays from a camera at z = -3 towards points uniform in [-spread, spread]^2 at z = 0: with
     the default spread some miss the sphere and most hit it; beyond 1 some miss the box."""
-    Float = backend.array_types()[0]
-    Array3f = backend.array3f_type()
     generator = np.random.default_rng(seed)
     targets = np.column_stack([generator.uniform(-spread, spread, (count, 2)), np.zeros(count)])
     origins = np.tile([0.0, 0.0, -3.0], (count, 1))

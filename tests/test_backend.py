@@ -65,7 +65,7 @@ def test_dr_eval_traverses_a_record_dataclass():
     from mi_nerf.data.rays import RayBatch
 
     Float, Array3f = backend.Float, backend.Array3f
-    assert Array3f is backend.array3f_type() and backend.TensorXf is backend.array_types()[2]
+    assert Array3f is dr.llvm.ad.Array3f and backend.TensorXf is dr.llvm.ad.TensorXf  # the active backend's
     batch = RayBatch(Array3f(1, 2, 3) + Array3f(Float(0, 1)), Array3f(0, 0, 1), Float(1, 1) * 2, Array3f(0.5),
                      Float(1, 1) * 0.5)
     assert batch.z_scale.state == dr.VarState.Unevaluated

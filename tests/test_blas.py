@@ -1,18 +1,16 @@
 """mi_nerf.fields.blas: the host-sgemm matrix product, its gradients, its route rule and fallbacks."""
 
+import drjit as dr
 import numpy as np
 import pytest
 
 from mi_nerf import backend
+from mi_nerf.backend import Float, TensorXf
+from mi_nerf.config import MLPFieldConfig
+from mi_nerf.fields import blas
+from mi_nerf.fields.mlp_field import MLPField
 
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.fields import blas  # noqa: E402
-from mi_nerf.config import MLPFieldConfig  # noqa: E402
-from mi_nerf.fields.mlp_field import MLPField  # noqa: E402
-from test_mlp_field import numpy_forward, random_inputs  # noqa: E402
+from test_mlp_field import numpy_forward, random_inputs
 
 
 def random(shape, seed=0, scale=1.0):

@@ -109,8 +109,8 @@ def test_camera_poses_lie_on_the_upper_hemisphere_and_look_at_the_centre(up_axis
 def test_the_ray_table_computes_the_pinhole_rays_of_any_pixel():
     # The table stores no rays: those of a batch are computed on demand and must equal
     # cameras.pixel_rays on every view, on a non-square image with an off-centre principal point.
-    from mi_nerf.data.splits import Split
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.data.splits import Split
 
     generator = np.random.default_rng(3)
     intrinsics = cameras.Intrinsics(24, 16, 30.0, 31.0, 11.5, 8.5)

@@ -6,16 +6,14 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend, config
-from mi_nerf.rendering import culling, compositing, sampling
-from mi_nerf.training import loop
-from mi_nerf.rendering.occupancy import OccupancyGrid
+from mi_nerf import config
+from mi_nerf.backend import Array3f, Bool, Float, TensorXf
 from mi_nerf.data.rays import RayTable
+from mi_nerf.rendering import compositing, culling, sampling
+from mi_nerf.rendering.occupancy import OccupancyGrid
+from mi_nerf.training import loop
 
 from analytic_fields import rays_at_sphere, sphere_model
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-Array3f = dr.llvm.ad.Array3f
 
 
 def test_compact_and_expand_round_trip():

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from mi_nerf import cli
-from mi_nerf.evaluation import metrics
 from mi_nerf.data import files
+from mi_nerf.evaluation import metrics
 
 METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou",
            "opacity_in_mask", "opacity_outside"]

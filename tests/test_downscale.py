@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf.data import cameras, splits, files
-from mi_nerf.training import checkpoint
 from mi_nerf import cli
+from mi_nerf.data import cameras, files, splits
+from mi_nerf.training import checkpoint
 
 
 def test_colour_is_averaged_in_linear_light_with_premultiplied_alpha():

@@ -2,16 +2,12 @@
 
 import math
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.fields.encoding import (  # noqa: E402
+from mi_nerf.backend import TensorXf
+from mi_nerf.fields.encoding import (
     encode_directions,
     encode_positions,
     encoded_width,

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from mi_nerf.data import cameras, splits, files, generate
 from mi_nerf import cli
+from mi_nerf.data import cameras, files, generate, splits
 from mi_nerf.errors import UserError
 
 
@@ -88,8 +88,8 @@ def test_nerf_synthetic_layout_without_depth_loads(dataset_copy):
 
 
 def test_a_run_on_a_dataset_without_dataset_json_reloads_with_the_same_bounds(dataset_copy, tmp_path):
-    from mi_nerf.training import checkpoint, loop
     from mi_nerf import config
+    from mi_nerf.training import checkpoint, loop
 
     (dataset_copy / "dataset.json").unlink()
     run, _ = loop.train_in_folder(dataset_copy, tmp_path / "run", config.resolve("tiny", None, ["optimisation.iterations=2"]),
@@ -98,8 +98,8 @@ def test_a_run_on_a_dataset_without_dataset_json_reloads_with_the_same_bounds(da
     reloaded = splits.scene_bounds(dataset_copy)  # derived from the train cameras, as in training
     np.testing.assert_array_equal(reloaded.box, run.training.bounds.box)
     assert (reloaded.near, reloaded.far) == (run.training.bounds.near, run.training.bounds.far)
-    from mi_nerf.rendering.images import render_view
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.rendering.images import render_view
 
     split = splits.load_split(dataset_copy, "test")
     images = [render_view(m, RayTable(split), 0, split.intrinsics, 1024) for m in (run.sync_model(), model)]

@@ -7,9 +7,9 @@ import numpy as np
 import plyfile
 import pytest
 
-from mi_nerf.training import checkpoint
 from mi_nerf import cli
 from mi_nerf.geometry import field_functions, mesh
+from mi_nerf.training import checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -6,24 +6,19 @@ gradients that ``dr.backward`` leaves on the inputs or parameters.
 
 import math
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf import config  # noqa: E402
+from mi_nerf import config
+from mi_nerf.backend import Array3f, Float, TensorXf
+from mi_nerf.data.rays import RayBatch
+from mi_nerf.data.splits import SceneBounds
 from mi_nerf.fields import encoding
+from mi_nerf.losses import colour_mse
+from mi_nerf.model import NeRFModel
 from mi_nerf.rendering import compositing, sampling
-from mi_nerf.data.splits import SceneBounds  # noqa: E402
-from mi_nerf.losses import colour_mse  # noqa: E402
-from mi_nerf.model import NeRFModel  # noqa: E402
-from mi_nerf.data.rays import RayBatch  # noqa: E402
 
-Array3f = backend.array3f_type()
 BOX_MIN, BOX_MAX = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
 
 

@@ -3,23 +3,19 @@ finite-difference gradients, the density range, and culled evaluation only at ke
 
 import dataclasses
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf import config  # noqa: E402
+from mi_nerf import config
+from mi_nerf.backend import Array3f, Float, TensorXf
+from mi_nerf.config import HashFieldConfig
 from mi_nerf.data import splits
-from mi_nerf.config import HashFieldConfig  # noqa: E402
-from mi_nerf.fields.encoding import encoded_width  # noqa: E402
-from mi_nerf.fields.hash_field import LOG_DENSITY_RANGE, HashGridField  # noqa: E402
-from mi_nerf.model import NeRFModel  # noqa: E402
-from mi_nerf.rendering.occupancy import OccupancyGrid  # noqa: E402
-from mi_nerf.data.rays import RayBatch  # noqa: E402
+from mi_nerf.data.rays import RayBatch
+from mi_nerf.fields.encoding import encoded_width
+from mi_nerf.fields.hash_field import LOG_DENSITY_RANGE, HashGridField
+from mi_nerf.model import NeRFModel
+from mi_nerf.rendering.occupancy import OccupancyGrid
 
 SMALL = HashFieldConfig(levels=4, table_size_log2=10, base_resolution=4, finest_resolution=32, hidden_width=16,
                         geometry_features=7, colour_width=16, direction_frequencies=2)
@@ -143,7 +139,6 @@ def test_culled_evaluation_runs_the_field_only_at_kept_samples():
     generator = np.random.default_rng(6)
     rays = 40
     origins = np.column_stack([generator.uniform(-0.5, 0.5, rays), generator.uniform(-0.5, 0.5, rays), np.full(rays, -3.0)])
-    Array3f = backend.array3f_type()
     direction = Array3f(*(Float(np.full(rays, value, np.float32)) for value in (0.0, 0.0, 1.0)))
     batch = RayBatch(Array3f(*(Float(column.astype(np.float32)) for column in origins.T)), direction,
                      Float(np.ones(rays, np.float32)), direction, Float(np.ones(rays, np.float32)))

@@ -9,11 +9,11 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint
 from mi_nerf import config, memory
 from mi_nerf.data import splits
-from mi_nerf.rendering import images, march, sampling
 from mi_nerf.data.rays import RayTable
+from mi_nerf.rendering import images, march, sampling
+from mi_nerf.training import checkpoint
 
 from analytic_fields import SolidSphere, rays_at_sphere, sphere_model
 

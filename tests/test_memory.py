@@ -3,18 +3,14 @@ the CLI says the estimate and refuses what cannot fit."""
 
 import math
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.training import checkpoint, randomness, loop  # noqa: E402
 from mi_nerf import cli, config, memory
-from mi_nerf.errors import UserError  # noqa: E402
+from mi_nerf.backend import Float
+from mi_nerf.errors import UserError
+from mi_nerf.training import checkpoint, loop, randomness
 
 
 def test_sliced_generator_hands_each_micro_batch_its_rays_of_the_whole_draw():

@@ -7,8 +7,8 @@ import numpy as np
 import plyfile
 import pytest
 
-from mi_nerf.geometry import mesh, ply
 from mi_nerf.errors import UserError
+from mi_nerf.geometry import mesh, ply
 
 BOX = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
 RESOLUTION = 48

@@ -7,8 +7,8 @@ import pytest
 
 from mi_nerf import cli
 from mi_nerf.data import files, surface
-from mi_nerf.geometry import mesh, ply, visibility
 from mi_nerf.evaluation import mesh_eval
+from mi_nerf.geometry import mesh, ply, visibility
 
 UP = np.array([0.0, 0.0, 1.0])
 

@@ -3,21 +3,16 @@
 import dataclasses
 import time
 
+import drjit as dr
 import numpy as np
 import pytest
+from drjit.opt import Adam
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-from drjit.opt import Adam  # noqa: E402
-
-from mi_nerf.fields.encoding import positional_encoding  # noqa: E402
-from mi_nerf.config import MLPFieldConfig  # noqa: E402
-from mi_nerf.fields.encoding import encoded_width  # noqa: E402
-from mi_nerf.errors import UserError  # noqa: E402
-from mi_nerf.fields.mlp_field import MLPField, initial_parameters, parameter_shapes  # noqa: E402
+from mi_nerf.backend import TensorXf
+from mi_nerf.config import MLPFieldConfig
+from mi_nerf.errors import UserError
+from mi_nerf.fields.encoding import encoded_width, positional_encoding
+from mi_nerf.fields.mlp_field import MLPField, initial_parameters, parameter_shapes
 
 SMALL = MLPFieldConfig(mlp_depth=4, width=32, skip_layer=1, direction_width=16, position_frequencies=2, direction_frequencies=1)
 

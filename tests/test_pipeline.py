@@ -4,9 +4,9 @@ model is copied into coarse and fine."""
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint, loop
 from mi_nerf import config
 from mi_nerf.studies import reference_pipeline
+from mi_nerf.training import checkpoint, loop
 
 
 def test_seed_scale_matches_the_reference_table_2():

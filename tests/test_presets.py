@@ -5,15 +5,14 @@ samples per ray are the presets' own."""
 
 import json
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint
 from mi_nerf import cli, config
 from mi_nerf.data import splits
 from mi_nerf.data.rays import RayTable
-
-import drjit as dr  # noqa: E402  (mi_nerf.backend chose libLLVM in conftest)
+from mi_nerf.training import checkpoint
 
 
 @pytest.mark.parametrize("preset", sorted(config.PRESETS))

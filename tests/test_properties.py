@@ -5,18 +5,14 @@ coincident edges, i.e. zero-length intervals). Example counts are small: every e
 traces and compiles Dr.Jit kernels.
 """
 
+import drjit as dr
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.rendering import compositing, sampling  # noqa: E402
+from mi_nerf.backend import TensorXf
+from mi_nerf.rendering import compositing, sampling
 
 SETTINGS = settings(max_examples=30, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

@@ -1,15 +1,11 @@
 """Compositing against hand-computed values, numpy, finite differences and degenerate rays."""
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.rendering import compositing  # noqa: E402
+from mi_nerf.backend import Float, TensorXf
+from mi_nerf.rendering import compositing
 
 
 def tensor(values):

@@ -21,18 +21,14 @@ import sys
 import time
 from pathlib import Path
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.training import checkpoint, loop  # noqa: E402
 from mi_nerf import cli, config, losses
+from mi_nerf.backend import TensorXf
 from mi_nerf.data import generate
+from mi_nerf.training import checkpoint, loop
 
 TINY = ["--preset", "tiny", "--set", "logging.validate_every=0"]
 
@@ -444,8 +440,8 @@ def test_deterministic_training_gives_bitwise_identical_losses(small_dataset, tm
 
 def _render_first_view(dataset, run):
     from mi_nerf.data import splits
-    from mi_nerf.rendering import images
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.rendering import images
 
     model, settings, _ = checkpoint.load_trained_model(run)
     split = splits.load_split(dataset, "test")

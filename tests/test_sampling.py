@@ -1,17 +1,12 @@
 """Ray/box clipping, stratified edges, importance sampling and the sorted merge."""
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
+from mi_nerf.backend import Array3f, Float, TensorXf
+from mi_nerf.rendering import sampling
 
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.rendering import sampling  # noqa: E402
-
-Array3f = backend.array3f_type()
 BOX_MIN, BOX_MAX = (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)
 
 

@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 
 from mi_nerf import backend
+from mi_nerf.data import scenes
 
 mi = backend.mitsuba()
-
-from mi_nerf.data import scenes  # noqa: E402  (Mitsuba must be loaded through the backend first)
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "scenes"
 EXPECTED_ORDER = ["sphere", "blocks", "plant", "glossy", "glass", "wires", "checker"]

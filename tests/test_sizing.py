@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from mi_nerf.data import cameras
 from mi_nerf import config
-from mi_nerf.training import sizing, loop
+from mi_nerf.data import cameras
+from mi_nerf.training import loop, sizing
 
 
 def blocks_like(width):

@@ -1,19 +1,14 @@
 """Depth that is the surface: median depth, the distortion loss, random backgrounds and the
 opacity term, against hand-computed values, brute force, numpy and finite differences."""
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-Array3f = backend.array3f_type()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf import losses  # noqa: E402
+from mi_nerf import losses
+from mi_nerf.backend import Array3f, Float, TensorXf
+from mi_nerf.data.rays import RayBatch
 from mi_nerf.rendering import compositing
-from mi_nerf.data.rays import RayBatch  # noqa: E402
 
 
 def tensor(values):
@@ -206,10 +201,10 @@ def pale_sphere(tmp_path_factory):
 def opacity_and_depth_error(dataset, seed: int, random_background: bool):
     from mi_nerf import config
     from mi_nerf.data import splits
-    from mi_nerf.rendering import images
-    from mi_nerf.evaluation import metrics
-    from mi_nerf.training import loop
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.evaluation import metrics
+    from mi_nerf.rendering import images
+    from mi_nerf.training import loop
 
     settings = config.resolve("tiny", None, ["optimisation.iterations=200", "logging.validate_every=0", f"seed={seed}",
                                              f"loss.random_background={str(random_background).lower()}"])

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint
 from mi_nerf import cli, config
 from mi_nerf.errors import UserError
+from mi_nerf.training import checkpoint
 
 
 @pytest.fixture(scope="module")

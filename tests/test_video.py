@@ -7,9 +7,9 @@ import matplotlib
 import numpy as np
 import pytest
 
-from mi_nerf.geometry import camera_path, video
 from mi_nerf.data import cameras
 from mi_nerf.errors import UserError
+from mi_nerf.geometry import camera_path, video
 
 CENTRE = np.array([0.5, -0.25, 0.1])
 
