@@ -1,4 +1,7 @@
-"""Shared fixtures: the LLVM backend, and tiny generated datasets (made once per test run)."""
+"""Shared fixtures: the LLVM backend, and tiny generated datasets (each made once per test run).
+
+Helpers that are not fixtures (running the CLI and the scripts, short training options) are
+in support.py."""
 
 import shutil
 
@@ -10,16 +13,33 @@ backend.use("llvm")
 
 
 @pytest.fixture(scope="session")
-def sphere_dataset(tmp_path_factory):
-    """A 24x16 (non-square) dataset of the built-in `sphere` scene: 3 train, 1 val, 2 test views,
-    and 4000 ground-truth surface points."""
+def make_dataset(tmp_path_factory):
+    """``make_dataset(scene, width, height, views, spp, surface_points=0, **options)``: the folder
+    of a dataset generated with those mi_nerf.data.generate.GenerateOptions (no progress bar).
+
+    Each distinct set of options is generated once per test run and shared: tests must not
+    change the folder (copy it first, as ``dataset_copy`` does)."""
     from mi_nerf.data import generate
 
-    out = tmp_path_factory.mktemp("datasets") / "sphere"
-    options = generate.GenerateOptions(scene="sphere", width=24, height=16, views=(3, 1, 2), spp=8,
-                                       surface_points=4000, progress=False)
-    generate.generate(options, out)
-    return out
+    made = {}
+
+    def make(scene, width, height, views, spp, surface_points=0, **options):
+        key = (scene, width, height, tuple(views), spp, surface_points, tuple(sorted(options.items())))
+        if key not in made:
+            out = tmp_path_factory.mktemp("datasets") / f"{scene}-{width}x{height}"
+            generate.generate(generate.GenerateOptions(scene, width, height, tuple(views), spp,
+                                                       surface_points=surface_points, progress=False, **options), out)
+            made[key] = out
+        return made[key]
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def sphere_dataset(make_dataset):
+    """A 24x16 (non-square) dataset of the built-in `sphere` scene: 3 train, 1 val, 2 test views,
+    and 4000 ground-truth surface points."""
+    return make_dataset("sphere", 24, 16, (3, 1, 2), spp=8, surface_points=4000)
 
 
 @pytest.fixture

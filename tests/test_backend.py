@@ -1,13 +1,12 @@
 """The backend guard: a working libLLVM is chosen before Dr.Jit loads, bad ones are refused."""
 
 import glob
-import os
-import subprocess
-import sys
 
 import pytest
 
 from mi_nerf import backend
+
+from support import run_cli_process
 
 
 @pytest.mark.parametrize("name, major", [("libLLVM.so.19.1", 19), ("libLLVM-19.so", 19), ("libLLVM-15.so.1", 15),
@@ -24,23 +23,18 @@ def test_the_loaded_llvm_is_new_enough():
     assert found is not None and backend._llvm_major(found) >= backend.MINIMUM_LLVM
 
 
-def run_cli(arguments, **environment):
-    return subprocess.run([sys.executable, "-m", "mi_nerf.cli", *arguments], capture_output=True, text=True,
-                          env={**os.environ, **environment}, timeout=120)
-
-
 def test_an_old_llvm_is_refused_with_the_fix_instead_of_aborting(tmp_path):
     old = sorted(glob.glob("/usr/lib/*-linux-gnu/libLLVM-15.so*") + glob.glob("/usr/lib/*-linux-gnu/libLLVM-16.so*"))
     if not old:
         pytest.skip("no libLLVM 15/16 on this machine to try")
-    result = run_cli(["inspect", str(tmp_path)], DRJIT_LIBLLVM_PATH=old[0])
+    result = run_cli_process(["inspect", tmp_path], DRJIT_LIBLLVM_PATH=old[0])
     assert result.returncode == 2
     assert "aborts on x86-64" in result.stderr and "libllvm19" in result.stderr
     assert "Traceback" not in result.stderr
 
 
 def test_a_missing_llvm_path_is_refused(tmp_path):
-    result = run_cli(["inspect", str(tmp_path)], DRJIT_LIBLLVM_PATH=str(tmp_path / "libLLVM.so"))
+    result = run_cli_process(["inspect", tmp_path], DRJIT_LIBLLVM_PATH=str(tmp_path / "libLLVM.so"))
     assert result.returncode == 2 and "could not load libLLVM" in result.stderr
 
 
@@ -49,7 +43,7 @@ def test_cuda_without_a_gpu_is_a_clear_error(tmp_path):
 
     if drjit.has_backend(drjit.JitBackend.CUDA):
         pytest.skip("this machine has CUDA; the error path cannot be shown")
-    result = run_cli(["inspect", str(tmp_path), "--backend", "cuda"])
+    result = run_cli_process(["inspect", tmp_path, "--backend", "cuda"])
     assert result.returncode == 2 and "CUDA backend is not available" in result.stderr
 
 

@@ -10,6 +10,7 @@ from mi_nerf.config import MLPFieldConfig
 from mi_nerf.fields import blas
 from mi_nerf.fields.mlp_field import MLPField
 
+from support import run_script
 from test_mlp_field import numpy_forward, random_inputs
 
 
@@ -315,15 +316,9 @@ def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset
     last line is the JSON summary, with every host product's shape and a total that the
     listed products make up."""
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "profile_step.py"
-    completed = subprocess.run([sys.executable, str(script), "--preset", "tiny", "--data", str(sphere_dataset),
-                                "--steps", "1", "--warmup", "1", "--threads", "1", "--route", "host"],
-                               capture_output=True, text=True, timeout=300)
-    assert completed.returncode == 0, completed.stderr[-2000:]
+    completed = run_script("profile_step.py", "--preset", "tiny", "--data", sphere_dataset, "--steps", "1",
+                           "--warmup", "1", "--threads", "1", "--route", "host", timeout=300)
     summary = json.loads(completed.stdout.strip().splitlines()[-1])
     assert summary["plain_step_ms"] > 0 and summary["gemms"]
     assert {"forward", "dW", "dX"} <= {gemm["role"] for gemm in summary["gemms"]}

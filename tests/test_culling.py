@@ -111,14 +111,11 @@ def test_grid_marks_cells_with_density_and_queries_them():
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(make_dataset, tmp_path_factory):
     """A tiny SingleNeRF trained briefly on a 24 px sphere dataset."""
-    from mi_nerf.data import generate
-
-    folder = tmp_path_factory.mktemp("culling")
-    generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, surface_points=0, progress=False), folder / "data")
+    dataset = make_dataset("sphere", 24, 24, (16, 1, 1), spp=8)
     settings = config.resolve("tiny", None, ["optimisation.iterations=120", "logging.validate_every=0", "sampling.samples_coarse=32"])
-    run, _ = loop.train_in_folder(folder / "data", folder / "run", settings, progress=False)
+    run, _ = loop.train_in_folder(dataset, tmp_path_factory.mktemp("culling") / "run", settings, progress=False)
     run.sync_model()
     return run
 

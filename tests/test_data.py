@@ -1,15 +1,14 @@
 """Dataset validation: every bad input gives a one-line error through the CLI, no traceback."""
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from mi_nerf import cli
 from mi_nerf.data import files
+
+from support import run_cli_process
 
 
 def edit_transforms(dataset, split, change):
@@ -90,8 +89,7 @@ def test_valid_dataset_inspects_cleanly(sphere_dataset, capsys):
 
 
 def test_missing_folder_through_a_real_process_has_no_traceback(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "mi_nerf.cli", "inspect", str(tmp_path / "absent")],
-                            capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    result = run_cli_process(["inspect", tmp_path / "absent"], PYTHONWARNINGS="ignore")
     assert result.returncode == 2
     assert result.stderr.strip() == f"error: {tmp_path / 'absent'}: dataset folder not found"
 

@@ -6,9 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from mi_nerf import cli
 from mi_nerf.data import files
 from mi_nerf.evaluation import metrics
+
+from support import run_cli_captured
 
 METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou",
            "opacity_in_mask", "opacity_outside"]
@@ -26,12 +27,6 @@ def ground_truth(seed=0, shape=(4, 6)):
     a = np.zeros(shape, np.float32)
     a[:, : shape[1] // 2 + 1] = 1
     return np.where(a > 0, z, 0).astype(np.float32), a
-
-
-def run_cli(arguments, capsys):
-    status = cli.main(["depth-eval", *map(str, arguments)])
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
 
 
 def test_scaled_prediction_gives_abs_rel_and_deltas():
@@ -129,8 +124,8 @@ def test_mask_both_differs_from_gt(tmp_path, capsys):
     reports = {}
     for mode in ("gt", "both"):
         out = tmp_path / f"{mode}.json"
-        status, _, _ = run_cli([tmp_path / "p.exr", tmp_path / "g.exr", "--mask", mode, "--json", out, "--no-plots"],
-                               capsys)
+        status, _, _ = run_cli_captured(["depth-eval", tmp_path / "p.exr", tmp_path / "g.exr", "--mask", mode,
+                                         "--json", out, "--no-plots"], capsys)
         assert status == 0
         reports[mode] = json.loads(out.read_text())
     gt, both = reports["gt"]["views"][0], reports["both"]["views"][0]
@@ -156,7 +151,7 @@ def test_folders_match_naturally_and_json_has_the_keys(tmp_path, capsys):
     write_depth(gt / "r_5_depth.exr", z, np.zeros_like(a))  # an empty mask ...
     write_depth(pred / "r_5_depth.exr", z, np.zeros_like(a))  # ... and nothing predicted
     out = tmp_path / "out" / "metrics.json"
-    status, stdout, _ = run_cli([pred, gt, "--json", out], capsys)
+    status, stdout, _ = run_cli_captured(["depth-eval", pred, gt, "--json", out], capsys)
     assert status == 0
     report = json.loads(out.read_text())
     assert [view["file"] for view in report["views"]] == [f"r_{i}_depth.exr" for i in (0, 1, 2, 5, 9, 10, 11)]
@@ -193,21 +188,22 @@ def test_plots_folder_and_many_views_table(tmp_path, capsys):
         p = z * (1.5 if index == 13 else 1.01)
         p[0, 0] = np.nan
         write_depth(pred / f"r_{index}_depth.exr", p, a)
-    status, stdout, _ = run_cli([pred, gt], capsys)
+    status, stdout, _ = run_cli_captured(["depth-eval", pred, gt], capsys)
     assert status == 0 and not any(path.suffix == ".png" for path in tmp_path.rglob("*"))
     lines = stdout.splitlines()
     assert "(worst 5 of 22 views by AbsRel)" in stdout
     assert lines[3].startswith("r_13 ")  # the worst view first
     assert "excluded: 22 mask pixel(s) with NaN/inf/<=0 prediction" in stdout
     plots = tmp_path / "plots"
-    status, _, _ = run_cli([pred / "r_13_depth.exr", gt / "r_13_depth.exr", "--plots", plots], capsys)
+    status, _, _ = run_cli_captured(["depth-eval", pred / "r_13_depth.exr", gt / "r_13_depth.exr", "--plots", plots],
+                                    capsys)
     assert status == 0
     assert sorted(path.name for path in plots.iterdir()) == ["error_histogram.png", "r_13_abs_rel.png"]
 
 
 def assert_refused(capsys, arguments, names, tmp_path):
     out = tmp_path / "refused"
-    status, stdout, stderr = run_cli([*arguments, "--json", out / "metrics.json"], capsys)
+    status, stdout, stderr = run_cli_captured(["depth-eval", *arguments, "--json", out / "metrics.json"], capsys)
     lines = stderr.strip().splitlines()
     assert status == 2 and len(lines) == 1 and lines[0].startswith("error:"), stderr
     for name in names:

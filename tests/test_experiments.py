@@ -3,24 +3,20 @@ drawn, and the report holds the table."""
 
 import json
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 
 from mi_nerf.studies import reference_pipeline
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "experiments.py"
+from support import run_script
 
 
 def test_experiments_write_the_report(sphere_dataset, tmp_path):
     shutil.copytree(sphere_dataset, tmp_path / "data" / "sphere16")  # reused, not regenerated
     out = tmp_path / "report"
-    command = [sys.executable, str(SCRIPT), "--out", str(out), "--scenes", "sphere", "--res", "16", "--scale", "tiny",
-               "--views", "1", "--validate-every", "4", "--data-root", str(tmp_path / "data")]
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert completed.returncode == 0, completed.stderr[-2000:]
+    arguments = ["--out", out, "--scenes", "sphere", "--res", "16", "--scale", "tiny", "--views", "1",
+                 "--validate-every", "4", "--data-root", tmp_path / "data"]
+    run_script("experiments.py", *arguments, timeout=300)
     for name in ("report.md", "results.json", "psnr_sphere.png", "grid_sphere.png", "encoding_sphere.png"):
         assert (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())["scenes"]["sphere"]
@@ -36,6 +32,5 @@ def test_experiments_write_the_report(sphere_dataset, tmp_path):
     records = [json.loads(line) for line in (out / "runs" / "sphere" / "3-double" / "metrics.jsonl").open()]
     assert [r["step"] for r in records if "val_psnr" in r] == [4, 8]
     # A rerun reuses every scored run and rewrites the same table.
-    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stderr[-2000:]
+    run_script("experiments.py", *arguments, timeout=300)
     assert json.loads((out / "results.json").read_text())["scenes"]["sphere"] == results

@@ -1,9 +1,6 @@
 """Packed rendering (mi_nerf.rendering.march) against the dense path's full evaluation on analytic fields."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import drjit as dr
 import numpy as np
@@ -16,6 +13,7 @@ from mi_nerf.rendering import images, march, sampling
 from mi_nerf.training import checkpoint
 
 from analytic_fields import SolidSphere, rays_at_sphere, sphere_model
+from support import run_script
 
 SAMPLES = 96  # analytic_fields.sphere_model's samples per ray
 OUTPUTS = ("colour", "opacity", "distance", "median_distance", "z_depth")
@@ -170,11 +168,8 @@ def test_a_trained_field_renders_packed_as_it_does_dense(hash_run):
 def test_the_render_benchmark_compares_both_paths(hash_run):
     """scripts/bench_render.py end to end: one JSON record per (path, threshold, chunk), the
     packed full evaluation matching the dense one and early termination within its bound."""
-    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_render.py"
-    completed = subprocess.run([sys.executable, str(script), str(hash_run), "--views", "1", "--repeats", "1",
-                                "--thresholds", "0,1e-3", "--chunks", "128", "--threads", "1"],
-                               capture_output=True, text=True, timeout=300)
-    assert completed.returncode == 0, completed.stderr[-2000:]
+    completed = run_script("bench_render.py", hash_run, "--views", "1", "--repeats", "1", "--thresholds", "0,1e-3",
+                           "--chunks", "128", "--threads", "1", timeout=300)
     results = json.loads(completed.stdout.strip().splitlines()[-1])
     assert [(result["path"], result["threshold"]) for result in results] == [
         ("packed", 0.0), ("packed", 1e-3), ("dense", 0.0), ("dense", 1e-3)]

@@ -3,27 +3,16 @@ scored with both depth estimators and meshed, the tables hold every row, and rer
 what is done."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-TINY = ["--set", "optimisation.iterations=6", "--set", "logging.validate_every=0"]
-
-
-def run_script(name, *arguments):
-    completed = subprocess.run([sys.executable, str(SCRIPTS / name), *map(str, arguments)], capture_output=True,
-                               text=True, timeout=600)
-    assert completed.returncode == 0, completed.stderr[-2000:]
-    return completed
+from support import SIX_STEPS, run_script
 
 
 def test_depth_table(tmp_path):
     out = tmp_path / "depth"
     arguments = ["--out", out, "--scenes", "sphere", "--presets", "tiny", "--res", "16", "--views", "4,1,2",
-                 "--spp", "4", "--data-root", tmp_path / "data", *TINY]
+                 "--spp", "4", "--data-root", tmp_path / "data", *SIX_STEPS]
     run_script("depth_table.py", *arguments)
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert [(row["scene"], row["preset"]) for row in rows] == [("sphere", "tiny")]

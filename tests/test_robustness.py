@@ -25,23 +25,14 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import cli, config, losses
+from mi_nerf import config, losses
 from mi_nerf.backend import TensorXf
 from mi_nerf.data import generate
 from mi_nerf.training import checkpoint, loop
 
-TINY = ["--preset", "tiny", "--set", "logging.validate_every=0"]
-
+from support import TINY_TRAIN, run_cli
 
 # ------------------------------------------------------------------ helpers
-
-
-def run_cli(arguments):
-    """cli.main's exit status; argparse's own refusals exit through SystemExit(2)."""
-    try:
-        return cli.main([str(argument) for argument in arguments])
-    except SystemExit as exit_info:
-        return exit_info.code
 
 
 def snapshot(*roots):
@@ -81,7 +72,7 @@ def temporaries(folder):
 def trained_run(sphere_dataset, tmp_path_factory):
     """A tiny run (4 steps) on the session's sphere dataset; tests copy it before damaging it."""
     run = tmp_path_factory.mktemp("robust") / "run"
-    assert run_cli(["train", sphere_dataset, "--out", run, *TINY, "--iters", "4"]) == 0
+    assert run_cli(["train", sphere_dataset, "--out", run, *TINY_TRAIN, "--iters", "4"]) == 0
     return run
 
 
@@ -109,7 +100,7 @@ def _corrupt_image(dataset):
 ])
 def test_train_on_a_corrupt_dataset(dataset_copy, tmp_path, capsys, damage, message):
     damage(dataset_copy)
-    assert_refused(capsys, ["train", dataset_copy, "--out", tmp_path / "out", *TINY], message, tmp_path)
+    assert_refused(capsys, ["train", dataset_copy, "--out", tmp_path / "out", *TINY_TRAIN], message, tmp_path)
     assert not (tmp_path / "out").exists()
 
 
@@ -153,7 +144,7 @@ def test_train_refuses_a_bad_config_file(sphere_dataset, tmp_path, capsys, text,
 
 
 def test_train_refuses_a_missing_dataset_or_config_file(tmp_path, sphere_dataset, capsys):
-    assert_refused(capsys, ["train", tmp_path / "absent", "--out", tmp_path / "out", *TINY],
+    assert_refused(capsys, ["train", tmp_path / "absent", "--out", tmp_path / "out", *TINY_TRAIN],
                    "absent: dataset folder not found", tmp_path)
     assert_refused(capsys, ["train", sphere_dataset, "--out", tmp_path / "out", "--config", tmp_path / "no.toml"],
                    "no.toml: config file not found", tmp_path)
@@ -169,9 +160,9 @@ def test_train_refuses_an_output_folder_that_cannot_be_written(sphere_dataset, t
     # Tests run as root, where a read-only folder is still writable: use a path under a file.
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    assert_refused(capsys, ["train", sphere_dataset, "--out", blocker / "run", *TINY, "--iters", "2"],
+    assert_refused(capsys, ["train", sphere_dataset, "--out", blocker / "run", *TINY_TRAIN, "--iters", "2"],
                    "cannot create the output folder", tmp_path)
-    assert_refused(capsys, ["train", sphere_dataset, "--out", blocker, *TINY, "--iters", "2"],
+    assert_refused(capsys, ["train", sphere_dataset, "--out", blocker, *TINY_TRAIN, "--iters", "2"],
                    "exists and is not a folder", tmp_path)
     assert blocker.read_text() == "not a folder"
 
@@ -285,14 +276,12 @@ def test_render_and_eval_refuse_bad_options(trained_run, capsys, arguments, mess
 
 
 @pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory):
+def small_dataset(make_dataset):
     """16 px `sphere`, 6 train views: the data of the fault and determinism runs."""
-    out = tmp_path_factory.mktemp("faults") / "sphere16"
-    generate.generate(generate.GenerateOptions("sphere", 16, 16, (6, 1, 1), spp=4, surface_points=0, progress=False), out)
-    return out
+    return make_dataset("sphere", 16, 16, (6, 1, 1), spp=4)
 
 
-FAULT_SETTINGS = [*TINY, "--iters", "60", "--set", "logging.checkpoint_every=10", "--set", "logging.log_every=5"]
+FAULT_SETTINGS = [*TINY_TRAIN, "--iters", "60", "--set", "logging.checkpoint_every=10", "--set", "logging.log_every=5"]
 
 
 def test_json_files_are_strict_json(tmp_path):
@@ -371,7 +360,7 @@ def test_non_finite_training_stops_naming_the_step_and_keeps_the_last_good_check
         small_dataset, tmp_path, capsys, monkeypatch, log_every, checkpoint_every, stop_step):
     _poison_step(monkeypatch, 12)
     run = tmp_path / "run"
-    status = run_cli(["train", small_dataset, "--out", run, *TINY, "--iters", "40",
+    status = run_cli(["train", small_dataset, "--out", run, *TINY_TRAIN, "--iters", "40",
                       "--set", f"logging.log_every={log_every}", "--set", f"logging.checkpoint_every={checkpoint_every}"])
     last_line = capsys.readouterr().err.strip().splitlines()[-1]
     assert status == 2
@@ -394,7 +383,7 @@ def test_an_absurd_learning_rate_never_writes_a_broken_checkpoint(small_dataset,
     # lr = 1e6: Adam's steps are bounded by lr, colours are sigmoids, so the loss stays finite
     # (training just learns nothing); whatever happens, no checkpoint holds NaN.
     run = tmp_path / "run"
-    status = run_cli(["train", small_dataset, "--out", run, *TINY, "--iters", "20", "--set", "optimisation.learning_rate=1e6",
+    status = run_cli(["train", small_dataset, "--out", run, *TINY_TRAIN, "--iters", "20", "--set", "optimisation.learning_rate=1e6",
                       "--set", "logging.checkpoint_every=5", "--set", "logging.log_every=5"])
     error = capsys.readouterr().err
     assert status == 0 or (status == 2 and "training diverged" in error)
@@ -512,9 +501,8 @@ def test_generate_twice_gives_identical_files(tmp_path):
 
 
 @pytest.mark.parametrize("scene", ["glass", "wires", "plant"])
-def test_short_training_on_hard_scenes_stays_finite(tmp_path, scene):
-    dataset = tmp_path / scene
-    generate.generate(generate.GenerateOptions(scene, 16, 16, (6, 1, 1), spp=4, surface_points=0, progress=False), dataset)
+def test_short_training_on_hard_scenes_stays_finite(make_dataset, tmp_path, scene):
+    dataset = make_dataset(scene, 16, 16, (6, 1, 1), spp=4)
     settings = config.resolve("tiny", None, ["optimisation.iterations=20", "logging.log_every=5", "logging.validate_every=10", "sampling.samples_fine=8"])
     loop.train_in_folder(dataset, tmp_path / "run", settings, progress=False)
     records = read_metrics(tmp_path / "run")

@@ -2,15 +2,12 @@
 through scripts/speed_vs_error.py."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 
 from mi_nerf.evaluation import plots
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "speed_vs_error.py"
+from support import run_script
 
 
 def test_pareto_front_keeps_only_undominated_points():
@@ -23,11 +20,9 @@ def test_pareto_front_keeps_only_undominated_points():
 
 def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     out = tmp_path / "sweep"
-    command = [sys.executable, str(SCRIPT), str(sphere_dataset), "--out", str(out), "--variants", "classic,fast",
-               "--minutes", "0.05", "--eval-at", "0.02,0.05", "--eval-views", "1",
-               "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16", "--keep"]
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert completed.returncode == 0, completed.stderr[-2000:]
+    run_script("speed_vs_error.py", sphere_dataset, "--out", out, "--variants", "classic,fast", "--minutes", "0.05",
+               "--eval-at", "0.02,0.05", "--eval-views", "1", "--set", "sampling.rays_per_step=64",
+               "--set", "sampling.samples_coarse=16", "--keep", timeout=300)
     results = json.loads((out / "results.json").read_text())
     assert [r["variant"] for r in results["results"]] == ["classic", "fast"]
     for result in results["results"]:
@@ -43,8 +38,6 @@ def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     names = ("psnr_vs_time.png", "error_vs_training_time.png", "error_vs_render_time.png")
     stamps = {name: (out / name).stat().st_mtime_ns for name in names}
     # --plot-only rewrites the report from results.json without training.
-    replot = subprocess.run([sys.executable, str(SCRIPT), str(sphere_dataset), "--out", str(out), "--plot-only"],
-                            capture_output=True, text=True, timeout=120)
-    assert replot.returncode == 0, replot.stderr[-2000:]
+    run_script("speed_vs_error.py", sphere_dataset, "--out", out, "--plot-only", timeout=120)
     assert (out / "results.md").read_text() == table
     assert all((out / name).stat().st_mtime_ns >= stamps[name] for name in names)

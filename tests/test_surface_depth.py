@@ -188,14 +188,9 @@ def test_opacity_term_by_hand():
 
 
 @pytest.fixture(scope="module")
-def pale_sphere(tmp_path_factory):
+def pale_sphere(make_dataset):
     """The built-in sphere (light grey-blue, untextured, on white) at 20 px: 16 train views."""
-    from mi_nerf.data import generate
-
-    out = tmp_path_factory.mktemp("pale") / "sphere20"
-    generate.generate(generate.GenerateOptions("sphere", 20, 20, (16, 1, 2), spp=4, surface_points=0,
-                                               progress=False), out)
-    return out
+    return make_dataset("sphere", 20, 20, (16, 1, 2), spp=4)
 
 
 def opacity_and_depth_error(dataset, seed: int, random_background: bool):

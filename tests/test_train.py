@@ -11,13 +11,9 @@ from mi_nerf.training import checkpoint
 
 
 @pytest.fixture(scope="module")
-def training_dataset(tmp_path_factory):
+def training_dataset(make_dataset):
     """32x32 `sphere` views: 24 train, 2 val, 2 test."""
-    from mi_nerf.data import generate
-
-    out = tmp_path_factory.mktemp("train") / "sphere32"
-    generate.generate(generate.GenerateOptions("sphere", 32, 32, (24, 2, 2), spp=16, surface_points=0, progress=False), out)
-    return out
+    return make_dataset("sphere", 32, 32, (24, 2, 2), spp=16)
 
 
 def read_metrics(run):

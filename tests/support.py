@@ -1,0 +1,53 @@
+"""What several test modules share: running the CLI and the scripts, and short training options.
+
+Datasets are made by the ``make_dataset`` fixture in conftest.py."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+SCRIPTS = REPOSITORY / "scripts"
+
+NO_VALIDATION = ["--set", "logging.validate_every=0"]
+# `train` options: the tiny preset, no validation renders (add "--iters N").
+TINY_TRAIN = ["--preset", "tiny", *NO_VALIDATION]
+# Overrides for the report scripts, which take their presets themselves: six steps, no validation.
+SIX_STEPS = ["--set", "optimisation.iterations=6", *NO_VALIDATION]
+
+
+def run_cli(arguments) -> int:
+    """``mi-nerf`` in this process: its exit status; argparse's own refusals exit through SystemExit(2)."""
+    from mi_nerf import cli
+
+    try:
+        return cli.main([str(argument) for argument in arguments])
+    except SystemExit as exit_info:
+        return exit_info.code
+
+
+def run_cli_captured(arguments, capsys) -> tuple[int, str, str]:
+    """(exit status, stdout, stderr) of ``mi-nerf`` in this process."""
+    status = run_cli(arguments)
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+def run_cli_process(arguments, timeout: float = 120, **environment) -> subprocess.CompletedProcess:
+    """``python -m mi_nerf.cli`` in a fresh process (which imports Dr.Jit itself), with
+    ``environment`` added to this one's."""
+    return subprocess.run([sys.executable, "-m", "mi_nerf.cli", *map(str, arguments)], capture_output=True,
+                          text=True, env={**os.environ, **environment}, timeout=timeout)
+
+
+def run_script(relative_path: str, *arguments, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``scripts/<relative_path>`` in a fresh process; it must exit with status 0."""
+    script = SCRIPTS / relative_path
+    assert script.is_file(), script
+    completed = subprocess.run([sys.executable, str(script), *map(str, arguments)], capture_output=True, text=True,
+                               timeout=timeout)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    return completed
