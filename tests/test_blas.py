@@ -312,12 +312,12 @@ def test_profile_records_roles_and_shapes():
 
 
 def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset):
-    """scripts/profile_step.py end to end on the tiny preset, every product on the host: its
+    """scripts/bench/profile_step.py end to end on the tiny preset, every product on the host: its
     last line is the JSON summary, with every host product's shape and a total that the
     listed products make up."""
     import json
 
-    completed = run_script("profile_step.py", "--preset", "tiny", "--data", sphere_dataset, "--steps", "1",
+    completed = run_script("bench/profile_step.py", "--preset", "tiny", "--data", sphere_dataset, "--steps", "1",
                            "--warmup", "1", "--threads", "1", "--route", "host", timeout=300)
     summary = json.loads(completed.stdout.strip().splitlines()[-1])
     assert summary["plain_step_ms"] > 0 and summary["gemms"]

@@ -1,4 +1,4 @@
-"""scripts/experiments.py end to end at the tiny scale: every model is trained, scored and
+"""scripts/reports/reference_experiments.py end to end at the tiny scale: every model is trained, scored and
 drawn, and the report holds the table."""
 
 import json
@@ -16,7 +16,7 @@ def test_experiments_write_the_report(sphere_dataset, tmp_path):
     out = tmp_path / "report"
     arguments = ["--out", out, "--scenes", "sphere", "--res", "16", "--scale", "tiny", "--views", "1",
                  "--validate-every", "4", "--data-root", tmp_path / "data"]
-    run_script("experiments.py", *arguments, timeout=300)
+    run_script("reports/reference_experiments.py", *arguments, timeout=300)
     for name in ("report.md", "results.json", "psnr_sphere.png", "grid_sphere.png", "encoding_sphere.png"):
         assert (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())["scenes"]["sphere"]
@@ -32,5 +32,5 @@ def test_experiments_write_the_report(sphere_dataset, tmp_path):
     records = [json.loads(line) for line in (out / "runs" / "sphere" / "3-double" / "metrics.jsonl").open()]
     assert [r["step"] for r in records if "val_psnr" in r] == [4, 8]
     # A rerun reuses every scored run and rewrites the same table.
-    run_script("experiments.py", *arguments, timeout=300)
+    run_script("reports/reference_experiments.py", *arguments, timeout=300)
     assert json.loads((out / "results.json").read_text())["scenes"]["sphere"] == results

@@ -166,9 +166,9 @@ def test_a_trained_field_renders_packed_as_it_does_dense(hash_run):
 
 
 def test_the_render_benchmark_compares_both_paths(hash_run):
-    """scripts/bench_render.py end to end: one JSON record per (path, threshold, chunk), the
+    """scripts/bench/render_speed.py end to end: one JSON record per (path, threshold, chunk), the
     packed full evaluation matching the dense one and early termination within its bound."""
-    completed = run_script("bench_render.py", hash_run, "--views", "1", "--repeats", "1", "--thresholds", "0,1e-3",
+    completed = run_script("bench/render_speed.py", hash_run, "--views", "1", "--repeats", "1", "--thresholds", "0,1e-3",
                            "--chunks", "128", "--threads", "1", timeout=300)
     results = json.loads(completed.stdout.strip().splitlines()[-1])
     assert [(result["path"], result["threshold"]) for result in results] == [

@@ -13,7 +13,7 @@ def test_depth_table(tmp_path):
     out = tmp_path / "depth"
     arguments = ["--out", out, "--scenes", "sphere", "--presets", "tiny", "--res", "16", "--views", "4,1,2",
                  "--spp", "4", "--data-root", tmp_path / "data", *SIX_STEPS]
-    run_script("depth_table.py", *arguments)
+    run_script("reports/depth_table.py", *arguments)
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert [(row["scene"], row["preset"]) for row in rows] == [("sphere", "tiny")]
     for depth in ("expected", "median"):
@@ -24,7 +24,7 @@ def test_depth_table(tmp_path):
     assert table.count("| sphere | tiny |") == 2 and "expected depth" in table and "median depth" in table
     # A rerun trains and renders nothing again.
     stamp = (out / "sphere-tiny" / "checkpoint.npz").stat().st_mtime_ns
-    run_script("depth_table.py", *arguments)
+    run_script("reports/depth_table.py", *arguments)
     assert (out / "sphere-tiny" / "checkpoint.npz").stat().st_mtime_ns == stamp
 
 
@@ -33,7 +33,7 @@ def test_geometry_table(tmp_path):
     arguments = ["--out", out, "--scenes", "sphere", "--preset", "tiny", "--res", "16", "--views", "6,1,1",
                  "--spp", "4", "--resolution", "32", "--surface-points", "20000", "--data-root", tmp_path / "data",
                  "--set", "optimisation.iterations=60", "--set", "logging.validate_every=0"]
-    run_script("geometry_table.py", *arguments)
+    run_script("reports/geometry_table.py", *arguments)
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert len(rows) == 1 and rows[0]["extraction"]["faces"] > 0 and rows[0]["extraction"]["resolution"] == 32
     assert 0 < rows[0]["distance_over_diagonal"]["chamfer_l1"] < 0.2
@@ -45,8 +45,8 @@ def test_geometry_table(tmp_path):
     stale = json.loads(report_path.read_text())
     del stale["culled"]
     report_path.write_text(json.dumps(stale))
-    run_script("geometry_table.py", *arguments)
+    run_script("reports/geometry_table.py", *arguments)
     assert json.loads(report_path.read_text())["culled"] is True
     stamp = report_path.stat().st_mtime_ns
-    run_script("geometry_table.py", *arguments)
+    run_script("reports/geometry_table.py", *arguments)
     assert report_path.stat().st_mtime_ns == stamp

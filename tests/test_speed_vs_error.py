@@ -1,5 +1,5 @@
 """The speed-against-error sweep: the Pareto front by hand, and a seconds-long sweep end to end
-through scripts/speed_vs_error.py."""
+through scripts/reports/speed_vs_error.py."""
 
 import json
 
@@ -20,7 +20,7 @@ def test_pareto_front_keeps_only_undominated_points():
 
 def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     out = tmp_path / "sweep"
-    run_script("speed_vs_error.py", sphere_dataset, "--out", out, "--variants", "classic,fast", "--minutes", "0.05",
+    run_script("reports/speed_vs_error.py", sphere_dataset, "--out", out, "--variants", "classic,fast", "--minutes", "0.05",
                "--eval-at", "0.02,0.05", "--eval-views", "1", "--set", "sampling.rays_per_step=64",
                "--set", "sampling.samples_coarse=16", "--keep", timeout=300)
     results = json.loads((out / "results.json").read_text())
@@ -38,6 +38,6 @@ def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     names = ("psnr_vs_time.png", "error_vs_training_time.png", "error_vs_render_time.png")
     stamps = {name: (out / name).stat().st_mtime_ns for name in names}
     # --plot-only rewrites the report from results.json without training.
-    run_script("speed_vs_error.py", sphere_dataset, "--out", out, "--plot-only", timeout=120)
+    run_script("reports/speed_vs_error.py", sphere_dataset, "--out", out, "--plot-only", timeout=120)
     assert (out / "results.md").read_text() == table
     assert all((out / name).stat().st_mtime_ns >= stamps[name] for name in names)

@@ -1,12 +1,12 @@
 """The geometry table: meshes of trained fields scored against the scenes' exact surfaces.
 
-    .venv/bin/python scripts/geometry_table.py --out REPORT_DIR [--scenes blocks,plant,wires,sphere]
+    .venv/bin/python scripts/reports/geometry_table.py --out REPORT_DIR [--scenes blocks,plant,wires,sphere]
         [--preset fast] [--res 200] [--views 100,100,200] [--spp 64] [--resolution 256] [--surface-points N]
         [--data-root data] [--set group.key=value ...] [--threads N]
 
 Trains each scene (REPORT_DIR/<scene>-<preset>, resumed or skipped when done), extracts a
 mesh at --resolution^3 with the automatic threshold, scores it with mesh-eval and writes
-REPORT_DIR/table.md and table.json. What is in a row: mi_nerf/geometry_report.py.
+REPORT_DIR/table.md and table.json. What is in a row: mi_nerf.studies.geometry_report.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def main() -> None:
                                arguments.resolution, arguments.res, [int(v) for v in arguments.views.split(",")],
                                arguments.spp, arguments.set, arguments.surface_points,
                                log=lambda entry: print(json.dumps(entry), flush=True))
-    command = " ".join(["scripts/geometry_table.py", *sys.argv[1:]])
+    command = " ".join(["scripts/reports/geometry_table.py", *sys.argv[1:]])
     table = geometry_report.markdown(rows)
     files.write_text(out / "table.md", f"Command: `{command}`\n\n{table}\n")
     files.write_json(out / "table.json", {"command": command, "rows": rows})

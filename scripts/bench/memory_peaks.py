@@ -1,6 +1,6 @@
 """Estimated against measured peak memory of training steps and render chunks.
 
-    .venv/bin/python scripts/bench_memory.py DATA [--case PRESET:RAYS[:group.key=value,...]] ... [--steps 3]
+    .venv/bin/python scripts/bench/memory_peaks.py DATA [--case PRESET:RAYS[:group.key=value,...]] ... [--steps 3]
 
 For every case a fresh process trains ``--steps`` steps of PRESET with RAYS rays per step
 on DATA and renders one test view, and reports its peak resident memory (VmHWM) beside

@@ -1,7 +1,7 @@
 """The MLP's matrix products, Dr.Jit's ``@`` against mi_nerf.fields.blas's host sgemm, side by side.
 
-    .venv/bin/python scripts/bench_gemm.py [--threads 1] [--widths 64,128,256] [--columns 65536,131072]
-                                           [--repeats 7] [--thin]
+    .venv/bin/python scripts/bench/gemm_speed.py [--threads 1] [--widths 64,128,256] [--columns 65536,131072]
+                                                 [--repeats 7] [--thin]
 
 For each width w and batch N it times, alternating the two routes in every repeat:
 

@@ -1,6 +1,6 @@
 """Training throughput of one preset: network samples per second, step time, GEMM share.
 
-    .venv/bin/python scripts/bench_step.py --preset cpu [--set group.key=value ...] [--steps 20] [--data DIR]
+    .venv/bin/python scripts/bench/step_speed.py --preset cpu [--set group.key=value ...] [--steps 20] [--data DIR]
         [--threads N]
 
 Runs ``--steps`` timed training steps (after 3 untimed warm-up steps that compile the
@@ -12,7 +12,7 @@ clipping removed some. ``gemm_fraction`` is the time the step's own host sgemm c
 (mi_nerf.fields.blas's timers, on the step's own inputs) over the step time, median over the
 steps; products left on Dr.Jit by the route rule are not in it. (The former
 ``mlp_fraction`` timed the field alone on random inputs and came out above 1;
-``scripts/profile_step.py`` breaks the whole step down.) The last line printed is one JSON
+``scripts/bench/profile_step.py`` breaks the whole step down.) The last line printed is one JSON
 object.
 """
 

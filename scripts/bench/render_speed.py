@@ -2,7 +2,7 @@
 for the packed and the dense rendering path, with and without early termination, at several
 chunk sizes, side by side in one process.
 
-    .venv/bin/python scripts/bench_render.py RUN [--split test] [--views 2] [--repeats 2]
+    .venv/bin/python scripts/bench/render_speed.py RUN [--split test] [--views 2] [--repeats 2]
         [--paths packed,dense] [--thresholds 0,1e-4] [--chunks 32768,131072] [--downscale N]
         [--set group.key=value ...] [--threads N]
 

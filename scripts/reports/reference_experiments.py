@@ -1,10 +1,10 @@
 """The reference report's experiments (its Tables 2-4 and Figures 1, 4-6) on built-in scenes.
 
-    .venv/bin/python scripts/experiments.py --out REPORT_DIR [--scenes plant,blocks,wires] [--res 64]
-        [--scale cpu|seed|tiny] [--views 10] [--validate-every 50] [--data-root data]
+    .venv/bin/python scripts/reports/reference_experiments.py --out REPORT_DIR [--scenes plant,blocks,wires]
+        [--res 64] [--scale cpu|seed|tiny] [--views 10] [--validate-every 50] [--data-root data]
         [--set group.key=value ...] [--threads N]
 
-What runs and what is written: mi_nerf/experiments.py.
+What runs and what is written: mi_nerf.studies.experiments.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def main() -> None:
 
     report = experiments.run(Path(arguments.out), arguments.scenes.split(","), arguments.res, arguments.scale,
                              arguments.views, arguments.validate_every, Path(arguments.data_root), arguments.set,
-                             " ".join(["scripts/experiments.py", *sys.argv[1:]]))
+                             " ".join(["scripts/reports/reference_experiments.py", *sys.argv[1:]]))
     print(report)
 
 

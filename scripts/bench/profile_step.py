@@ -1,7 +1,7 @@
 """Where one classic training step spends its time: every GEMM by role and shape, every other kernel by stage.
 
-    .venv/bin/python scripts/profile_step.py [--preset cpu] [--set group.key=value ...] [--data DIR]
-                                             [--threads 1] [--steps 3] [--route host|drjit|rule]
+    .venv/bin/python scripts/bench/profile_step.py [--preset cpu] [--set group.key=value ...] [--data DIR]
+                                                   [--threads 1] [--steps 3] [--route host|drjit|rule]
 
 It runs a few warm-up steps, then ``--steps`` profiled steps, and prints per step (medians):
 

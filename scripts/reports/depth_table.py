@@ -1,6 +1,6 @@
 """The depth table: built-in scenes, presets, PSNR against depth accuracy and opacity.
 
-    .venv/bin/python scripts/depth_table.py --out REPORT_DIR [--scenes sphere,blocks,...] [--presets fast,cpu]
+    .venv/bin/python scripts/reports/depth_table.py --out REPORT_DIR [--scenes sphere,blocks,...] [--presets fast,cpu]
         [--res 100] [--views 100,2,8] [--spp 64] [--data-root data] [--set group.key=value ...]
         [--existing RUNS_DIR] [--threads N]
 
@@ -8,7 +8,7 @@ Trains every (scene, preset) in REPORT_DIR/<scene>-<preset> (resumed or skipped 
 scores all test views with the expected and the median depth, and writes REPORT_DIR/table.md
 (one table per estimator) and table.json. ``--existing`` scores run folders trained
 elsewhere (RUNS_DIR/<scene>-<preset>, e.g. by an earlier mi_nerf) instead of training.
-What is in a row: mi_nerf/depth_report.py.
+What is in a row: mi_nerf.studies.depth_report.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def main() -> None:
                             arguments.res, [int(value) for value in arguments.views.split(",")], arguments.spp,
                             arguments.set, Path(arguments.existing) if arguments.existing else None,
                             log=lambda entry: print(json.dumps(entry), flush=True))
-    command = " ".join(["scripts/depth_table.py", *sys.argv[1:]])
+    command = " ".join(["scripts/reports/depth_table.py", *sys.argv[1:]])
     tables = "\n\n".join(f"{depth} depth:\n\n{depth_report.markdown(rows, depth)}" for depth in ("expected", "median"))
     files.write_text(out / "table.md", f"Command: `{command}`\n\n{tables}\n")
     files.write_json(out / "table.json", {"command": command, "rows": rows})

@@ -1,6 +1,7 @@
 """Render every built-in scene (colour and exact depth) into one contact sheet, and time it.
 
-    .venv/bin/python scripts/contact_sheet.py [--out scenes/contact_sheet.png] [--res 200] [--spp 64] [--views 3]
+    .venv/bin/python scripts/reports/contact_sheet.py [--out scenes/contact_sheet.png] [--res 200] [--spp 64]
+        [--views 3]
 
 For each scene it renders ``--views`` test-path views at ``--res`` px and ``--spp`` samples
 per pixel with the dataset generator's renderer (colour + per-pixel-centre depth), and

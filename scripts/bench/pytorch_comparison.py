@@ -1,8 +1,8 @@
 """mi_nerf's classic training step against a plain PyTorch NeRF step, alternated in one process tree.
 
     .venv/bin/pip install -e ".[bench]"        # torch==2.13.0, the CPU build
-    .venv/bin/python scripts/bench_vs_pytorch.py --data data/blocks100 [--threads 2] [--rounds 5]
-                                                 [--configs lego,cpu] [--steps-per-round 1]
+    .venv/bin/python scripts/bench/pytorch_comparison.py --data data/blocks100 [--threads 2] [--rounds 5]
+                                                          [--configs lego,cpu] [--steps-per-round 1]
 
 Two configurations, the same on both sides (architecture, samples, rays per step, threads):
 

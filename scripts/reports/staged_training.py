@@ -1,6 +1,6 @@
 """The reference's staged pipeline on one dataset, with a table of every stage's val scores.
 
-    .venv/bin/python scripts/pipeline.py DATA --out DIR [--scale cpu|seed|tiny] [--ablations]
+    .venv/bin/python scripts/reports/staged_training.py DATA --out DIR [--scale cpu|seed|tiny] [--ablations]
         [--set group.key=value ...] [--views N]
 
 Stages (mi_nerf.studies.reference_pipeline): SingleNeRF with foreground-weighted sampling, without it, copied

@@ -1,6 +1,6 @@
 """Speed against error: train several variants on one dataset, side by side, and score them.
 
-    .venv/bin/python scripts/speed_vs_error.py DATA --out REPORT_DIR [--minutes 10] [--variants a,b,...]
+    .venv/bin/python scripts/reports/speed_vs_error.py DATA --out REPORT_DIR [--minutes 10] [--variants a,b,...]
         [--eval-views 2] [--eval-at 1,2,4,6,8,10] [--set group.key=value ...] [--threads N] [--plot-only]
 
 Every variant (mi_nerf.studies.sweep.VARIANTS) trains for the same budget of training time on DATA

@@ -1,0 +1,28 @@
+"""The scripts: reports in scripts/reports, benchmarks in scripts/bench; each one's usage names
+its own path, --help runs from anywhere, and no script shares a name with a library module."""
+
+import ast
+
+import pytest
+
+from support import REPOSITORY, SCRIPTS, run_script
+
+SCRIPT_PATHS = sorted(path.relative_to(SCRIPTS).as_posix() for path in SCRIPTS.glob("*/*.py"))
+
+
+def test_the_scripts_are_in_reports_and_bench():
+    assert sorted(path.name for path in SCRIPTS.glob("*.py")) == []
+    assert {path.split("/")[0] for path in SCRIPT_PATHS} == {"reports", "bench"}
+
+
+def test_no_script_shares_a_name_with_a_library_module():
+    modules = {path.stem for path in (REPOSITORY / "mi_nerf").rglob("*.py")}
+    assert {path.split("/")[1][:-3] for path in SCRIPT_PATHS} & modules == set()
+
+
+@pytest.mark.parametrize("name", SCRIPT_PATHS)
+def test_the_usage_names_the_script_and_help_runs(name, tmp_path, monkeypatch):
+    docstring = ast.get_docstring(ast.parse((SCRIPTS / name).read_text()))
+    assert f".venv/bin/python scripts/{name} " in docstring
+    monkeypatch.chdir(tmp_path)  # the scripts do not depend on the working folder to start
+    assert "usage:" in run_script(name, "--help", timeout=60).stdout
