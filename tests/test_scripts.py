@@ -26,3 +26,24 @@ def test_the_usage_names_the_script_and_help_runs(name, tmp_path, monkeypatch):
     assert f".venv/bin/python scripts/{name} " in docstring
     monkeypatch.chdir(tmp_path)  # the scripts do not depend on the working folder to start
     assert "usage:" in run_script(name, "--help", timeout=60).stdout
+
+
+def load_script(name):
+    """The script's module, loaded without running its main()."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name.replace("/", "_")[:-3], SCRIPTS / name)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_step_profile_finds_every_function_it_wraps_and_names_a_missing_one(monkeypatch):
+    from mi_nerf.rendering import sampling
+
+    profile_step = load_script("bench/profile_step.py")
+    wrapped = profile_step.stage_functions()
+    assert len(wrapped) == len(profile_step.STAGE_FUNCTIONS) and all(callable(entry[2]) for entry in wrapped)
+    monkeypatch.delattr(sampling, "merge_sorted")
+    with pytest.raises(profile_step.MissingFunction, match=r"mi_nerf\.rendering\.sampling\.merge_sorted"):
+        profile_step.stage_functions()

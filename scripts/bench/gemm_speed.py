@@ -10,7 +10,7 @@ For each width w and batch N it times, alternating the two routes in every repea
 - dW       dW = G X^T     (w x N)(w x N)^T, inner dimension N
 
 Dr.Jit's side is ``dr.matmul`` with the same transposes (what its AD runs); the host side is
-``mi_nerf.fields.blas._host_product``, timed from its call to the evaluated output tensor, so the
+``mi_nerf.fields.blas.host_product``, timed from its call to the evaluated output tensor, so the
 evaluation of the inputs, the host sync, the views and the wrapping of the result are all
 included. Both inputs are evaluated beforehand. ``--clock cpu`` times by the process's CPU
 time instead of the wall clock, which other processes on the same core do not inflate. ``--thin`` adds the MLP's narrow shapes (the
@@ -48,10 +48,10 @@ def main() -> None:
     import drjit as dr
     import numpy as np
 
+    from mi_nerf.backend import TensorXf
     from mi_nerf.fields import blas
 
     dr.set_thread_count(arguments.threads)
-    _, _, TensorXf, _ = backend.array_types()
     generator = np.random.default_rng(0)
 
     def tensor(shape):
@@ -67,7 +67,7 @@ def main() -> None:
         return left @ right
 
     def host_route(role, left, right):
-        return blas._host_product(left, right, role, transpose_a=role == "dX", transpose_b=role == "dW")
+        return blas.host_product(left, right, role, transpose_a=role == "dX", transpose_b=role == "dW")
 
     clock = time.perf_counter if arguments.clock == "wall" else time.process_time
 
@@ -100,7 +100,7 @@ def main() -> None:
         return result
 
     square = tensor((2048, 2048))
-    peak_times = [seconds(lambda: blas._host_product(square, square, "peak")) for _ in range(3)]
+    peak_times = [seconds(lambda: blas.host_product(square, square, "peak")) for _ in range(3)]
     peak = 2.0 * 2048**3 / statistics.median(peak_times) / 1e9
     print(f"threads {arguments.threads}, {arguments.clock} clock; {blas.info()['blas']}; 2048^3 sgemm now: {peak:.0f} GFLOP/s "
           f"(ceiling {CEILING:.0f})")

@@ -31,6 +31,7 @@ import json
 import statistics
 import tempfile
 import time
+import types
 from collections import defaultdict
 from pathlib import Path
 
@@ -83,14 +84,57 @@ class StageRecorder:
             self.sync_kernel_seconds += self.flush()
 
 
+# The library functions wrapped as stage marks: (module, function, stage). Each is replaced on
+# its module for the profiled steps, so it must exist there (stage_functions() checks). The
+# loss (mi_nerf.losses.colour_mse), the ray table's gather and Adam's step are wrapped apart.
+STAGE_FUNCTIONS = [
+    *(("mi_nerf.rendering.sampling", name, "sampling") for name in
+      ("clip_to_box", "stratified_edges", "importance_samples", "merge_sorted", "sample_positions",
+       "sample_directions", "interval_midpoints", "interval_lengths")),
+    *(("mi_nerf.rendering.culling", name, "sampling") for name in
+      ("compact", "select_columns", "expand_columns", "stop_distance")),
+    ("mi_nerf.model", "normalize_to_box", "encoding"),
+    ("mi_nerf.fields.mlp_field", "positional_encoding", "encoding"),
+    ("mi_nerf.fields.hash_field", "positional_encoding", "encoding"),
+    ("mi_nerf.rendering.compositing", "composite_rays", "compositing"),
+]
+
+
+class MissingFunction(RuntimeError):
+    """A library function this profile wraps is not where it looks for it."""
+
+
+def library_function(owner, name: str):
+    """``owner.name``, a library function (or method of a library object) that the profile
+    wraps; MissingFunction, naming both, where there is no such function (renamed or moved)."""
+    function = getattr(owner, name, None)
+    if not callable(function):
+        where = owner.__name__ if isinstance(owner, types.ModuleType) else \
+            f"{type(owner).__module__}.{type(owner).__qualname__}"
+        raise MissingFunction(f"{__file__} wraps {where}.{name}, but {where} has no function {name!r} "
+                              f"(renamed or moved?); update the script's STAGE_FUNCTIONS or stage_markers()")
+    return function
+
+
+def stage_functions():
+    """(module, name, function, stage) of every entry of STAGE_FUNCTIONS, all checked first, and
+    the loss function is checked too."""
+    import importlib
+
+    from mi_nerf import losses
+
+    library_function(losses, "colour_mse")
+    return [(module, name, library_function(module, name), stage)
+            for module, name, stage in ((importlib.import_module(path), name, stage)
+                                        for path, name, stage in STAGE_FUNCTIONS)]
+
+
 @contextlib.contextmanager
 def stage_markers(recorder: StageRecorder, run):
     """Wrap the step's stage functions so that each evaluates its output under its label."""
     import drjit as dr
 
-    from mi_nerf.rendering import culling, compositing, sampling
-    from mi_nerf.fields import hash_field, mlp_field
-    from mi_nerf import losses, model
+    from mi_nerf import losses
 
     def marked(function, stage, after=None):
         def wrapper(*args, **kwargs):
@@ -102,19 +146,13 @@ def stage_markers(recorder: StageRecorder, run):
             return result
         return wrapper
 
-    patches = [(sampling, name, "sampling") for name in
-               ("clip_to_box", "stratified_edges", "importance_samples", "merge_sorted", "sample_positions",
-                "sample_directions", "interval_midpoints", "interval_lengths")]
-    patches += [(culling, name, "sampling") for name in ("compact", "select_columns", "expand_columns", "stop_distance")]
-    patches += [(model, "normalize_to_box", "encoding"), (mlp_field, "positional_encoding", "encoding"),
-                (hash_field, "positional_encoding", "encoding"), (compositing, "composite_rays", "compositing")]
-    originals = []
-    for module, name, stage in patches:
-        if hasattr(module, name):
-            originals.append((module, name, getattr(module, name)))
-            setattr(module, name, marked(getattr(module, name), stage))
+    functions = stage_functions()  # every function is found before any is replaced
     table, optimizer = run.training.table, run.optimizer
-    original_gather, original_step, original_mse = table.gather, optimizer.step, losses.colour_mse
+    original_gather, original_step = library_function(table, "gather"), library_function(optimizer, "step")
+    original_mse = library_function(losses, "colour_mse")
+    originals = [(module, name, function) for module, name, function, _ in functions]
+    for module, name, function, stage in functions:
+        setattr(module, name, marked(function, stage))
     table.gather = marked(original_gather, "ray batch")
 
     def step(*args, **kwargs):  # mi_nerf.training.loop.train_step calls it right after the backward pass
@@ -261,11 +299,12 @@ def main() -> None:
     backend.use("llvm", arguments.threads)
     import drjit as dr
 
-    from mi_nerf.fields import blas
-    from mi_nerf.data import generate
-    from mi_nerf.training import loop
     from mi_nerf import config as configuration
+    from mi_nerf.data import generate
+    from mi_nerf.fields import blas
+    from mi_nerf.training import loop
 
+    stage_functions()  # every function the profile wraps exists, before anything is trained
     config = configuration.resolve(arguments.preset, None, arguments.set)
     route = {"rule": None, "host": True, "drjit": False}[arguments.route]
     with tempfile.TemporaryDirectory() as folder, blas.force(route):

@@ -38,12 +38,12 @@ def main() -> None:
     cli.use_backend(arguments)
     import numpy as np
 
-    from mi_nerf.training import checkpoint
-    from mi_nerf.data import splits
-    from mi_nerf.rendering import images
-    from mi_nerf import memory
     from mi_nerf import config as configuration
+    from mi_nerf import memory
+    from mi_nerf.data import splits
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.rendering import images
+    from mi_nerf.training import checkpoint
 
     model, stored, dataset = checkpoint.load_trained_model(arguments.run)
     downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)

@@ -38,10 +38,10 @@ def main() -> None:
     cli.use_backend(arguments)
     import drjit as dr
 
-    from mi_nerf.fields import blas
-    from mi_nerf.data import generate
-    from mi_nerf.training import loop
     from mi_nerf import config as configuration
+    from mi_nerf.data import generate
+    from mi_nerf.fields import blas
+    from mi_nerf.training import loop
 
     config = configuration.resolve(arguments.preset, None, arguments.set)
     with tempfile.TemporaryDirectory() as folder:

@@ -33,8 +33,8 @@ def main() -> None:
     arguments = parser.parse_args()
 
     cli.use_backend(arguments)
-    from mi_nerf.studies import depth_report
     from mi_nerf.data import files
+    from mi_nerf.studies import depth_report
 
     out = Path(arguments.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,6 @@ DIR/<stage>; rerunning skips finished stages. Writes DIR/pipeline.md and DIR/pip
 from __future__ import annotations
 
 
-
 def main() -> None:
     from mi_nerf import cli
 
