@@ -48,3 +48,15 @@ def dataset_copy(sphere_dataset, tmp_path):
     copy = tmp_path / "dataset"
     shutil.copytree(sphere_dataset, copy)
     return copy
+
+
+def pytest_collection_modifyitems(config, items):
+    """Benchmarks run only when a ``-m`` expression names them. pytest keeps the last ``-m``
+    only, so ``-m "not slow"`` replaces pyproject's ``-m 'not benchmark'``: without this it
+    would run the benchmarks too."""
+    if "benchmark" in (config.option.markexpr or ""):
+        return
+    benchmarks = [item for item in items if item.get_closest_marker("benchmark")]
+    if benchmarks:
+        config.hook.pytest_deselected(items=benchmarks)
+        items[:] = [item for item in items if not item.get_closest_marker("benchmark")]

@@ -128,6 +128,7 @@ def render_test_view(model, run):
     return output.final.colour.numpy(), output.coarse_samples
 
 
+@pytest.mark.slow
 def test_conservative_grid_leaves_the_image_unchanged_and_skips_samples(trained):
     model = trained.model
     reference, all_samples = render_test_view(model, trained)
@@ -145,6 +146,7 @@ def test_conservative_grid_leaves_the_image_unchanged_and_skips_samples(trained)
     assert np.abs(culled - reference).mean() < 1e-3
 
 
+@pytest.mark.slow
 def test_a_batch_with_every_sample_culled_is_finite_with_finite_gradients(trained):
     model = trained.model
     grid = OccupancyGrid(model.box_min, model.box_max, 4, delta=0.1)

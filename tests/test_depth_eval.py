@@ -137,6 +137,7 @@ def test_mask_both_differs_from_gt(tmp_path, capsys):
     assert reports["both"]["mask"] == "both"
 
 
+@pytest.mark.slow
 def test_folders_match_naturally_and_json_has_the_keys(tmp_path, capsys):
     pred, gt = tmp_path / "pred", tmp_path / "gt"
     pred.mkdir()

@@ -5,10 +5,13 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 
 from mi_nerf.studies import reference_pipeline
 
 from support import run_script
+
+pytestmark = pytest.mark.slow  # trains six models in a fresh process, twice
 
 
 def test_experiments_write_the_report(sphere_dataset, tmp_path):

@@ -165,6 +165,7 @@ def test_a_trained_field_renders_packed_as_it_does_dense(hash_run):
     assert rendered[True].samples_per_ray == pytest.approx(rendered[False].samples_per_ray)
 
 
+@pytest.mark.slow
 def test_the_render_benchmark_compares_both_paths(hash_run):
     """scripts/bench/render_speed.py end to end: one JSON record per (path, threshold, chunk), the
     packed full evaluation matching the dense one and early termination within its bound."""

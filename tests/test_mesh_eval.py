@@ -103,6 +103,7 @@ def sphere_mesh(tmp_path, radius):
     return path
 
 
+@pytest.mark.slow
 def test_mesh_eval_of_the_true_sphere_and_of_a_larger_one(sphere_truth, tmp_path, capsys):
     out = tmp_path / "scores" / "mesh.json"
     picture = tmp_path / "scores" / "mesh.png"
@@ -178,6 +179,7 @@ def merged(first: mesh.Mesh, second: mesh.Mesh) -> mesh.Mesh:
                      np.concatenate([first.normals, second.normals]))
 
 
+@pytest.mark.slow
 def test_culling_leaves_out_an_interior_sheet_no_camera_sees(sphere_truth, tmp_path):
     """The true sphere plus a concentric sphere of radius 1/2 inside it, as marching cubes
     makes of a field's unconstrained interior. Culled, the inner sheet is hidden by the outer

@@ -55,6 +55,7 @@ def test_single_model_is_copied_into_coarse_and_fine(sphere_dataset, tmp_path):
     assert copied.step == 0
 
 
+@pytest.mark.slow
 def test_tiny_pipeline_and_ablations_run_and_chain(sphere_dataset, tmp_path):
     out = tmp_path / "pipeline"
     summaries = reference_pipeline.run(sphere_dataset, out, "tiny", views=1, progress=False)

@@ -15,7 +15,12 @@ from mi_nerf.data.rays import RayTable
 from mi_nerf.training import checkpoint
 
 
-@pytest.mark.parametrize("preset", sorted(config.PRESETS))
+# The reference's 8 x 256 networks take seconds even for two steps.
+SLOW_PRESETS = {"seed-double", "seed-single"}
+
+
+@pytest.mark.parametrize("preset", [pytest.param(name, marks=pytest.mark.slow) if name in SLOW_PRESETS else name
+                                    for name in sorted(config.PRESETS)])
 def test_preset_trains_two_steps_and_reloads(sphere_dataset, tmp_path, preset):
     run = tmp_path / preset
     rays = min(16, config.resolve(preset).sampling.rays_per_step)

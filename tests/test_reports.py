@@ -5,8 +5,11 @@ what is done."""
 import json
 
 import numpy as np
+import pytest
 
 from support import SIX_STEPS, run_script
+
+pytestmark = pytest.mark.slow  # each trains and scores a run in a fresh process
 
 
 def test_depth_table(tmp_path):

@@ -298,6 +298,7 @@ def test_json_files_are_strict_json(tmp_path):
     assert parsed == {"abs_rel": None, "values": [None, 1.5, [2.0, None]]}
 
 
+@pytest.mark.slow
 def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_dataset, tmp_path, capsys):
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     process = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "train", str(small_dataset), "--out", str(killed),
@@ -483,6 +484,7 @@ def test_one_thread_gives_bitwise_identical_gradients(small_dataset, tmp_path):
         np.testing.assert_array_equal(gradients[1][name], gradients[0][name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_generate_twice_gives_identical_files(tmp_path):
     digests = []
     for name in ("a", "b"):
@@ -500,6 +502,7 @@ def test_generate_twice_gives_identical_files(tmp_path):
 # ------------------------------------------------------------------ hard scenes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene", ["glass", "wires", "plant"])
 def test_short_training_on_hard_scenes_stays_finite(make_dataset, tmp_path, scene):
     dataset = make_dataset(scene, 16, 16, (6, 1, 1), spp=4)

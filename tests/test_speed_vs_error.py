@@ -4,6 +4,7 @@ through scripts/reports/speed_vs_error.py."""
 import json
 
 import numpy as np
+import pytest
 
 from mi_nerf.evaluation import plots
 
@@ -18,6 +19,7 @@ def test_pareto_front_keeps_only_undominated_points():
     assert plots.pareto_front([], lower_is_better=True) == []
 
 
+@pytest.mark.slow
 def test_a_short_sweep_writes_the_table_and_plots(sphere_dataset, tmp_path):
     out = tmp_path / "sweep"
     run_script("reports/speed_vs_error.py", sphere_dataset, "--out", out, "--variants", "classic,fast", "--minutes", "0.05",

@@ -73,6 +73,7 @@ def test_shapes_and_triangles_are_chosen_in_proportion_to_their_area():
     assert stats.chisquare(area_categories(np.concatenate(equal)), EXPECTED_FRACTIONS * count).pvalue < 1e-6
 
 
+@pytest.mark.slow
 def test_two_loads_of_a_scene_give_the_same_samples():
     """Mitsuba lists the shapes of `blocks` in a different order from one load to the next."""
     first, second = (surface.sample_surface(generate.load_scene("blocks").scene, 2000, np.random.default_rng(8))

@@ -214,6 +214,7 @@ def opacity_and_depth_error(dataset, seed: int, random_background: bool):
     return np.mean([s["opacity_in_mask"] for s in scores]), np.mean([s["abs_rel"] for s in scores])
 
 
+@pytest.mark.slow
 def test_random_backgrounds_make_a_pale_sphere_opaque(pale_sphere):
     # On white, a pale object does not have to be opaque to match its pixels: without random
     # backgrounds the tiny field leaves the sphere a translucent fog. Measured over seeds

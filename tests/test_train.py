@@ -29,6 +29,7 @@ def trained_run(training_dataset, tmp_path_factory):
     return run
 
 
+@pytest.mark.slow
 def test_loss_falls_and_validation_psnr_rises(trained_run):
     records = read_metrics(trained_run)
     losses = [record["loss"] for record in records if "loss" in record]
@@ -37,6 +38,7 @@ def test_loss_falls_and_validation_psnr_rises(trained_run):
     assert validation[-1] > validation[0] and validation[-1] > 24.0
 
 
+@pytest.mark.slow
 def test_eval_scores_the_test_split_above_a_bound(trained_run, capsys):
     assert cli.main(["eval", str(trained_run), "--split", "test"]) == 0
     result = json.loads((trained_run / "test" / "metrics.json").read_text())
@@ -51,6 +53,7 @@ def test_eval_scores_the_test_split_above_a_bound(trained_run, capsys):
     assert "PSNR" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_render_writes_every_view(trained_run, tmp_path):
     out = tmp_path / "val"
     assert cli.main(["render", str(trained_run), "--split", "val", "--out", str(out), "--chunk", "300"]) == 0
@@ -61,6 +64,7 @@ def test_render_writes_every_view(trained_run, tmp_path):
     assert sorted(path.name for path in (tmp_path / "one").iterdir()) == ["r_0.png", "r_0_depth.exr", "render.json"]
 
 
+@pytest.mark.slow
 def test_median_depth_is_the_surface_where_the_expected_depth_is_not(trained_run, tmp_path):
     # Both estimators through eval; the choice is recorded, and on this briefly trained
     # sphere the median (where transmittance crosses 1/2) is no worse than the mean.
@@ -76,6 +80,7 @@ def test_median_depth_is_the_surface_where_the_expected_depth_is_not(trained_run
     assert 0.5 < scores["median"]["opacity_in_mask"] <= 1.0
 
 
+@pytest.mark.slow
 def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
     settings = ["--preset", "tiny", "--set", "logging.log_every=5", "--set", "logging.checkpoint_every=20",
                 "--set", "logging.validate_every=0", "--set", "sampling.samples_fine=8"]
@@ -97,6 +102,7 @@ def test_resume_equals_an_uninterrupted_run(training_dataset, tmp_path):
                 assert np.abs(first[key] - second[key]).max() <= 1e-3 * scale, key
 
 
+@pytest.mark.slow
 def test_training_refuses_to_overwrite_a_run(trained_run, training_dataset, capsys):
     assert cli.main(["train", str(training_dataset), "--out", str(trained_run), "--preset", "tiny"]) == 2
     assert "--resume" in capsys.readouterr().err
