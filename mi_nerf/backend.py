@@ -169,17 +169,6 @@ def _autodiff_module():
     return _autodiff
 
 
-def array_types():
-    """(Float, UInt32, TensorXf, Bool) Dr.Jit types of the active backend, with autodiff."""
-    module = _autodiff_module()
-    return module.Float, module.UInt32, module.TensorXf, module.Bool
-
-
-def array3f_type():
-    """The Array3f type (with autodiff) of the active backend."""
-    return _autodiff_module().Array3f
-
-
 def as_columns(vectors):
     """A Dr.Jit vector of C components and width N (an Array3f, a hash grid's ArrayXf of
     features) as the TensorXf (C, N) the fields take: row c holds component c, column j entry j.

@@ -22,7 +22,7 @@ renders packed (mi_nerf.rendering.march), about PACKED_FLOATS per interval (its 
 800 px ``fast`` render in chunks of 131,072 rays, 537 MB by this, peaked at 1.8 GB in all),
 and its segments keep the field's activations under :func:`packed_field_bytes` whatever the
 chunk (at 720 samples per ray the same render peaked at 4.7 GB).
-Both factors were fitted to peaks measured by ``scripts/bench_memory.py`` (README), with a
+Both factors were fitted to peaks measured by ``scripts/bench/memory_peaks.py`` (docs/measurements.md), with a
 margin; culled samples (occupancy grid, box clipping) only make the true peak smaller.
 
 The fixed part is the training data in memory: the images (16 bytes a pixel; mi_nerf.data.rays

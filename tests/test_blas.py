@@ -1,18 +1,17 @@
 """mi_nerf.fields.blas: the host-sgemm matrix product, its gradients, its route rule and fallbacks."""
 
+import drjit as dr
 import numpy as np
 import pytest
 
 from mi_nerf import backend
+from mi_nerf.backend import Float, TensorXf
+from mi_nerf.config import MLPFieldConfig
+from mi_nerf.fields import blas
+from mi_nerf.fields.mlp_field import MLPField
 
-Float, UInt32, TensorXf, Bool = backend.array_types()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf.fields import blas  # noqa: E402
-from mi_nerf.config import MLPFieldConfig  # noqa: E402
-from mi_nerf.fields.mlp_field import MLPField  # noqa: E402
-from test_mlp_field import numpy_forward, random_inputs  # noqa: E402
+from support import run_script
+from test_mlp_field import numpy_forward, random_inputs
 
 
 def random(shape, seed=0, scale=1.0):
@@ -313,19 +312,13 @@ def test_profile_records_roles_and_shapes():
 
 
 def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset):
-    """scripts/profile_step.py end to end on the tiny preset, every product on the host: its
+    """scripts/bench/profile_step.py end to end on the tiny preset, every product on the host: its
     last line is the JSON summary, with every host product's shape and a total that the
     listed products make up."""
     import json
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "profile_step.py"
-    completed = subprocess.run([sys.executable, str(script), "--preset", "tiny", "--data", str(sphere_dataset),
-                                "--steps", "1", "--warmup", "1", "--threads", "1", "--route", "host"],
-                               capture_output=True, text=True, timeout=300)
-    assert completed.returncode == 0, completed.stderr[-2000:]
+    completed = run_script("bench/profile_step.py", "--preset", "tiny", "--data", sphere_dataset, "--steps", "1",
+                           "--warmup", "1", "--threads", "1", "--route", "host", timeout=300)
     summary = json.loads(completed.stdout.strip().splitlines()[-1])
     assert summary["plain_step_ms"] > 0 and summary["gemms"]
     assert {"forward", "dW", "dX"} <= {gemm["role"] for gemm in summary["gemms"]}

@@ -6,16 +6,14 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend, config
-from mi_nerf.rendering import culling, compositing, sampling
-from mi_nerf.training import loop
-from mi_nerf.rendering.occupancy import OccupancyGrid
+from mi_nerf import config
+from mi_nerf.backend import Array3f, Bool, Float, TensorXf
 from mi_nerf.data.rays import RayTable
+from mi_nerf.rendering import compositing, culling, sampling
+from mi_nerf.rendering.occupancy import OccupancyGrid
+from mi_nerf.training import loop
 
 from analytic_fields import rays_at_sphere, sphere_model
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-Array3f = dr.llvm.ad.Array3f
 
 
 def test_compact_and_expand_round_trip():
@@ -113,14 +111,11 @@ def test_grid_marks_cells_with_density_and_queries_them():
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(make_dataset, tmp_path_factory):
     """A tiny SingleNeRF trained briefly on a 24 px sphere dataset."""
-    from mi_nerf.data import generate
-
-    folder = tmp_path_factory.mktemp("culling")
-    generate.generate(generate.GenerateOptions("sphere", 24, 24, (16, 1, 1), spp=8, surface_points=0, progress=False), folder / "data")
+    dataset = make_dataset("sphere", 24, 24, (16, 1, 1), spp=8)
     settings = config.resolve("tiny", None, ["optimisation.iterations=120", "logging.validate_every=0", "sampling.samples_coarse=32"])
-    run, _ = loop.train_in_folder(folder / "data", folder / "run", settings, progress=False)
+    run, _ = loop.train_in_folder(dataset, tmp_path_factory.mktemp("culling") / "run", settings, progress=False)
     run.sync_model()
     return run
 
@@ -133,6 +128,7 @@ def render_test_view(model, run):
     return output.final.colour.numpy(), output.coarse_samples
 
 
+@pytest.mark.slow
 def test_conservative_grid_leaves_the_image_unchanged_and_skips_samples(trained):
     model = trained.model
     reference, all_samples = render_test_view(model, trained)
@@ -150,6 +146,7 @@ def test_conservative_grid_leaves_the_image_unchanged_and_skips_samples(trained)
     assert np.abs(culled - reference).mean() < 1e-3
 
 
+@pytest.mark.slow
 def test_a_batch_with_every_sample_culled_is_finite_with_finite_gradients(trained):
     model = trained.model
     grid = OccupancyGrid(model.box_min, model.box_max, 4, delta=0.1)

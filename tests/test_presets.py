@@ -5,19 +5,22 @@ samples per ray are the presets' own."""
 
 import json
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf.training import checkpoint, run_folder
 from mi_nerf import cli, config
 from mi_nerf.config import presets
 from mi_nerf.data import splits
 from mi_nerf.data.rays import RayTable
+from mi_nerf.training import checkpoint, run_folder
 
-import drjit as dr  # noqa: E402  (mi_nerf.backend chose libLLVM in conftest)
+# The reference's 8 x 256 networks take seconds even for two steps.
+SLOW_PRESETS = {"seed-double", "seed-single"}
 
 
-@pytest.mark.parametrize("preset", sorted(presets.PRESETS))
+@pytest.mark.parametrize("preset", [pytest.param(name, marks=pytest.mark.slow) if name in SLOW_PRESETS else name
+                                    for name in sorted(presets.PRESETS)])
 def test_preset_trains_two_steps_and_reloads(sphere_dataset, tmp_path, preset):
     run = tmp_path / preset
     rays = min(16, config.resolve(preset).sampling.rays_per_step)

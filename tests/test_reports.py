@@ -3,28 +3,20 @@ scored with both depth estimators and meshed, the tables hold every row, and rer
 what is done."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
+import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-TINY = ["--set", "optimisation.iterations=6", "--set", "logging.validate_every=0"]
+from support import SIX_STEPS, run_script
 
-
-def run_script(name, *arguments):
-    completed = subprocess.run([sys.executable, str(SCRIPTS / name), *map(str, arguments)], capture_output=True,
-                               text=True, timeout=600)
-    assert completed.returncode == 0, completed.stderr[-2000:]
-    return completed
+pytestmark = pytest.mark.slow  # each trains and scores a run in a fresh process
 
 
 def test_depth_table(tmp_path):
     out = tmp_path / "depth"
     arguments = ["--out", out, "--scenes", "sphere", "--presets", "tiny", "--res", "16", "--views", "4,1,2",
-                 "--spp", "4", "--data-root", tmp_path / "data", *TINY]
-    run_script("depth_table.py", *arguments)
+                 "--spp", "4", "--data-root", tmp_path / "data", *SIX_STEPS]
+    run_script("reports/depth_table.py", *arguments)
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert [(row["scene"], row["preset"]) for row in rows] == [("sphere", "tiny")]
     for depth in ("expected", "median"):
@@ -35,7 +27,7 @@ def test_depth_table(tmp_path):
     assert table.count("| sphere | tiny |") == 2 and "expected depth" in table and "median depth" in table
     # A rerun trains and renders nothing again.
     stamp = (out / "sphere-tiny" / "checkpoint.npz").stat().st_mtime_ns
-    run_script("depth_table.py", *arguments)
+    run_script("reports/depth_table.py", *arguments)
     assert (out / "sphere-tiny" / "checkpoint.npz").stat().st_mtime_ns == stamp
 
 
@@ -44,7 +36,7 @@ def test_geometry_table(tmp_path):
     arguments = ["--out", out, "--scenes", "sphere", "--preset", "tiny", "--res", "16", "--views", "6,1,1",
                  "--spp", "4", "--resolution", "32", "--surface-points", "20000", "--data-root", tmp_path / "data",
                  "--set", "optimisation.iterations=60", "--set", "logging.validate_every=0"]
-    run_script("geometry_table.py", *arguments)
+    run_script("reports/geometry_table.py", *arguments)
     rows = json.loads((out / "table.json").read_text())["rows"]
     assert len(rows) == 1 and rows[0]["extraction"]["faces"] > 0 and rows[0]["extraction"]["resolution"] == 32
     assert 0 < rows[0]["distance_over_diagonal"]["chamfer_l1"] < 0.2
@@ -56,8 +48,8 @@ def test_geometry_table(tmp_path):
     stale = json.loads(report_path.read_text())
     del stale["culled"]
     report_path.write_text(json.dumps(stale))
-    run_script("geometry_table.py", *arguments)
+    run_script("reports/geometry_table.py", *arguments)
     assert json.loads(report_path.read_text())["culled"] is True
     stamp = report_path.stat().st_mtime_ns
-    run_script("geometry_table.py", *arguments)
+    run_script("reports/geometry_table.py", *arguments)
     assert report_path.stat().st_mtime_ns == stamp

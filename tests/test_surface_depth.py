@@ -1,19 +1,14 @@
 """Depth that is the surface: median depth, the distortion loss, random backgrounds and the
 opacity term, against hand-computed values, brute force, numpy and finite differences."""
 
+import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import backend
-
-Float, UInt32, TensorXf, Bool = backend.array_types()
-Array3f = backend.array3f_type()
-
-import drjit as dr  # noqa: E402  (after the backend has chosen libLLVM)
-
-from mi_nerf import losses  # noqa: E402
+from mi_nerf import losses
+from mi_nerf.backend import Array3f, Float, TensorXf
+from mi_nerf.data.rays import RayBatch
 from mi_nerf.rendering import compositing
-from mi_nerf.data.rays import RayBatch  # noqa: E402
 
 
 def tensor(values):
@@ -208,23 +203,18 @@ def test_opacity_term_by_hand():
 
 
 @pytest.fixture(scope="module")
-def pale_sphere(tmp_path_factory):
+def pale_sphere(make_dataset):
     """The built-in sphere (light grey-blue, untextured, on white) at 20 px: 16 train views."""
-    from mi_nerf.data import generate
-
-    out = tmp_path_factory.mktemp("pale") / "sphere20"
-    generate.generate(generate.GenerateOptions("sphere", 20, 20, (16, 1, 2), spp=4, surface_points=0,
-                                               progress=False), out)
-    return out
+    return make_dataset("sphere", 20, 20, (16, 1, 2), spp=4)
 
 
 def opacity_and_depth_error(dataset, seed: int, random_background: bool):
     from mi_nerf import config
     from mi_nerf.data import splits
-    from mi_nerf.rendering import images
-    from mi_nerf.evaluation import metrics
-    from mi_nerf.training import loop
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.evaluation import metrics
+    from mi_nerf.rendering import images
+    from mi_nerf.training import loop
 
     settings = config.resolve("tiny", None, ["optimisation.iterations=200", "logging.validate_every=0", f"seed={seed}",
                                              f"loss.random_background={str(random_background).lower()}"])
@@ -239,6 +229,7 @@ def opacity_and_depth_error(dataset, seed: int, random_background: bool):
     return np.mean([s["opacity_in_mask"] for s in scores]), np.mean([s["abs_rel"] for s in scores])
 
 
+@pytest.mark.slow
 def test_random_backgrounds_make_a_pale_sphere_opaque(pale_sphere):
     # On white, a pale object does not have to be opaque to match its pixels: without random
     # backgrounds the tiny field leaves the sphere a translucent fog. Measured over seeds

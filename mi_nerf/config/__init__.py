@@ -294,7 +294,7 @@ class TrainConfig:
     chunk: int = 131072
     """Rays per chunk when rendering whole images (bounds memory; mi_nerf.memory lowers it to
     what the budget allows). Every chunk pays fixed costs: an 800 px view took 10.6 s in
-    chunks of 8,192 rays and 4.4 s in chunks of 131,072 (scripts/bench_render.py)."""
+    chunks of 8,192 rays and 4.4 s in chunks of 131,072 (scripts/bench/render_speed.py)."""
 
     def __post_init__(self):
         _check(self.chunk > 0, "chunk", "be positive", self.chunk)

@@ -4,7 +4,7 @@ On the LLVM backend an evaluated Dr.Jit tensor lives in host memory, ``TensorXf.
 a zero-copy view of it, and ``TensorXf(C-contiguous float32 array)`` wraps the array without
 copying (both checked in tests/test_blas.py). So a product can be evaluated by the sgemm that
 numpy already carries (OpenBLAS), which on the development machine is 1.5-2.4x faster than
-Dr.Jit's own tiled GEMM on the MLP's shapes (``scripts/bench_gemm.py``).
+Dr.Jit's own tiled GEMM on the MLP's shapes (``scripts/bench/gemm_speed.py``).
 
 :func:`matmul` is a drop-in for ``a @ b`` on 2-D float32 tensors:
 
@@ -23,7 +23,7 @@ OpenBLAS's sgemm gives bitwise identical results call after call at a fixed thre
 (tested at 1 and 2 threads, forward and both gradients), so ``deterministic=true`` training
 stays bitwise reproducible; the thread count follows ``drjit.thread_count()``, so
 ``drjit.set_thread_count`` sets both pools.
-Every call can be timed by role and shape (:func:`profile`) for ``scripts/profile_step.py``.
+Every call can be timed by role and shape (:func:`profile`) for ``scripts/bench/profile_step.py``.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ MLP layer the larger of its two widths, the batch being the largest) is narrower
 Dr.Jit. In a training step the host route also costs what Dr.Jit can no longer fuse around
 each product (its inputs are evaluated first), a host sync per product and the custom
 operation's autodiff bookkeeping, which isolated GEMMs do not show: with
-``scripts/profile_step.py`` on 2 cores the ``fast`` preset's 64-wide MLPs stepped in 240 ms
+``scripts/bench/profile_step.py`` on 2 cores the ``fast`` preset's 64-wide MLPs stepped in 240 ms
 with every product of inner dimension >= 24 on the host against 116 ms on Dr.Jit's, the
 ``cpu`` preset's 128-wide ones in 905 against 881 ms, and the 256-wide lego config
 (``seed-double``, 512 rays) in 7.4 s against 10.0 s. Products without gradients (rendering)
@@ -67,7 +67,7 @@ _forced: bool | None = None
 def host_pays(rows: int, inner: int, columns: int, differentiated: bool = True) -> bool:
     """Whether the product (rows x inner) @ (inner x columns) takes the host route.
 
-    The rule: isolated, with ``scripts/bench_gemm.py --thin`` at 1024-131072 columns and one
+    The rule: isolated, with ``scripts/bench/gemm_speed.py --thin`` at 1024-131072 columns and one
     thread, the host sgemm was 1.0-16x faster than Dr.Jit's on every MLP shape whose inner
     dimension is at least :data:`MIN_INNER`, the density head's (1 x 128) forward product
     included, and that is the rule for products without gradients; ``differentiated``
@@ -173,7 +173,7 @@ def _product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = Fal
 
 def host_product(a, b, role: str, transpose_a: bool = False, transpose_b: bool = False):
     """op(a) @ op(b) on the host's sgemm, always (no route rule, no autodiff): the product
-    :func:`matmul` takes on the host route, and what ``scripts/bench_gemm.py`` times.
+    :func:`matmul` takes on the host route, and what ``scripts/bench/gemm_speed.py`` times.
 
     Evaluates ``a`` and ``b`` and waits for Dr.Jit's threads (one host synchronisation), then
     numpy's BLAS writes the product into a new Dr.Jit-allocated tensor (transposes are BLAS

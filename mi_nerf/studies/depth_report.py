@@ -1,5 +1,5 @@
 """The depth table: built-in scenes trained with presets, scored on their test views with
-both depth estimators (``scripts/depth_table.py`` is the command line).
+both depth estimators (``scripts/reports/depth_table.py`` is the command line).
 
 For every scene a dataset ``DATA_ROOT/<scene><res>`` is generated when missing (``views``
 train/val/test, ``spp`` samples per pixel); every (scene, preset) trains in

@@ -1,5 +1,5 @@
 """The reference report's experiments (its Tables 2-4 and Figures 1, 4-6) on built-in scenes
-(``scripts/experiments.py`` is the command line).
+(``scripts/reports/reference_experiments.py`` is the command line).
 
 For every scene (a dataset ``DATA_ROOT/<scene><res>`` is generated with Mitsuba when
 missing): the two ablations (SingleNeRF without positional encoding, DoubleNeRF from

@@ -1,5 +1,5 @@
 """The geometry table: built-in scenes trained with a preset, meshed and scored against the
-exact surface of the scene (``scripts/geometry_table.py`` is the command line).
+exact surface of the scene (``scripts/reports/geometry_table.py`` is the command line).
 
 For every scene a dataset ``DATA_ROOT/<scene><res>`` with ``surface.npz`` is generated when
 missing; the run trains in ``OUT/<scene>-<preset>`` (mi_nerf.studies.depth_report.train_run), the

@@ -1,6 +1,6 @@
 """Speed against error: train several variants on one dataset for the same training time,
 score them at fixed times, and report the table and the Pareto plots
-(``scripts/speed_vs_error.py`` is the command line).
+(``scripts/reports/speed_vs_error.py`` is the command line).
 
 Every variant is a preset with overrides (:data:`VARIANTS`). It trains with
 :func:`mi_nerf.training.loop.fit` until its budget of training time (evaluation excluded) is spent;

@@ -2,7 +2,7 @@
 for the packed and the dense rendering path, with and without early termination, at several
 chunk sizes, side by side in one process.
 
-    .venv/bin/python scripts/bench_render.py RUN [--split test] [--views 2] [--repeats 2]
+    .venv/bin/python scripts/bench/render_speed.py RUN [--split test] [--views 2] [--repeats 2]
         [--paths packed,dense] [--thresholds 0,1e-4] [--chunks 32768,131072] [--downscale N]
         [--set group.key=value ...] [--threads N]
 
@@ -38,15 +38,15 @@ def main() -> None:
     cli.use_backend(arguments)
     import numpy as np
 
-    from mi_nerf.training import checkpoint
-    from mi_nerf.data import splits
-    from mi_nerf.rendering import images
-    from mi_nerf import memory
     from mi_nerf import config as configuration
+    from mi_nerf import memory
+    from mi_nerf.data import splits
     from mi_nerf.data.rays import RayTable
+    from mi_nerf.rendering import images
+    from mi_nerf.training import checkpoint, run_folder
 
     model, stored, dataset = checkpoint.load_trained_model(arguments.run)
-    downscale = arguments.downscale or checkpoint.trained_downscale(arguments.run)
+    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
     split = splits.first_views(splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale),
                              arguments.views)
     table = RayTable(split)
