@@ -16,10 +16,28 @@ import numpy as np
 
 from mi_nerf import backend
 
+# What a field hands the renderer (its ``hands`` attribute): a density sigma at each sample
+# (``evaluate``, composited with tau = sigma delta), or each interval's opacity alpha
+# (``evaluate_intervals``, the SDF field, composited with tau = -log(1 - alpha)).
+DENSITY = "density"
+INTERVAL_OPACITY = "interval opacity"
+
+
+def field_hands(field) -> str:
+    """DENSITY or INTERVAL_OPACITY: ``field.hands``; DENSITY for a field that does not say
+    (the analytic fields of the tests)."""
+    return getattr(field, "hands", DENSITY)
+
 
 class RadianceField(Protocol):
     """The interface of :class:`mi_nerf.fields.mlp_field.MLPField` and
-    :class:`mi_nerf.fields.hash_field.HashGridField`."""
+    :class:`mi_nerf.fields.hash_field.HashGridField`, which hand densities.
+    :class:`mi_nerf.fields.sdf_field.SDFField` hands interval opacities instead: it has
+    ``evaluate_intervals(points, directions, lengths, anneal_ratio)`` and ``anneal_ratio(step)``
+    in place of ``evaluate``, ``density_and_features`` and this ``colour_from``."""
+
+    hands: str
+    """DENSITY or INTERVAL_OPACITY (:func:`field_hands`)."""
 
     def evaluate(self, points, directions):
         """(sigma TensorXf (N,), rgb TensorXf (3, N)) at (3, N) box-normalised points seen

@@ -21,22 +21,38 @@ import numpy as np
 
 from mi_nerf import backend
 from mi_nerf.fields.encoding import encoded_width, positional_encoding
-from mi_nerf.fields.base_field import ParameterSet
+from mi_nerf.fields.base_field import DENSITY, ParameterSet
 from mi_nerf.config import HashFieldConfig
 from mi_nerf.fields.layers import affine, relu, sigmoid, uniform_weights
 
 LOG_DENSITY_RANGE = (-15.0, 11.0)
 
 
+def hash_encoding(config: HashFieldConfig, seed: int):
+    """The ``drjit.nn.HashGridEncoding`` of ``config``'s levels and sizes, its table drawn
+    from ``seed`` (U(-1e-4, 1e-4))."""
+    return dr.nn.HashGridEncoding(
+        backend.Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
+        hashmap_size=2**config.table_size_log2, base_resolution=config.base_resolution,
+        per_level_scale=config.per_level_scale, init_scale=1e-4, rng=dr.rng(seed))
+
+
+def grid_features(encoding, table, points):
+    """TensorXf (levels x features, N) of ``encoding`` with the flat parameter ``table`` at
+    (3, N) box-normalised points (clamped to the box)."""
+    encoding.data = table.array
+    unit = dr.clip(0.5 * (points + 1.0), 0.0, 1.0)
+    return backend.as_columns(encoding(backend.as_array3f(unit)))
+
+
 class HashGridField(ParameterSet):
     """Hash-grid radiance field, a :class:`mi_nerf.fields.base_field.RadianceField`; see the module docstring."""
 
+    hands = DENSITY
+
     def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
         self.config = config
-        self.encoding = dr.nn.HashGridEncoding(
-            backend.Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
-            hashmap_size=2**config.table_size_log2, base_resolution=config.base_resolution,
-            per_level_scale=config.per_level_scale, init_scale=1e-4, rng=dr.rng(seed))
+        self.encoding = hash_encoding(config, seed)
         self._table_size = self.encoding.n_params
         self._parameters: dict = {}
         self.from_numpy(self._initial_parameters(seed))
@@ -71,9 +87,7 @@ class HashGridField(ParameterSet):
 
     def _grid_features(self, points):
         """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
-        self.encoding.data = self._parameters["hash.table"].array
-        unit = dr.clip(0.5 * (points + 1.0), 0.0, 1.0)
-        return backend.as_columns(self.encoding(backend.as_array3f(unit)))
+        return grid_features(self.encoding, self._parameters["hash.table"], points)
 
     def density_and_features(self, points):
         """(sigma (N,), geometry features g (geometry_features, N)) at (3, N) box-normalised

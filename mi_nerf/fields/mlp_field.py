@@ -23,7 +23,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from mi_nerf.fields.base_field import ParameterSet
+from mi_nerf.fields.base_field import DENSITY, ParameterSet
 from mi_nerf.config import MLPFieldConfig
 from mi_nerf.fields.encoding import encoded_width, positional_encoding
 from mi_nerf.fields.layers import affine, check_rows, relu, sigmoid, softplus, uniform_weights
@@ -80,6 +80,8 @@ class MLPField(ParameterSet):
 
     ``deterministic``: add biases as matrix products (bitwise-reproducible gradients).
     """
+
+    hands = DENSITY
 
     def __init__(self, config: MLPFieldConfig = MLPFieldConfig(), seed: int = 0, deterministic: bool = False):
         self.config = config

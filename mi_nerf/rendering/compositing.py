@@ -7,6 +7,12 @@ per-ray colour is TensorXf (3, R). Everything is differentiable with Dr.Jit AD a
 without host synchronisation; ray sums are ``dr.block_sum`` / ``dr.block_prefix_sum``
 over the S samples of each ray.
 
+Every ray is composited from the optical thickness tau_i of its intervals: tau_i =
+sigma_i delta_i for a density field, tau_i = -log(1 - alpha_i) for a field that hands
+interval opacities alpha_i (the SDF field, mi_nerf.fields.sdf_field); transmittance is
+exp(-exclusive scan of tau) and w_i = T_i (1 - exp(-tau_i)) either way, so one renderer
+serves both (:func:`composite_rays` for densities, :func:`composite_thickness` for tau).
+
 Worked example used throughout: one ray, S = 2, sigma = (1, 2) per unit length,
 delta = (0.5, 0.5):
     optical depth sigma * delta = (0.5, 1.0)
@@ -27,6 +33,8 @@ from mi_nerf.rendering.sampling import interval_lengths, interval_midpoints
 
 # Accumulated opacity below which a ray is treated as empty (depth 0, not 0 / 0).
 MIN_OPACITY = 1e-6
+# The largest interval opacity turned into a thickness (tau <= -log(1e-6) = 13.8).
+MAX_INTERVAL_OPACITY = 1.0 - 1e-6
 
 
 def _per_sample(values, shape):
@@ -46,39 +54,77 @@ def _flat_colours(values, shape):
     return values.array
 
 
-def alphas(sigmas, deltas):
-    """Opacity of each interval, alpha_i = 1 - exp(-sigma_i delta_i).
+def optical_thickness(sigmas, deltas):
+    """Optical thickness of each interval of a density field, tau_i = sigma_i delta_i.
 
     Args:
         sigmas: TensorXf (R, S) or (R * S,), density >= 0 in 1 / scene unit.
         deltas: TensorXf (R, S), interval lengths in scene units.
 
     Returns:
-        TensorXf (R, S) in [0, 1]. Example: sigma (1, 2), delta 0.5 -> (0.393469, 0.632121).
+        TensorXf (R, S), unitless, >= 0. Example: sigma (1, 2), delta 0.5 -> (0.5, 1.0).
     """
-    return 1.0 - dr.exp(-_per_sample(sigmas, deltas.shape) * deltas)
+    return _per_sample(sigmas, deltas.shape) * deltas
+
+
+def thickness_from_opacity(interval_alphas):
+    """Optical thickness of intervals whose opacity a field hands directly (an SDF field's
+    NeuS alphas), tau_i = -log(1 - alpha_i), alpha clamped to [0, MAX_INTERVAL_OPACITY] so
+    tau stays finite (at most 13.8) and so does its gradient.
+
+    Args: interval_alphas TensorXf (N,) or (R, S) in [0, 1]. Returns the same shape.
+    Example: alpha 0.393469 -> 0.5; alpha 1 -> 13.80 (1 - 1e-6 rounds to 1 - 1.01e-6 in float32).
+    """
+    return -dr.log(1.0 - dr.clip(interval_alphas, 0.0, MAX_INTERVAL_OPACITY))
+
+
+def alphas_of_thickness(thickness):
+    """Opacity of each interval, alpha_i = 1 - exp(-tau_i). thickness TensorXf (R, S)."""
+    return 1.0 - dr.exp(-thickness)
+
+
+def transmittance_of_thickness(thickness):
+    """Transmittance up to the start of each interval, T_i = exp(-sum_(j < i) tau_j).
+
+    Computed from an exclusive scan of the optical thickness, never as a running product
+    of (1 - alpha), so it stays exact and differentiable for opaque rays.
+    thickness TensorXf (R, S); returns TensorXf (R, S) in (0, 1], T_0 = 1.
+    """
+    before = dr.block_prefix_sum(thickness.array, thickness.shape[1], exclusive=True)
+    return backend.TensorXf(dr.exp(-before), thickness.shape)
+
+
+def weights_of_thickness(thickness):
+    """Contribution of each interval to the pixel, w_i = T_i alpha_i, from tau (R, S)."""
+    return transmittance_of_thickness(thickness) * alphas_of_thickness(thickness)
+
+
+def alphas(sigmas, deltas):
+    """Opacity of each interval of a density field, alpha_i = 1 - exp(-sigma_i delta_i).
+
+    Args / shapes as :func:`optical_thickness`.
+    Returns TensorXf (R, S) in [0, 1]. Example: sigma (1, 2), delta 0.5 -> (0.393469, 0.632121).
+    """
+    return alphas_of_thickness(optical_thickness(sigmas, deltas))
 
 
 def transmittance(sigmas, deltas):
-    """Transmittance up to the start of each interval, T_i = exp(-sum_(j < i) sigma_j delta_j).
-
-    Computed from an exclusive scan of the optical depth, never as a running product
-    of (1 - alpha), so it stays exact and differentiable for opaque rays.
-
-    Args / shapes as :func:`alphas`. Returns TensorXf (R, S) in (0, 1], T_0 = 1.
+    """Transmittance of a density field, T_i = exp(-sum_(j < i) sigma_j delta_j)
+    (:func:`transmittance_of_thickness`). Args / shapes as :func:`optical_thickness`.
     Example: sigma (1, 2), delta 0.5 -> (1, exp(-0.5)) = (1, 0.606531).
     """
-    optical_depth = _per_sample(sigmas, deltas.shape) * deltas
-    before = dr.block_prefix_sum(optical_depth.array, deltas.shape[1], exclusive=True)
-    return backend.TensorXf(dr.exp(-before), deltas.shape)
+    return transmittance_of_thickness(optical_thickness(sigmas, deltas))
 
 
 def compositing_weights(sigmas, deltas):
-    """Contribution of each interval to the pixel, w_i = T_i alpha_i.
+    """Contribution of each interval of a density field to the pixel, w_i = T_i alpha_i.
 
-    Args / shapes as :func:`alphas`. Returns TensorXf (R, S), w_i >= 0 and
+    Args / shapes as :func:`optical_thickness`. Returns TensorXf (R, S), w_i >= 0 and
     sum_i w_i = 1 - T_(S) <= 1. Example: sigma (1, 2), delta 0.5 -> (0.393469, 0.383400).
     """
+    # tau is built twice, once for T and once for alpha, as before tau was shared: the
+    # density's gradient is then delta g_T + delta g_alpha, bitwise the sum that trained
+    # the runs of tests/data/before-layers (one shared tau gives delta (g_T + g_alpha)).
     return transmittance(sigmas, deltas) * alphas(sigmas, deltas)
 
 
@@ -231,17 +277,39 @@ class RenderedRays(NamedTuple):
 
 
 def composite_rays(sigmas, colours, edges, z_scale=None, background=1.0) -> RenderedRays:
-    """Render R rays from the field's output at the midpoints of their intervals.
+    """Render R rays from a density field's output at the midpoints of their intervals:
+    :func:`composite_thickness` of tau = sigma delta.
 
     Args:
         sigmas: TensorXf (R * S,) or (R, S), density at the interval midpoints.
+        colours, edges, z_scale, background: see :func:`composite_thickness`.
+
+    Only the weights' formula differs from :func:`composite_thickness` (:func:`compositing_weights`).
+    """
+    weights = compositing_weights(sigmas, interval_lengths(edges))
+    return rendered_from_weights(weights, colours, edges, z_scale, background)
+
+
+def composite_thickness(thickness, colours, edges, z_scale=None, background=1.0) -> RenderedRays:
+    """Render R rays from the optical thickness tau of their intervals, whatever the field
+    (tau = sigma delta for a density field, -log(1 - alpha) for an SDF field's opacities).
+
+    Args:
+        thickness: TensorXf (R * S,) or (R, S), tau_i >= 0 of each interval.
         colours: TensorXf (3, R * S) or (3, R, S).
         edges: TensorXf (R, S + 1), the intervals' edges (from ``mi_nerf.rendering.sampling``).
         z_scale: Float (R), cos of the angle between each unit ray direction and the camera's
             forward axis (z-depth = distance * z_scale), or None.
         background: see :func:`composite_colour`.
     """
-    weights = compositing_weights(sigmas, interval_lengths(edges))
+    ray_count, edge_count = edges.shape
+    weights = weights_of_thickness(_per_sample(thickness, (ray_count, edge_count - 1)))
+    return rendered_from_weights(weights, colours, edges, z_scale, background)
+
+
+def rendered_from_weights(weights, colours, edges, z_scale=None, background=1.0) -> RenderedRays:
+    """Everything :class:`RenderedRays` holds from the weights w (R, S) of the intervals
+    ``edges`` (R, S + 1); ``colours``, ``z_scale``, ``background`` as :func:`composite_thickness`."""
     distance = expected_distance(weights, interval_midpoints(edges))
     return RenderedRays(
         colour=composite_colour(weights, colours, background),
