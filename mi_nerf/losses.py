@@ -55,3 +55,19 @@ def distortion(weights, edges, scale: float):
     pairs = 2.0 * values * (midpoint * before - weighted_before)
     own = (1.0 / 3.0) * dr.square(values) * (far - near)
     return dr.sum(pairs + own) / ray_count
+
+
+def eikonal_residuals(gradient):
+    """Per sample, the eikonal residual (|grad f| - 1)^2 of an SDF (IGR, Gropp et al. 2020;
+    NeuS eq. 14): 0 where f is a distance.
+
+    Args: gradient TensorXf (3, N), grad f (numerical, mi_nerf.fields.sdf_field).
+    Returns: TensorXf (N,). Example: grad (0, 0, 2) -> 1; (0.6, 0.8, 0) -> 0.
+    """
+    return dr.square(dr.sqrt(dr.sum(dr.square(gradient), axis=0)) - 1.0)
+
+
+def curvature_residuals(laplacian):
+    """Per sample, Neuralangelo's curvature residual |laplacian f| (Li et al. 2023, eq. 10),
+    which favours smooth surfaces. laplacian TensorXf (N,); returns TensorXf (N,)."""
+    return dr.abs(laplacian)

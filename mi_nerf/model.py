@@ -9,10 +9,20 @@ removed before a field runs, and with ``sampling.termination_threshold > 0`` ray
 they are opaque: the fine field skips samples behind the point where the coarse pass's
 transmittance fell below the threshold, and a single-field model marches its samples in
 segments, evaluating each segment only on the rays still transparent enough. The fields are :class:`~mi_nerf.fields.mlp_field.MLPField` MLPs (``field.kind =
-'mlp'``) or :class:`~mi_nerf.fields.hash_field.HashGridField` (``'hash'``).
+'mlp'``), :class:`~mi_nerf.fields.hash_field.HashGridField` (``'hash'``) or the surface field
+:class:`~mi_nerf.fields.sdf_field.SDFField` (``'sdf'``).
+
+The field/renderer boundary: every pass is composited from the optical thickness tau of its
+intervals (mi_nerf.rendering.compositing). A density field (``hands = DENSITY``) hands
+sigma at the midpoints and tau = sigma delta; the SDF field (``INTERVAL_OPACITY``) hands
+NeuS's interval opacities alpha, from box-normalised midpoints, directions and lengths,
+and tau = -log(1 - alpha). A culled sample has sigma = 0 or alpha = 0, i.e. tau = 0, either
+way. The SDF field's gradients at the evaluated samples also give the eikonal and
+curvature terms (``ModelOutput.surface_terms``). An SDF model has no occupancy grid yet and
+renders with the dense path.
 
 Rendering without gradients (:meth:`NeRFModel.render`) takes a packed path for a
-single-field model (mi_nerf.rendering.march) and this dense one otherwise.
+single-field density model (mi_nerf.rendering.march) and this dense one otherwise.
 
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
 DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
@@ -29,12 +39,13 @@ import numpy as np
 
 from mi_nerf import backend, losses
 from mi_nerf.rendering import culling, march, compositing, sampling
-from mi_nerf.fields.base_field import RadianceField
-from mi_nerf.config import HashFieldConfig, LossConfig, TrainConfig
+from mi_nerf.fields.base_field import DENSITY, RadianceField, field_hands
+from mi_nerf.config import HashFieldConfig, LossConfig, SDFFieldConfig, TrainConfig
 from mi_nerf.data.splits import SceneBounds
 from mi_nerf.fields.encoding import normalize_to_box
 from mi_nerf.fields.hash_field import HashGridField
 from mi_nerf.fields.mlp_field import MLPField
+from mi_nerf.fields.sdf_field import SDFField
 from mi_nerf.rendering.occupancy import OccupancyGrid
 from mi_nerf.data.rays import RayBatch
 
@@ -50,6 +61,10 @@ class ModelOutput(NamedTuple):
     """Samples the fine field was evaluated at (after culling)."""
     final_edges: object = None
     """TensorXf (R, S + 1): the interval edges of the final pass."""
+    surface_terms: dict | None = None
+    """SDF fields: 'eikonal' and 'curvature', Float (1) each, the mean of
+    mi_nerf.losses' residuals over every sample the fields were evaluated at; None for
+    density fields."""
 
     @property
     def final(self) -> compositing.RenderedRays:
@@ -57,8 +72,27 @@ class ModelOutput(NamedTuple):
         return self.fine if self.fine is not None else self.coarse
 
 
+class FieldSamples(NamedTuple):
+    """A field's outputs at N samples, as the renderer takes them (module docstring)."""
+
+    values: object
+    """TensorXf (N,) or (1, N): sigma (1 / scene unit) of a density field, tau of an SDF field's intervals."""
+    colour: object
+    """TensorXf (3, N)."""
+    residuals: object
+    """TensorXf (2, N), the eikonal and curvature residuals of an SDF field (0 at samples not
+    evaluated); None for a density field."""
+
+    def plus(self, other: FieldSamples) -> FieldSamples:
+        """The sum of two sets of samples of disjoint columns (each 0 where the other is not)."""
+        residuals = None if self.residuals is None else self.residuals + other.residuals
+        return FieldSamples(self.values + other.values, self.colour + other.colour, residuals)
+
+
 def make_field(config: TrainConfig, seed: int) -> RadianceField:
     """The field ``config.field`` describes, initialised from ``seed``."""
+    if isinstance(config.field, SDFFieldConfig):
+        return SDFField(config.field, seed)
     if isinstance(config.field, HashFieldConfig):
         return HashGridField(config.field, seed)
     return MLPField(config.field, seed, config.deterministic)
@@ -76,7 +110,7 @@ class NeRFModel:
         self.fine = make_field(config, config.seed + 1) if config.double else None
         self.grid: OccupancyGrid | None = None
         sampling_config = config.sampling
-        if sampling_config.grid_resolution > 0:
+        if sampling_config.grid_resolution > 0 and field_hands(self.coarse) == DENSITY:
             spacing = self.diagonal / sampling_config.samples_coarse
             self.grid = OccupancyGrid(self.box_min, self.box_max, sampling_config.grid_resolution, spacing,
                                       sampling_config.grid_threshold, sampling_config.grid_decay)
@@ -110,100 +144,136 @@ class NeRFModel:
         """Coarse-field density at (3, N) points in scene units: TensorXf (N,) (grid updates)."""
         return self.coarse.density_at(normalize_to_box(points, self.box_min, self.box_max))
 
-    def _field_at(self, field: RadianceField, points, directions):
-        return field.evaluate(normalize_to_box(points, self.box_min, self.box_max), directions)
+    def _samples(self, field: RadianceField, points, directions, lengths, step: int | None) -> FieldSamples:
+        """``field`` at the (3, N) midpoints ``points`` (scene units) of intervals of
+        ``lengths`` (1, N) along unit ``directions`` (3, N), as :class:`FieldSamples`: a density
+        field's sigma; an SDF field's tau = -log(1 - alpha), in box-normalised space (the
+        directions scaled by the box and renormalised, the lengths scaled alike), and its
+        eikonal and curvature residuals."""
+        normalised = normalize_to_box(points, self.box_min, self.box_max)
+        if field_hands(field) == DENSITY:
+            sigma, colour = field.evaluate(normalised, directions)
+            return FieldSamples(sigma, colour, None)
+        count = points.shape[1]
+        scale = backend.TensorXf([2.0 / (high - low) for low, high in zip(self.box_min, self.box_max)], shape=(3, 1))
+        scaled = directions * scale
+        stretch = dr.sqrt(dr.sum(dr.square(scaled), axis=0))
+        unit = scaled / dr.reshape(backend.TensorXf, stretch, (1, count))
+        surface = field.evaluate_intervals(normalised, unit, dr.reshape(backend.TensorXf, lengths, (count,)) * stretch,
+                                           field.anneal_ratio(step))
+        residuals = dr.concat([dr.reshape(backend.TensorXf, values, (1, count)) for values in (
+            losses.eikonal_residuals(surface.gradient), losses.curvature_residuals(surface.laplacian))], axis=0)
+        thickness = compositing.thickness_from_opacity(surface.alpha)
+        return FieldSamples(thickness, surface.rgb, residuals)
 
-    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, in_segments: bool = False
-                  ) -> tuple[compositing.RenderedRays, int]:
-        """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated).
+    def _composite(self, field: RadianceField, samples: FieldSamples, edges, rays: RayBatch):
+        """The rendered rays of ``samples`` over ``edges``: one renderer, fed densities or tau."""
+        if field_hands(field) == DENSITY:
+            return compositing.composite_rays(samples.values, samples.colour, edges, rays.z_scale)
+        return compositing.composite_thickness(samples.values, samples.colour, edges, rays.z_scale)
+
+    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, in_segments: bool = False,
+                  step: int | None = None) -> tuple[compositing.RenderedRays, int, object]:
+        """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated,
+        residual sums: TensorXf (2,) of the eikonal and curvature residuals over them, or None).
 
         Without a grid, ``stop`` or ``in_segments`` every sample is evaluated. Otherwise only
         the samples of non-empty intervals in occupied grid cells (with a grid) whose midpoint
         lies before the ray's ``stop`` distance (Float (R), early termination from an earlier
         pass) are, and with ``in_segments`` only those of rays not yet opaque
-        (:meth:`_evaluate_in_segments`); the others count as empty space (density 0).
+        (:meth:`_evaluate_in_segments`); the others count as empty space (tau 0). ``step``:
+        the training step (the SDF field's cos-annealing), None when rendering.
         """
         samples = edges.shape[1] - 1
         midpoints = sampling.interval_midpoints(edges)
         points = sampling.sample_positions(rays.origins, rays.directions, midpoints)
         directions = sampling.sample_directions(rays.directions, samples)
+        lengths = dr.reshape(backend.TensorXf, dr.detach(sampling.interval_lengths(edges).array), (1, dr.width(midpoints.array)))
         if self.grid is None and stop is None and not in_segments:
-            sigma, colour = self._field_at(field, points, directions)
-            return compositing.composite_rays(sigma, colour, edges, rays.z_scale), dr.width(midpoints.array)
-        keep = dr.detach(sampling.interval_lengths(edges).array) > 0
-        if self.grid is not None:
-            keep &= self.grid.query(points)
-        if stop is not None:
-            keep &= midpoints.array <= dr.repeat(stop, samples)
-        if in_segments:
-            sigma, colour, kept = self._evaluate_in_segments(field, points, directions, keep, edges)
+            field_samples, kept = self._samples(field, points, directions, lengths, step), dr.width(midpoints.array)
         else:
-            sigma, colour, kept = self._evaluate_kept(field, points, directions, keep)
-        return compositing.composite_rays(sigma, colour, edges, rays.z_scale), kept
+            keep = lengths.array > 0
+            if self.grid is not None:
+                keep &= self.grid.query(points)
+            if stop is not None:
+                keep &= midpoints.array <= dr.repeat(stop, samples)
+            if in_segments:
+                field_samples, kept = self._evaluate_in_segments(field, points, directions, lengths, keep, step, samples)
+            else:
+                field_samples, kept = self._evaluate_kept(field, points, directions, lengths, keep, step)
+        residual_sums = None if field_samples.residuals is None else dr.sum(field_samples.residuals, axis=1)
+        return self._composite(field, field_samples, edges, rays), kept, residual_sums
 
-    def _evaluate_kept(self, field: RadianceField, points, directions, keep):
-        """(sigma (1, N), colour (3, N), kept count): ``field`` run on the columns of
+    def _evaluate_kept(self, field: RadianceField, points, directions, lengths, keep, step: int | None):
+        """(:class:`FieldSamples` of N columns, kept count): ``field`` run on the columns of
         ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.rendering.culling)."""
         index, inverse, kept = culling.compact(keep)
         if kept == 0:
             count = dr.width(keep)
-            return dr.zeros(backend.TensorXf, (1, count)), dr.zeros(backend.TensorXf, (3, count)), 0
-        sigma, colour = self._field_at(field, culling.select_columns(points, index),
-                                       culling.select_columns(directions, index))
-        sigma = culling.expand_columns(dr.reshape(backend.TensorXf, sigma, (1, dr.width(index))), inverse, keep)
-        return sigma, culling.expand_columns(colour, inverse, keep), kept
+            residuals = None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, count))
+            return FieldSamples(dr.zeros(backend.TensorXf, (1, count)), dr.zeros(backend.TensorXf, (3, count)),
+                                residuals), 0
+        found = self._samples(field, culling.select_columns(points, index), culling.select_columns(directions, index),
+                              culling.select_columns(lengths, index), step)
+        values = culling.expand_columns(dr.reshape(backend.TensorXf, found.values, (1, dr.width(index))), inverse, keep)
+        residuals = None if found.residuals is None else culling.expand_columns(found.residuals, inverse, keep)
+        return FieldSamples(values, culling.expand_columns(found.colour, inverse, keep), residuals), kept
 
-    def _evaluate_in_segments(self, field: RadianceField, points, directions, keep, edges):
+    def _evaluate_in_segments(self, field: RadianceField, points, directions, lengths, keep, step: int | None,
+                              samples: int):
         """Early termination in a single pass (instant-ngp, nerfacc): evaluate each ray's kept
         samples in order, in segments of ``sampling.segment_samples``, then twice, four times
         as many (each segment costs a fixed amount of tracing, so they grow), each segment only
-        on the rays whose transmittance before it, exp(-sum sigma delta) over the samples
-        evaluated so far, is still at least ``sampling.termination_threshold``; the live
-        rays' samples are compacted, so the field runs only on them. A skipped sample would
-        have had weight below the threshold. Returns (sigma (1, N), colour (3, N), kept count)."""
-        ray_count, samples = edges.shape[0], edges.shape[1] - 1
+        on the rays whose transmittance before it, exp(-sum tau) over the samples evaluated
+        so far, is still at least ``sampling.termination_threshold``; the live rays' samples
+        are compacted, so the field runs only on them. A skipped sample would have had weight
+        below the threshold. ``samples``: S per ray. Returns (:class:`FieldSamples` of N
+        columns, kept count)."""
+        ray_count = dr.width(keep) // samples
         limit = -math.log(self.config.sampling.termination_threshold)
-        lengths = dr.detach(sampling.interval_lengths(edges).array)
+        density = field_hands(field) == DENSITY
         # Each sample's rank among its ray's kept samples.
         rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))
         optical_depth = dr.zeros(backend.Float, ray_count)
-        sigma = dr.zeros(backend.TensorXf, (1, ray_count * samples))
-        colour = dr.zeros(backend.TensorXf, (3, ray_count * samples))
-        kept_total = 0
+        total, kept_total = None, 0
         for first, end in march.segment_bounds(samples, self.config.sampling.segment_samples):
             alive = dr.repeat(optical_depth < limit, samples)
-            part_sigma, part_colour, kept = self._evaluate_kept(
-                field, points, directions, keep & alive & (rank >= first) & (rank < end))
+            part, kept = self._evaluate_kept(field, points, directions, lengths, keep & alive & (rank >= first) & (rank < end),
+                                             step)
             if kept == 0:  # every live ray has run out of kept samples (or none is live)
                 break
-            sigma, colour, kept_total = sigma + part_sigma, colour + part_colour, kept_total + kept
-            optical_depth += dr.block_sum(dr.detach(part_sigma.array) * lengths, samples)
-        return sigma, colour, kept_total
+            total, kept_total = part if total is None else total.plus(part), kept_total + kept
+            thickness = dr.detach(part.values.array) * lengths.array if density else dr.detach(part.values.array)
+            optical_depth += dr.block_sum(thickness, samples)
+        return part if total is None else total, kept_total
 
-    def __call__(self, rays: RayBatch, rng=None) -> ModelOutput:
-        """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None."""
+    def __call__(self, rays: RayBatch, rng=None, step: int | None = None) -> ModelOutput:
+        """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None;
+        ``step``: the training step (an SDF field's cos-annealing), None when rendering."""
         sampling_config = self.config.sampling
         t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
                                                  self.near, self.far)
         edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
         terminate = sampling_config.termination_threshold > 0
-        coarse, coarse_count = self._evaluate(self.coarse, rays, edges, in_segments=terminate and self.fine is None)
+        coarse, coarse_count, coarse_sums = self._evaluate(self.coarse, rays, edges,
+                                                           in_segments=terminate and self.fine is None, step=step)
         if self.fine is None:
-            return ModelOutput(coarse, None, coarse_count, 0, edges)
+            return ModelOutput(coarse, None, coarse_count, 0, edges, surface_terms(coarse_sums, None, coarse_count))
         fine_t = sampling.importance_samples(edges, coarse.weights, sampling_config.samples_fine, rng)
         stop = None
         if terminate:
             stop = culling.stop_distance(edges, coarse.weights, sampling_config.termination_threshold)
         fine_edges = sampling.merge_sorted(edges, fine_t)
-        fine, fine_count = self._evaluate(self.fine, rays, fine_edges, stop)
-        return ModelOutput(coarse, fine, coarse_count, fine_count, fine_edges)
+        fine, fine_count, fine_sums = self._evaluate(self.fine, rays, fine_edges, stop, step=step)
+        return ModelOutput(coarse, fine, coarse_count, fine_count, fine_edges,
+                           surface_terms(coarse_sums, fine_sums, coarse_count + fine_count))
 
     def render(self, rays: RayBatch, packed: bool = True) -> ModelOutput:
         """Render a batch of rays deterministically and without gradients (evaluation, video):
-        a single-field model marches packed (:func:`mi_nerf.rendering.march.march`, no per-sample
-        weights), a coarse + fine one, or any with ``packed=False`` (for comparison), takes
-        :meth:`__call__`'s dense path."""
-        if self.fine is not None or not packed:
+        a single-field density model marches packed (:func:`mi_nerf.rendering.march.march`, no
+        per-sample weights); a coarse + fine one, an SDF one (no packed march yet), or any with
+        ``packed=False`` (for comparison) takes :meth:`__call__`'s dense path."""
+        if self.fine is not None or not packed or field_hands(self.coarse) != DENSITY:
             with dr.suspend_grad():
                 return self(rays, rng=None)
         rendered, count = march.march(self, rays)
@@ -218,7 +288,8 @@ class NeRFModel:
         - ``coarse_colour`` (coarse + fine models): the same for the coarse pass;
         - ``opacity``: MSE of the final pass's accumulated opacity against the alpha;
         - ``distortion``: mip-NeRF 360's distortion of the final pass's weights, t in units
-          of the box diagonal.
+          of the box diagonal;
+        - ``eikonal``, ``curvature`` (SDF fields): the means of ``output.surface_terms``.
         """
         weights = loss_weights(self.config.loss)
         passes = {"colour": output.final} | ({"coarse_colour": output.coarse} if output.fine is not None else {})
@@ -232,6 +303,9 @@ class NeRFModel:
             terms["opacity"] = losses.opacity_mse(output.final.opacity, batch.alpha)
         if weights["distortion"] > 0:
             terms["distortion"] = losses.distortion(output.final.weights, output.final_edges, self.diagonal)
+        for name, value in (output.surface_terms or {}).items():
+            if weights[name] > 0:
+                terms[name] = value
         return terms
 
     @property
@@ -245,4 +319,16 @@ def loss_weights(config: LossConfig, progress: float = 0.0) -> dict[str, float]:
     iterations in [0, 1] (a term without a weight here is an error, so a new term cannot be
     silently left out of the loss)."""
     return {"colour": 1.0, "coarse_colour": config.coarse_weight, "opacity": config.opacity_weight,
-            "distortion": config.distortion_weight * config.distortion_decay**progress}
+            "distortion": config.distortion_weight * config.distortion_decay**progress,
+            "eikonal": config.eikonal_weight, "curvature": config.curvature_weight}
+
+
+def surface_terms(coarse_sums, fine_sums, count: int) -> dict | None:
+    """{'eikonal', 'curvature'} -> Float (1), the residuals' sums (TensorXf (2,) per pass, or
+    None for a density field) over the ``count`` samples evaluated, averaged; None when no
+    pass has them."""
+    sums = [values for values in (coarse_sums, fine_sums) if values is not None]
+    if not sums:
+        return None
+    total = sum(sums[1:], sums[0]) * (1.0 / max(count, 1))
+    return {name: dr.gather(backend.Float, total.array, row) for row, name in enumerate(("eikonal", "curvature"))}

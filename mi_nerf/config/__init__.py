@@ -1,7 +1,7 @@
 """Training configuration: a nested, frozen dataclass, named presets, TOML files and ``--set``.
 
     TrainConfig
-      field         MLPFieldConfig | HashFieldConfig   (chosen by ``kind``: 'mlp' or 'hash')
+      field         MLPFieldConfig | HashFieldConfig | SDFFieldConfig   (``kind``: 'mlp', 'hash' or 'sdf')
       sampling      SamplingConfig       rays per step, samples per ray, occupancy grid, ...
       optimisation  OptimisationConfig   iterations, Adam's learning rate and its schedule, memory
       loss          LossConfig           the weights of the named loss terms, random backgrounds
@@ -134,8 +134,39 @@ class HashFieldConfig:
         return math.exp(math.log(self.finest_resolution / self.base_resolution) / (self.levels - 1))
 
 
-FIELD_KINDS: dict[str, type] = {"mlp": MLPFieldConfig, "hash": HashFieldConfig}
-FieldConfig = MLPFieldConfig | HashFieldConfig
+@dataclass(frozen=True)
+class SDFFieldConfig(HashFieldConfig):
+    """A surface field (mi_nerf.fields.sdf_field, NeuS on a hash grid): the hash grid and
+    the small MLP of 'hash' give a signed distance f (box-normalised units) and geometry
+    features; the colour MLP sees (features, normal, view direction). The renderer gets
+    NeuS's interval opacities instead of densities. The occupancy grid
+    (sampling.grid_resolution) is not built for this field in this first part, and
+    rendering takes the dense path (no packed march)."""
+
+    kind: ClassVar[str] = "sdf"
+    sphere_radius: float = 0.5
+    """Radius of the sphere whose SDF the field starts as (geometric initialisation), in
+    box-normalised units (the box is [-1, 1]^3)."""
+    initial_sharpness: float = 0.3
+    """Initial value v_0 of the learnt sharpness variable v, s = exp(10 v) (NeuS: 0.3,
+    s = 20 per box-normalised unit)."""
+    cos_anneal_steps: int = 500
+    """Steps over which NeuS's cos-annealing ratio grows linearly from 0 to 1 (0: 1 from
+    the start); the ratio is 1 when rendering."""
+    gradient_step: float = 1.0
+    """Step of the central finite differences of f (normals, eikonal and curvature terms),
+    in cells of the hash grid's finest level (Neuralangelo: one cell)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check(0 < self.sphere_radius < 1, "field.sphere_radius", "be in (0, 1)", self.sphere_radius)
+        _check(math.isfinite(self.initial_sharpness), "field.initial_sharpness", "be finite", self.initial_sharpness)
+        _non_negative("field", self, "cos_anneal_steps")
+        _positive("field", self, "gradient_step")
+
+
+FIELD_KINDS: dict[str, type] = {"mlp": MLPFieldConfig, "hash": HashFieldConfig, "sdf": SDFFieldConfig}
+FieldConfig = MLPFieldConfig | HashFieldConfig | SDFFieldConfig
 
 
 @dataclass(frozen=True)
@@ -153,7 +184,7 @@ class SamplingConfig:
     2 = the reference's data augmentation."""
     grid_resolution: int = 0
     """Cells per side of the occupancy grid over the scene box (0 = no grid, every sample
-    is evaluated)."""
+    is evaluated). Ignored by the 'sdf' field for now (no grid is built)."""
     grid_update_every: int = 16
     """Steps between occupancy-grid refreshes."""
     grid_warmup: int = 256
@@ -248,9 +279,18 @@ class LossConfig:
     """Factor the distortion weight is multiplied by over the whole run, decaying
     exponentially: weight x distortion_decay^(step / iterations) (1 = constant). A strong
     weight early pulls the field into a surface; a weak one late lets the colour fit."""
+    eikonal_weight: float = 0.1
+    """Weight of the eikonal term of an 'sdf' field, mean (|grad f| - 1)^2 over the step's
+    evaluated samples, grad f by central differences (mi_nerf.losses.eikonal_residuals;
+    other fields have no such term)."""
+    curvature_weight: float = 0.0
+    """Weight of Neuralangelo's curvature term of an 'sdf' field, mean |laplacian f| over
+    the step's evaluated samples, from the same finite differences
+    (mi_nerf.losses.curvature_residuals)."""
 
     def __post_init__(self):
-        _non_negative("loss", self, "coarse_weight", "opacity_weight", "distortion_weight")
+        _non_negative("loss", self, "coarse_weight", "opacity_weight", "distortion_weight", "eikonal_weight",
+                      "curvature_weight")
         _check(0 < self.distortion_decay <= 1, "loss.distortion_decay", "be in (0, 1]", self.distortion_decay)
 
 
@@ -279,7 +319,8 @@ class TrainConfig:
     """Everything that decides a training run (saved as ``config.json`` in the run folder)."""
 
     field: FieldConfig = dataclasses.field(default_factory=MLPFieldConfig)
-    """The radiance field: ``kind = 'mlp'`` (MLPFieldConfig) or ``'hash'`` (HashFieldConfig)."""
+    """The radiance field: ``kind = 'mlp'`` (MLPFieldConfig), ``'hash'`` (HashFieldConfig) or
+    ``'sdf'`` (SDFFieldConfig)."""
     sampling: SamplingConfig = dataclasses.field(default_factory=SamplingConfig)
     optimisation: OptimisationConfig = dataclasses.field(default_factory=OptimisationConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)

@@ -33,6 +33,17 @@ PRESETS: dict[str, Preset] = {
                               decay_steps=3000),
          "loss": dict(distortion_weight=0.01),
          "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)}),
+    "surface": Preset(
+        "a surface: the 'sdf' field (NeuS on an 8-level hash grid, sphere initialisation, eikonal term), 64 "
+        "samples per ray with early termination, 512 rays, random backgrounds; dense rendering, no occupancy grid",
+        {"field": dict(kind="sdf", levels=8, table_size_log2=15, finest_resolution=128, hidden_width=64,
+                       colour_width=64, direction_frequencies=4, cos_anneal_steps=300),
+         "sampling": dict(rays_per_step=512, samples_coarse=64, samples_fine=0, grid_resolution=0,
+                          termination_threshold=1e-3),
+         "optimisation": dict(iterations=2000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
+                              decay_steps=2000),
+         "loss": dict(eikonal_weight=0.1),
+         "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)}),
     "cpu": Preset(
         "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
         "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",

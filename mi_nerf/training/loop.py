@@ -73,7 +73,7 @@ def sized_config(config: TrainConfig, training: TrainingData) -> TrainConfig:
     split = training.split
     sized = sizing.scene_sized_settings(training.bounds.box, split.camera_to_world, split.intrinsics, config.double)
     field_changes = ({"finest_resolution": sized["hash_finest_resolution"], "table_size_log2": sized["hash_table_log2"]}
-                     if config.field.kind == "hash" else {"position_frequencies": sized["position_frequencies"]})
+                     if config.field.kind in ("hash", "sdf") else {"position_frequencies": sized["position_frequencies"]})
     return configuration.replace(config, field=field_changes,
                                  sampling={"samples_coarse": sized["samples_coarse"],
                                            "samples_fine": sized["samples_fine"]})
@@ -177,7 +177,7 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
             run.optimizer.set_learning_rate(run.learning_rate(run.step))
             run.last = train_step(run.model, run.optimizer, batch, run.config,
                                   randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
-                                  min(1.0, run.step / run.total_steps))
+                                  min(1.0, run.step / run.total_steps), run.step)
             run.step += 1
             update_grid(run)
             dr.sync_thread()  # LLVM kernels run asynchronously: the time must include them

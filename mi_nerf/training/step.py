@@ -42,7 +42,7 @@ class StepStats:
 
 
 def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config: TrainConfig, rng,
-               micro_batch_rays: int | None = None, progress: float = 0.0) -> StepStats:
+               micro_batch_rays: int | None = None, progress: float = 0.0, step: int | None = None) -> StepStats:
     """One optimisation step on ``batch``; returns its :class:`StepStats`.
 
     loss = sum over terms of weight * term, each term a mean over the batch's rays, with the
@@ -50,7 +50,8 @@ def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config
     ``micro_batch_rays`` smaller than the batch, the batch is rendered and back-propagated in
     consecutive slices of that many rays, each slice's loss scaled by its share of the rays,
     so the summed gradient is the whole batch's. ``rng``: the step's ``drjit.rng`` generator.
-    The learning rate is the optimizer's (set by the caller).
+    The learning rate is the optimizer's (set by the caller). ``step``: the 0-based step
+    (an SDF field's cos-annealing; None: annealing done).
     """
     rays = len(batch)
     size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
@@ -63,7 +64,7 @@ def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config
     for start, count in parts:
         part = batch if len(parts) == 1 else batch.select(start, count)
         part_rng = rng if shared is None else shared.view(start, count)
-        output = model(part, rng=part_rng)
+        output = model(part, rng=part_rng, step=step)
         terms = model.get_loss_dict(output, part)
         share = count / rays
         loss = sum(weights[name] * value for name, value in terms.items()) * share

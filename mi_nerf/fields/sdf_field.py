@@ -1,0 +1,272 @@
+"""A surface field: a signed distance f whose zero level set is the geometry (NeuS on a hash grid).
+
+    g   = hashgrid(u)                          u = (x_n + 1) / 2, L levels x F features
+    h   = softplus_100(W_0 concat(x_n, g) + b_0)   hidden_width (softplus(100 z) / 100)
+    (f, z) = W_1 h + b_1                       signed distance (box-normalised units), geometry features
+    n   = grad f / |grad f|                    central differences of f (below)
+    rgb = sigmoid(W_4 relu(W_3 relu(W_2 concat(z, n, gamma(d)) + b_2) + b_3) + b_4)
+
+Everything lives in box-normalised space (the box is [-1, 1]^3): the points, the ray
+directions d and the interval lengths delta the model hands :meth:`SDFField.evaluate_intervals`
+are box-normalised, so f is a distance there and |grad f| = 1 is the eikonal condition.
+
+Geometric initialisation, as instant-nsr-pl's ``VanillaMLP`` with ``sphere_init`` (after
+SAL / IGR) but with a quadrature for its random rows: W_0's columns of x_n are H unit
+directions u_j spread evenly over the sphere (a Fibonacci lattice, rotated at random by
+the seed) where instant-nsr-pl draws N(0, 2 / H), its grid columns and b_0 are 0; W_1's row
+of f is 4 / H, its bias -r. For u uniform on the sphere E[relu(u . x)] = |x| / 4, so
+
+    f(x) = (4 / H) sum_j relu(u_j . x) - r  ~  |x_n| - r
+
+(within 1.6% of |x| for H = 64, plus log(2) 4 / 100 = 0.028 from the softplus at x = 0): a
+sphere of radius ``sphere_radius`` inside the box, |grad f| ~ 1.
+
+Interval opacity (NeuS, Wang et al. 2021, eq. 13, as instant-nsr-pl ``models/neus.py``
+``get_alpha`` computes it from the midpoint): with Phi_s(x) = sigmoid(s x), s = exp(10 v)
+the learnt sharpness (``VarianceNetwork``: v starts at ``initial_sharpness`` = 0.3),
+
+    c      = d . n                                          (cos of ray and normal)
+    c'     = -(relu(0.5 - 0.5 c)(1 - r) + relu(-c) r)       (cos-annealing, r from 0 to 1)
+    f_prev = f - c' delta / 2,  f_next = f + c' delta / 2  (f at the interval's edges)
+    alpha  = clip((Phi_s(f_prev) - Phi_s(f_next) + 1e-5) / (Phi_s(f_prev) + 1e-5), 0, 1)
+
+i.e. alpha_i = max((Phi_s(f(t_i)) - Phi_s(f(t_(i+1)))) / Phi_s(f(t_i)), 0), with r the
+cos-annealing ratio min(1, step / cos_anneal_steps) (1 when rendering).
+
+Gradients of f are numerical (Neuralangelo, Li et al. 2023, eq. 7-8; instant-nsr-pl's
+``grad_type = 'finite_difference'``): with h = ``gradient_step`` cells of the finest hash
+level (2 / finest_resolution box-normalised units a cell),
+
+    grad_k f(x)  = (f(x + h e_k) - f(x - h e_k)) / (2 h)
+    laplacian f  = sum_k (f(x + h e_k) + f(x - h e_k) - 2 f(x)) / h^2
+
+so the training needs first-order autodiff only; both also give the eikonal and curvature
+terms (mi_nerf.losses). Sizes: :class:`mi_nerf.config.SDFFieldConfig`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import drjit as dr
+import numpy as np
+
+from mi_nerf import backend
+from mi_nerf.config import SDFFieldConfig
+from mi_nerf.fields.base_field import INTERVAL_OPACITY, ParameterSet
+from mi_nerf.fields.encoding import encoded_width, positional_encoding
+from mi_nerf.fields.hash_field import grid_features, hash_encoding
+from mi_nerf.fields.layers import affine, relu, sigmoid, softplus, uniform_weights
+
+# Sharpness of the geometry MLP's softplus (instant-nsr-pl: softplus with beta = 100).
+SOFTPLUS_SHARPNESS = 100.0
+# s = exp(SHARPNESS_SCALE v) (NeuS's and instant-nsr-pl's VarianceNetwork).
+SHARPNESS_SCALE = 10.0
+# Added to numerator and denominator of the NeuS alpha (instant-nsr-pl), and to |grad f|.
+ALPHA_EPSILON = 1e-5
+NORMAL_EPSILON = 1e-8
+# The columns of offset_points: the centre, then +e_0, -e_0, +e_1, -e_1, +e_2, -e_2.
+OFFSETS = 7
+
+
+class SurfaceSamples(NamedTuple):
+    """What :meth:`SDFField.evaluate_intervals` hands the renderer for N intervals."""
+
+    alpha: backend.TensorXf
+    """TensorXf (N,): NeuS's interval opacity in [0, 1]."""
+    rgb: backend.TensorXf
+    """TensorXf (3, N): linear colour in (0, 1)."""
+    gradient: backend.TensorXf
+    """TensorXf (3, N): grad f at the midpoints, central differences, box-normalised."""
+    laplacian: backend.TensorXf
+    """TensorXf (N,): the Laplacian of f there, from the same differences."""
+
+
+def offset_points(points, step: float):
+    """TensorXf (3, 7 N): the (3, N) ``points``, then the points moved by +step and -step
+    along each axis in turn (x + h e_0, x - h e_0, x + h e_1, ...), N columns each."""
+    parts = [points]
+    for axis in range(3):
+        shift = [0.0, 0.0, 0.0]
+        shift[axis] = step
+        offset = backend.TensorXf(shift, shape=(3, 1))
+        parts += [points + offset, points - offset]
+    return dr.concat(parts, axis=1)
+
+
+def central_differences(values, step: float):
+    """(f (N,), grad f TensorXf (3, N), laplacian (N,)) from f at :func:`offset_points`'
+    7 N columns, ``values`` TensorXf (7 N,) (module docstring's formulas; units of f per unit
+    of the points)."""
+    count = dr.width(values) // OFFSETS
+    centre = values[:count]
+    plus = [values[(1 + 2 * axis) * count:(2 + 2 * axis) * count] for axis in range(3)]
+    minus = [values[(2 + 2 * axis) * count:(3 + 2 * axis) * count] for axis in range(3)]
+    gradient = dr.concat([dr.reshape(backend.TensorXf, (p - m) * (0.5 / step), (1, count))
+                          for p, m in zip(plus, minus)], axis=0)
+    laplacian = sum(p + m for p, m in zip(plus, minus)) - 6.0 * centre
+    return centre, gradient, laplacian * (1.0 / step**2)
+
+
+def numerical_gradient(function, points, step: float):
+    """:func:`central_differences` of ``function`` ((3, M) points -> TensorXf (M,)) at (3, N)
+    ``points`` with step ``step``: (f (N,), grad f (3, N), laplacian (N,))."""
+    return central_differences(function(offset_points(points, step)), step)
+
+
+def cos_annealed(cosine, ratio: float):
+    """NeuS's annealed cos c' = -(relu(0.5 - 0.5 c)(1 - r) + relu(-c) r) <= 0 of the cos c
+    between ray and normal (TensorXf (N,)), r = ``ratio`` in [0, 1]. At r = 1 it is
+    min(c, 0): an interval the ray leaves the surface through is transparent; before, every
+    interval gets some opacity, which helps the start of training."""
+    return -(relu(0.5 - 0.5 * cosine) * (1.0 - ratio) + relu(-cosine) * ratio)
+
+
+def logistic_alphas(sdf, cosine, lengths, sharpness, ratio: float = 1.0):
+    """NeuS's unbiased interval opacity (module docstring).
+
+    Args:
+        sdf: TensorXf (N,), f at the intervals' midpoints (box-normalised units).
+        cosine: TensorXf (N,), d . n at the midpoints.
+        lengths: TensorXf (N,), delta of each interval (box-normalised units).
+        sharpness: s > 0 (1 / box-normalised unit): a float or a TensorXf (1,).
+        ratio: the cos-annealing ratio r in [0, 1].
+
+    Returns:
+        TensorXf (N,) in [0, 1]. Example: f = 0 at the midpoint of an interval of length 0.1
+        crossed head-on (c = -1), s = 20: Phi(1) = 0.731059, Phi(-1) = 0.268941,
+        alpha = (0.462117 + 1e-5) / (0.731059 + 1e-5) = 0.632126.
+    """
+    half_step = cos_annealed(cosine, ratio) * lengths * 0.5
+    previous = sigmoid((sdf - half_step) * sharpness)
+    following = sigmoid((sdf + half_step) * sharpness)
+    return dr.clip((previous - following + ALPHA_EPSILON) / (previous + ALPHA_EPSILON), 0.0, 1.0)
+
+
+def logistic_density(sdf, sharpness):
+    """NeuS's S-density phi_s(f) = s e^(-s f) / (1 + e^(-s f))^2 = s Phi_s(f) (1 - Phi_s(f))
+    (1 / box-normalised unit), peaking at s / 4 on the surface: the field's stand-in for a
+    density (meshes at a density threshold, mi_nerf.geometry). sdf TensorXf (N,)."""
+    inside = sigmoid(sdf * sharpness)
+    return sharpness * inside * (1.0 - inside)
+
+
+def sphere_directions(count: int, generator: np.random.Generator) -> np.ndarray:
+    """(count, 3) float32 unit vectors evenly over the sphere: the Fibonacci lattice
+    z_k = 1 - (2 k + 1) / count, longitude pi (1 + sqrt 5) (k + 1/2), turned by a random
+    rotation from ``generator``."""
+    k = np.arange(count) + 0.5
+    height = 1.0 - 2.0 * k / count
+    longitude = math.pi * (1.0 + math.sqrt(5.0)) * k
+    ring = np.sqrt(1.0 - height**2)
+    lattice = np.stack([ring * np.cos(longitude), ring * np.sin(longitude), height], axis=1)
+    rotation, _ = np.linalg.qr(generator.normal(size=(3, 3)))
+    return (lattice @ rotation.T).astype(np.float32)
+
+
+class SDFField(ParameterSet):
+    """Signed-distance surface field; see the module docstring. It hands interval opacities
+    (``hands = INTERVAL_OPACITY``): the model calls :meth:`evaluate_intervals`."""
+
+    hands = INTERVAL_OPACITY
+
+    def __init__(self, config: SDFFieldConfig = SDFFieldConfig(), seed: int = 0):
+        self.config = config
+        self.encoding = hash_encoding(config, seed)
+        self._table_size = self.encoding.n_params
+        self._parameters: dict = {}
+        self.from_numpy(self._initial_parameters(seed))
+
+    def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Name -> shape: the hash table (flat), the MLP weights (out, in) and biases, and
+        the sharpness variable v (1,)."""
+        config = self.config
+        directions = encoded_width(config.direction_frequencies) if config.view_dependent else 0
+        layers = {
+            "geometry.0": (config.hidden_width, 3 + config.grid_features),
+            "geometry.1": (1 + config.geometry_features, config.hidden_width),
+            "colour.0": (config.colour_width, config.geometry_features + 3 + directions),
+            "colour.1": (config.colour_width, config.colour_width),
+            "colour.2": (3, config.colour_width),
+        }
+        shapes = {"hash.table": (self._table_size,), "sharpness": (1,)}
+        for name, shape in layers.items():
+            shapes[f"{name}.weight"] = shape
+            shapes[f"{name}.bias"] = (shape[0],)
+        return shapes
+
+    def _initial_parameters(self, seed: int) -> dict[str, np.ndarray]:
+        """The geometric initialisation of the module docstring; the colour MLP as the hash field's."""
+        generator = np.random.default_rng(seed)
+        config = self.config
+        shapes = self.parameter_shapes()
+        parameters = {name: np.zeros(shape, np.float32) for name, shape in shapes.items()}
+        parameters["hash.table"] = np.asarray(self.encoding.data.numpy(), dtype=np.float32)
+        parameters["sharpness"][:] = config.initial_sharpness
+        hidden = config.hidden_width
+        parameters["geometry.0.weight"][:, :3] = sphere_directions(hidden, generator)
+        last = parameters["geometry.1.weight"]
+        last[0] = 4.0 / hidden
+        last[1:] = uniform_weights(last[1:].shape, 1.0, generator)
+        parameters["geometry.1.bias"][0] = -config.sphere_radius
+        for name in ("colour.0", "colour.1", "colour.2"):
+            gain = 1.0 if name == "colour.2" else 2.0
+            parameters[f"{name}.weight"] = uniform_weights(shapes[f"{name}.weight"], gain, generator)
+        return parameters
+
+    @property
+    def sharpness(self):
+        """s = exp(10 v), TensorXf (1,) (1 / box-normalised unit), differentiable in v."""
+        return dr.exp(SHARPNESS_SCALE * self._parameters["sharpness"])
+
+    @property
+    def gradient_step(self) -> float:
+        """h of the finite differences: ``gradient_step`` cells of the finest level, box-normalised."""
+        return self.config.gradient_step * 2.0 / self.config.finest_resolution
+
+    def geometry(self, points):
+        """TensorXf (1 + geometry_features, N): (f, z) at (3, N) box-normalised points."""
+        grid = grid_features(self.encoding, self._parameters["hash.table"], points)
+        pre_activation = affine(self._parameters, "geometry.0", points, grid)
+        hidden = softplus(SOFTPLUS_SHARPNESS * pre_activation) * (1.0 / SOFTPLUS_SHARPNESS)
+        return affine(self._parameters, "geometry.1", hidden)
+
+    def sdf_at(self, points):
+        """f TensorXf (N,) at (3, N) box-normalised points (box-normalised units)."""
+        return self.geometry(points)[0]
+
+    def density_at(self, points):
+        """:func:`logistic_density` of f at (3, N) box-normalised points (no colour)."""
+        return logistic_density(self.sdf_at(points), self.sharpness)
+
+    def colour_from(self, features, normals, directions):
+        """rgb (3, N) from (geometry_features, N) features, (3, N) unit normals and (3, N)
+        unit view directions."""
+        encoded = positional_encoding(directions, self.config.direction_frequencies) if self.config.view_dependent else None
+        hidden = relu(affine(self._parameters, "colour.0", dr.concat([features, normals], axis=0), encoded))
+        hidden = relu(affine(self._parameters, "colour.1", hidden))
+        return sigmoid(affine(self._parameters, "colour.2", hidden))
+
+    def evaluate_intervals(self, points, directions, lengths, anneal_ratio: float = 1.0) -> SurfaceSamples:
+        """The renderer's inputs for N intervals: their midpoints ``points`` (3, N), the rays'
+        unit ``directions`` (3, N) and the intervals' ``lengths`` (N,), all box-normalised;
+        ``anneal_ratio`` the cos-annealing ratio r. The geometry MLP runs on 7 N points (the
+        centres and their six neighbours, :func:`offset_points`)."""
+        count = points.shape[1]
+        step = self.gradient_step
+        output = self.geometry(offset_points(points, step))
+        sdf, gradient, laplacian = central_differences(output[0], step)
+        norm = dr.sqrt(dr.sum(dr.square(gradient), axis=0)) + NORMAL_EPSILON
+        normals = gradient / dr.reshape(backend.TensorXf, norm, (1, count))
+        cosine = dr.sum(normals * directions, axis=0)
+        alpha = logistic_alphas(sdf, cosine, lengths, self.sharpness, anneal_ratio)
+        rgb = self.colour_from(output[1:, :count], normals, directions)
+        return SurfaceSamples(alpha, rgb, gradient, laplacian)
+
+    def anneal_ratio(self, step: int | None) -> float:
+        """The cos-annealing ratio at training ``step``: min(1, step / cos_anneal_steps); 1
+        when ``step`` is None (rendering) or cos_anneal_steps is 0."""
+        if step is None or self.config.cos_anneal_steps == 0:
+            return 1.0
+        return min(1.0, step / self.config.cos_anneal_steps)

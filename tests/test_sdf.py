@@ -1,0 +1,187 @@
+"""The surface field: NeuS's logistic alphas on an analytic sphere SDF, the finite
+differences, the eikonal term, the geometric initialisation, the config checks and a tiny
+training run."""
+
+import dataclasses
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from analytic_fields import rays_at_sphere, sphere_model
+from mi_nerf import config, losses
+from mi_nerf.backend import TensorXf
+from mi_nerf.config import SDFFieldConfig
+from mi_nerf.errors import UserError
+from mi_nerf.fields import sdf_field
+from mi_nerf.fields.base_field import INTERVAL_OPACITY
+from mi_nerf.rendering import compositing
+
+RADIUS = 0.5
+SMALL = SDFFieldConfig(levels=4, table_size_log2=10, base_resolution=4, finest_resolution=32, hidden_width=64,
+                       geometry_features=7, colour_width=16, direction_frequencies=2)
+
+
+def sphere_sdf(points):
+    """f = |x| - 0.5, TensorXf (N,) at (3, N) points."""
+    return dr.sqrt(dr.sum(dr.square(points), axis=0)) - RADIUS
+
+
+def random_points(count, low=0.2, seed=0):
+    """(3, count) float32 points of the box [-1, 1]^3 at least ``low`` from the origin."""
+    generator = np.random.default_rng(seed)
+    points = generator.uniform(-1, 1, (3, 4 * count))
+    points = points[:, np.linalg.norm(points, axis=0) > low][:, :count]
+    return points.astype(np.float32)
+
+
+class AnalyticSphereSDF:
+    """An SDF 'field' of the sphere of radius 0.5 that hands NeuS alphas of sharpness s."""
+
+    hands = INTERVAL_OPACITY
+
+    def __init__(self, sharpness=400.0):
+        self.sharpness = sharpness
+
+    def anneal_ratio(self, step):
+        return 1.0
+
+    def evaluate_intervals(self, points, directions, lengths, anneal_ratio):
+        sdf, gradient, laplacian = sdf_field.numerical_gradient(sphere_sdf, points, 1e-3)
+        normals = gradient / dr.reshape(TensorXf, dr.sqrt(dr.sum(dr.square(gradient), axis=0)), (1, points.shape[1]))
+        cosine = dr.sum(normals * directions, axis=0)
+        alpha = sdf_field.logistic_alphas(sdf, cosine, lengths, self.sharpness, anneal_ratio)
+        return sdf_field.SurfaceSamples(alpha, 0.5 + 0.4 * normals, gradient, laplacian)
+
+
+def test_logistic_alphas_give_the_spheres_transmittance_along_a_ray():
+    # A ray from z = -3 through the centre: f(t) = 2.5 - t for t < 3, cos = -1, 400 intervals
+    # of 0.005 over [1.5, 3.5], s = 400 (the logistic's width 1 / s = 0.0025).
+    edges = np.linspace(1.5, 3.5, 401, dtype=np.float32)
+    midpoints = 0.5 * (edges[1:] + edges[:-1])
+    sdf = TensorXf(np.abs(midpoints - 3.0) - RADIUS)
+    cosine = TensorXf(np.where(midpoints < 3.0, -1.0, 1.0).astype(np.float32))
+    alpha = sdf_field.logistic_alphas(sdf, cosine, TensorXf(np.diff(edges)), 400.0)
+    thickness = compositing.thickness_from_opacity(alpha)
+    rendered = compositing.composite_thickness(thickness, TensorXf(np.ones((3, 400), np.float32)),
+                                               TensorXf(edges[None, :]))
+    transmittance = compositing.transmittance_of_thickness(dr.reshape(TensorXf, thickness, (1, 400))).numpy()[0]
+    weights = rendered.weights.numpy()[0]
+    assert transmittance[midpoints < 2.48].min() > 0.99
+    assert transmittance[midpoints > 2.52].max() < 0.01
+    assert abs(midpoints[np.argmax(weights)] - 2.5) <= 0.005
+    assert rendered.opacity.numpy()[0] == pytest.approx(1.0, abs=1e-3)
+    assert rendered.distance.numpy()[0] == pytest.approx(2.5, abs=0.005)  # NeuS is unbiased
+
+
+def test_the_model_renders_an_analytic_sdf_as_the_sphere():
+    rays = rays_at_sphere(200, spread=0.6)
+    model = sphere_model("sampling.samples_coarse=256", field=AnalyticSphereSDF())
+    rendered = model(rays).coarse
+    directions = np.stack([component.numpy() for component in rays.directions])
+    # The camera at (0, 0, -3): |o + t d| = 0.5 at t = 3 d_z - sqrt(9 d_z^2 - 8.75).
+    discriminant = 9.0 * directions[2] ** 2 - 8.75
+    hits = discriminant > 0.05
+    expected = 3.0 * directions[2] - np.sqrt(np.maximum(discriminant, 0.0))
+    opacity, distance = rendered.opacity.numpy(), rendered.distance.numpy()
+    assert hits.sum() > 50 and (~hits).sum() > 20
+    np.testing.assert_allclose(opacity[hits], 1.0, atol=1e-3)
+    np.testing.assert_allclose(distance[hits], expected[hits], atol=0.01)
+    # A missing ray keeps NeuS's floor alpha = 1e-5 / (1 + 1e-5) per interval, 256 of them.
+    assert opacity[discriminant < -0.05].max() < 256 * 1.01e-5
+    assert model.render(rays).coarse.opacity.numpy() == pytest.approx(opacity)  # the dense path
+
+
+def test_compositing_from_thickness_is_the_density_compositing():
+    sigma, delta = TensorXf(np.array([[1.0, 2.0]], np.float32)), TensorXf(np.array([[0.5, 0.5]], np.float32))
+    thickness = compositing.optical_thickness(sigma, delta)
+    np.testing.assert_allclose(compositing.weights_of_thickness(thickness).numpy(), [[0.393469, 0.383400]], atol=1e-6)
+    from_alphas = compositing.thickness_from_opacity(compositing.alphas(sigma, delta))
+    np.testing.assert_allclose(from_alphas.numpy(), thickness.numpy(), atol=1e-6)
+    opaque = compositing.thickness_from_opacity(TensorXf(np.array([1.0, 1.5, -0.5], np.float32))).numpy()
+    largest = -np.log(np.float32(1.0) - np.float32(compositing.MAX_INTERVAL_OPACITY))  # 13.80 in float32
+    np.testing.assert_allclose(opaque, [largest, largest, 0.0], rtol=1e-5)
+
+
+def test_central_differences_match_the_analytic_gradient_and_laplacian():
+    points = random_points(500, low=0.0, seed=1)
+
+    def function(p):  # f = sin(x) y^2 + z^3 / 3 + x^2 - z^2
+        return dr.sin(p[0]) * dr.square(p[1]) + p[2] * p[2] * p[2] / 3.0 + dr.square(p[0]) - dr.square(p[2])
+
+    x, y, z = points.astype(np.float64)
+    gradient = np.stack([np.cos(x) * y**2 + 2 * x, 2 * np.sin(x) * y, z**2 - 2 * z])
+    laplacian = -np.sin(x) * y**2 + 2 * np.sin(x) + 2 * z + 2 - 2
+    values, numerical, numerical_laplacian = sdf_field.numerical_gradient(function, TensorXf(points), 0.01)
+    np.testing.assert_allclose(values.numpy(), np.sin(x) * y**2 + z**3 / 3 + x**2 - z**2, atol=1e-6)
+    np.testing.assert_allclose(numerical.numpy(), gradient, atol=2e-4)
+    _, _, coarse_laplacian = sdf_field.numerical_gradient(function, TensorXf(points), 0.05)
+    np.testing.assert_allclose(coarse_laplacian.numpy(), laplacian, atol=2e-3)
+    assert np.abs(numerical_laplacian.numpy() - laplacian).max() < 0.05  # float32 rounding / h^2
+
+
+def test_the_eikonal_term_is_zero_on_an_exact_sdf_and_positive_on_a_scaled_one():
+    points = TensorXf(random_points(500))
+    _, gradient, _ = sdf_field.numerical_gradient(sphere_sdf, points, 0.01)
+    assert dr.mean(losses.eikonal_residuals(gradient)).numpy() < 1e-6
+    _, doubled, _ = sdf_field.numerical_gradient(lambda p: 2.0 * sphere_sdf(p), points, 0.01)
+    assert dr.mean(losses.eikonal_residuals(doubled)).numpy() == pytest.approx(1.0, abs=1e-3)
+    np.testing.assert_allclose(losses.eikonal_residuals(TensorXf(np.array([[0, 0.6], [0, 0.8], [2, 0]], np.float32))).numpy(),
+                               [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(losses.curvature_residuals(TensorXf(np.array([-2.0, 0.5], np.float32))).numpy(), [2.0, 0.5])
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_geometric_initialisation_is_the_sphere(seed):
+    field = sdf_field.SDFField(SMALL, seed)
+    points = random_points(2000, low=0.0, seed=seed)
+    sdf = field.sdf_at(TensorXf(points)).numpy()
+    expected = np.linalg.norm(points, axis=0) - SMALL.sphere_radius
+    assert np.abs(sdf - expected).max() < 0.05
+    away = np.linalg.norm(points, axis=0) > 0.6
+    samples = field.evaluate_intervals(TensorXf(points[:, away]), TensorXf(points[:, away] / np.linalg.norm(points[:, away], axis=0)),
+                                       TensorXf(np.full(away.sum(), 0.02, np.float32)))
+    assert dr.mean(losses.eikonal_residuals(samples.gradient)).numpy() < 1e-3
+    assert samples.alpha.numpy().max() < 1e-3  # outside, going outwards: transparent
+    assert field.sharpness.numpy() == pytest.approx(np.exp(3.0), rel=1e-6)
+
+
+def test_the_sdf_fields_parameters_round_trip():
+    field = sdf_field.SDFField(SMALL, 0)
+    arrays = field.to_numpy()
+    arrays["sharpness"] = np.array([0.5], np.float32)
+    other = sdf_field.SDFField(SMALL, 1)
+    other.from_numpy(arrays)
+    assert other.sharpness.numpy() == pytest.approx(np.exp(5.0), rel=1e-6)
+    points = TensorXf(random_points(64))
+    np.testing.assert_array_equal(other.sdf_at(points).numpy(), field.sdf_at(points).numpy())
+
+
+@pytest.mark.parametrize("setting, key", [
+    ("loss.eikonal_weight=-1", "loss.eikonal_weight"),
+    ("loss.curvature_weight=-0.5", "loss.curvature_weight"),
+    ("field.sphere_radius=1.5", "field.sphere_radius"),
+    ("field.gradient_step=0", "field.gradient_step"),
+    ("field.cos_anneal_steps=-1", "field.cos_anneal_steps"),
+    ("field.initial_sharpness=nan", "field.initial_sharpness"),
+])
+def test_bad_surface_values_are_one_line_config_errors(setting, key):
+    with pytest.raises(UserError, match=key) as error:
+        config.resolve("surface", None, [setting])
+    assert "\n" not in str(error.value)
+
+
+def test_surface_keys_do_not_apply_to_other_fields():
+    with pytest.raises(UserError, match="does not apply to the 'hash' field"):
+        config.resolve("fast", None, ["field.sphere_radius=0.4"])
+    resolved = config.resolve("fast", None, ["field.kind=sdf", "field.sphere_radius=0.4"])
+    assert resolved.field.kind == "sdf" and resolved.field.sphere_radius == 0.4
+
+
+def test_the_cos_annealing_ratio_grows_over_its_steps():
+    field = sdf_field.SDFField(dataclasses.replace(SMALL, cos_anneal_steps=100), 0)
+    assert [field.anneal_ratio(step) for step in (0, 50, 100, 400, None)] == [0.0, 0.5, 1.0, 1.0, 1.0]
+    assert sdf_field.SDFField(dataclasses.replace(SMALL, cos_anneal_steps=0), 0).anneal_ratio(0) == 1.0
+    cosine = TensorXf(np.array([-1.0, 0.0, 1.0], np.float32))
+    np.testing.assert_allclose(sdf_field.cos_annealed(cosine, 0.0).numpy(), [-1.0, -0.5, 0.0])
+    np.testing.assert_allclose(sdf_field.cos_annealed(cosine, 1.0).numpy(), [-1.0, 0.0, 0.0])
