@@ -185,3 +185,33 @@ def test_the_cos_annealing_ratio_grows_over_its_steps():
     cosine = TensorXf(np.array([-1.0, 0.0, 1.0], np.float32))
     np.testing.assert_allclose(sdf_field.cos_annealed(cosine, 0.0).numpy(), [-1.0, -0.5, 0.0])
     np.testing.assert_allclose(sdf_field.cos_annealed(cosine, 1.0).numpy(), [-1.0, 0.0, 0.0])
+
+
+TINY_SURFACE = ["--preset", "surface", "--set", "logging.validate_every=0", "--set", "logging.log_every=3",
+                "--set", "logging.checkpoint_every=6", "--set", "field.levels=4", "--set", "field.table_size_log2=10",
+                "--set", "field.finest_resolution=32", "--set", "field.hidden_width=32", "--set", "field.colour_width=16",
+                "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16",
+                "--set", "sampling.termination_threshold=0", "--set", "field.cos_anneal_steps=6", "--set", "optimisation.learning_rate=2e-2"]
+
+
+@pytest.mark.slow
+def test_a_tiny_surface_run_trains_resumes_and_evaluates(sphere_dataset, tmp_path):
+    import json
+
+    from mi_nerf import cli
+
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert cli.main(["train", str(sphere_dataset), "--out", str(whole), "--iters", "12", *TINY_SURFACE]) == 0
+    assert cli.main(["train", str(sphere_dataset), "--out", str(parts), "--iters", "6", *TINY_SURFACE]) == 0
+    assert cli.main(["train", str(sphere_dataset), "--out", str(parts), "--resume", "--iters", "12"]) == 0
+    records = [json.loads(line) for line in (whole / "metrics.jsonl").read_text().splitlines()]
+    resumed = [json.loads(line) for line in (parts / "metrics.jsonl").read_text().splitlines()]
+    colour = [record["terms"]["colour"] for record in records]
+    assert colour[-1] < 0.5 * colour[0], colour
+    assert "eikonal" in records[-1]["terms"]
+    assert [r["step"] for r in resumed] == [r["step"] for r in records]
+    # The hash table's gradient is an atomic scatter-add: equal up to rounding.
+    np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in records], rtol=2e-3)
+    assert cli.main(["eval", str(whole), "--split", "test", "--views", "1"]) == 0
+    metrics = json.loads((whole / "test" / "metrics.json").read_text())
+    assert np.isfinite(metrics["mean"]["psnr"])
