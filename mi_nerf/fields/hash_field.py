@@ -45,17 +45,40 @@ def grid_features(encoding, table, points):
     return backend.as_columns(encoding(backend.as_array3f(unit)))
 
 
-class HashGridField(ParameterSet):
-    """Hash-grid radiance field, a :class:`mi_nerf.fields.base_field.RadianceField`; see the module docstring."""
+class HashGridParameters(ParameterSet):
+    """The parameters of a hash grid and small MLPs (the 'hash' and 'sdf' fields): the table
+    'hash.table' (flat) and, per layer, '<name>.weight' (out, in) and '<name>.bias' (out,).
+    Subclasses implement ``parameter_shapes`` (with :meth:`_shapes_with`) and
+    ``_initial_parameters(seed)`` -> name -> numpy array."""
 
-    hands = DENSITY
-
-    def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
+    def __init__(self, config: HashFieldConfig, seed: int):
         self.config = config
         self.encoding = hash_encoding(config, seed)
         self._table_size = self.encoding.n_params
         self._parameters: dict = {}
         self.from_numpy(self._initial_parameters(seed))
+
+    def _shapes_with(self, layers: dict, **others: tuple[int, ...]) -> dict[str, tuple[int, ...]]:
+        """Name -> shape of the table, ``others`` and each layer's weight and bias, from
+        ``layers``: name -> weight shape (out, in)."""
+        shapes = {"hash.table": (self._table_size,), **others}
+        for name, shape in layers.items():
+            shapes[f"{name}.weight"] = shape
+            shapes[f"{name}.bias"] = (shape[0],)
+        return shapes
+
+    def _grid_features(self, points):
+        """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
+        return grid_features(self.encoding, self._parameters["hash.table"], points)
+
+
+class HashGridField(HashGridParameters):
+    """Hash-grid radiance field, a :class:`mi_nerf.fields.base_field.RadianceField`; see the module docstring."""
+
+    hands = DENSITY
+
+    def __init__(self, config: HashFieldConfig = HashFieldConfig(), seed: int = 0):
+        super().__init__(config, seed)
 
     def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
         """Name -> shape: the hash table (flat) and the MLP weights (out, in) and biases."""
@@ -68,11 +91,7 @@ class HashGridField(ParameterSet):
             "colour.1": (config.colour_width, config.colour_width),
             "colour.2": (3, config.colour_width),
         }
-        shapes = {"hash.table": (self._table_size,)}
-        for name, shape in layers.items():
-            shapes[f"{name}.weight"] = shape
-            shapes[f"{name}.bias"] = (shape[0],)
-        return shapes
+        return self._shapes_with(layers)
 
     def _initial_parameters(self, seed: int) -> dict[str, np.ndarray]:
         generator = np.random.default_rng(seed)
@@ -84,10 +103,6 @@ class HashGridField(ParameterSet):
                 gain = 1.0 if name in ("density.1.weight", "colour.2.weight") else 2.0
                 parameters[name] = uniform_weights(shape, gain, generator)
         return parameters
-
-    def _grid_features(self, points):
-        """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
-        return grid_features(self.encoding, self._parameters["hash.table"], points)
 
     def density_and_features(self, points):
         """(sigma (N,), geometry features g (geometry_features, N)) at (3, N) box-normalised

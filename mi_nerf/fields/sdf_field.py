@@ -54,9 +54,9 @@ import numpy as np
 
 from mi_nerf import backend
 from mi_nerf.config import SDFFieldConfig
-from mi_nerf.fields.base_field import INTERVAL_OPACITY, ParameterSet
+from mi_nerf.fields.base_field import INTERVAL_OPACITY
 from mi_nerf.fields.encoding import encoded_width, positional_encoding
-from mi_nerf.fields.hash_field import grid_features, hash_encoding
+from mi_nerf.fields.hash_field import HashGridParameters
 from mi_nerf.fields.layers import affine, relu, sigmoid, softplus, uniform_weights
 
 # Sharpness of the geometry MLP's softplus (instant-nsr-pl: softplus with beta = 100).
@@ -165,18 +165,14 @@ def sphere_directions(count: int, generator: np.random.Generator) -> np.ndarray:
     return (lattice @ rotation.T).astype(np.float32)
 
 
-class SDFField(ParameterSet):
+class SDFField(HashGridParameters):
     """Signed-distance surface field; see the module docstring. It hands interval opacities
     (``hands = INTERVAL_OPACITY``): the model calls :meth:`evaluate_intervals`."""
 
     hands = INTERVAL_OPACITY
 
     def __init__(self, config: SDFFieldConfig = SDFFieldConfig(), seed: int = 0):
-        self.config = config
-        self.encoding = hash_encoding(config, seed)
-        self._table_size = self.encoding.n_params
-        self._parameters: dict = {}
-        self.from_numpy(self._initial_parameters(seed))
+        super().__init__(config, seed)
 
     def parameter_shapes(self) -> dict[str, tuple[int, ...]]:
         """Name -> shape: the hash table (flat), the MLP weights (out, in) and biases, and
@@ -190,11 +186,7 @@ class SDFField(ParameterSet):
             "colour.1": (config.colour_width, config.colour_width),
             "colour.2": (3, config.colour_width),
         }
-        shapes = {"hash.table": (self._table_size,), "sharpness": (1,)}
-        for name, shape in layers.items():
-            shapes[f"{name}.weight"] = shape
-            shapes[f"{name}.bias"] = (shape[0],)
-        return shapes
+        return self._shapes_with(layers, sharpness=(1,))
 
     def _initial_parameters(self, seed: int) -> dict[str, np.ndarray]:
         """The geometric initialisation of the module docstring; the colour MLP as the hash field's."""
@@ -227,8 +219,7 @@ class SDFField(ParameterSet):
 
     def geometry(self, points):
         """TensorXf (1 + geometry_features, N): (f, z) at (3, N) box-normalised points."""
-        grid = grid_features(self.encoding, self._parameters["hash.table"], points)
-        pre_activation = affine(self._parameters, "geometry.0", points, grid)
+        pre_activation = affine(self._parameters, "geometry.0", points, self._grid_features(points))
         hidden = softplus(SOFTPLUS_SHARPNESS * pre_activation) * (1.0 / SOFTPLUS_SHARPNESS)
         return affine(self._parameters, "geometry.1", hidden)
 
