@@ -45,6 +45,7 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "classic-few-samples": ("cpu", ["sampling.samples_coarse=16", "sampling.samples_fine=32"]),
     "classic-many-samples": ("cpu", ["sampling.samples_coarse=64", "sampling.samples_fine=128"]),
     "fast-large-table": ("fast", ["field.table_size_log2=17"]),
+    "surface": ("surface", []),
 }
 THRESHOLDS = (25.0, 28.0, 30.0)
 RECENT_STEPS = 50
