@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from mi_nerf.errors import UserError
 
@@ -123,8 +124,11 @@ def _add_generate(commands, parent) -> None:
 
 
 def _run_generate(arguments) -> None:
+    from mi_nerf import memory
     from mi_nerf.data import generate
 
+    width, height = arguments.res
+    memory.check(memory.generate_estimate(width, height, sum(arguments.views), max(0, arguments.surface_points)))
     options = generate.GenerateOptions(scene=arguments.scene, width=arguments.res[0], height=arguments.res[1],
                                        views=arguments.views, spp=arguments.spp, seed=arguments.seed,
                                        up_axis=arguments.up, surface_points=arguments.surface_points)
@@ -143,8 +147,6 @@ def _add_inspect(commands, parent) -> None:
 
 
 def _run_inspect(arguments) -> None:
-    from pathlib import Path
-
     from mi_nerf.data import splits, surface
 
     info = splits.read_info(arguments.data)
@@ -188,8 +190,6 @@ def _add_train(commands, parent) -> None:
 
 
 def _run_train(arguments) -> None:
-    from pathlib import Path
-
     from mi_nerf.training import loop, run_folder
     from mi_nerf import config as configuration
     from mi_nerf.config import presets
@@ -208,10 +208,40 @@ def _run_train(arguments) -> None:
             raise UserError(f"{out}: already holds a training run; pass --resume to continue it "
                             "or choose another --out")
         config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
+    _check_training_sizes(arguments.data, config, downscale)
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
                                       downscale=downscale)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
+
+
+def _check_training_sizes(dataset, config, downscale: int) -> None:
+    """Refuse a training that cannot fit memory, and warn about a step larger than the
+    training pixels, from the dataset's sizes before anything is loaded."""
+    from mi_nerf import memory
+    from mi_nerf.data import splits
+
+    views, width, height = splits.split_size(dataset, "train", downscale)
+    memory.check(memory.training_estimate(config, views, width, height, downscale))
+    pixels = views * (width // downscale) * (height // downscale)
+    rays = config.sampling.rays_per_step
+    memory.warn_if_pointless(rays, pixels, f"sampling.rays_per_step={rays} is more than the {pixels} training "
+                                           "pixels: each step draws every pixel many times over; lower it to at "
+                                           f"most {pixels}")
+
+
+def _check_rendering_sizes(arguments, config, dataset, downscale: int, chunk: int, frames: int = 0) -> None:
+    """Refuse a render, eval or path render that cannot fit memory, from the split's sizes
+    before anything is loaded; warn about a --chunk larger than a view."""
+    from mi_nerf import memory
+    from mi_nerf.data import splits
+
+    views, width, height = splits.split_size(dataset, arguments.split, downscale)
+    memory.check(memory.render_estimate(config, views, width, height, downscale, chunk, frames))
+    pixels = (width // downscale) * (height // downscale)
+    if arguments.chunk:
+        memory.warn_if_pointless(arguments.chunk, pixels, f"--chunk {arguments.chunk} is more than the {pixels} "
+                                                          "pixels of a view; a view renders in one chunk")
 
 
 def _run_command(commands, parent, name: str, handler, help: str, description: str, out_help: str,
@@ -274,7 +304,6 @@ def _add_render(commands, parent) -> None:
 
 def _run_render(arguments) -> None:
     import time
-    from pathlib import Path
 
     from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
@@ -287,21 +316,20 @@ def _run_render(arguments) -> None:
 
     model, config, dataset = _load_for_rendering(arguments)
     downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
+    chunk = arguments.chunk or memory.render_chunk(config)
+    _check_rendering_sizes(arguments, config, dataset, downscale, chunk)
     split = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     if arguments.views:
         split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
     start = time.perf_counter()
-    for _ in images.render_split(model, split, out, arguments.chunk or memory.render_chunk(config),
-                                   depth=arguments.depth):
+    for _ in images.render_split(model, split, out, chunk, depth=arguments.depth):
         pass
     print(f"wrote {len(split)} views of {split.intrinsics.width}x{split.intrinsics.height} to {out} in "
           f"{time.perf_counter() - start:.1f} s; peak memory {memory.peak_resident_gb():.1f} GB")
 
 
 def _run_render_path(arguments) -> None:
-    from pathlib import Path
-
     import numpy as np
 
     from mi_nerf.geometry import camera_path, field_functions, video
@@ -314,13 +342,14 @@ def _run_render_path(arguments) -> None:
     out = Path(arguments.out)
     files.make_output_folder(out.parent)
     model, config, dataset = _load_for_rendering(arguments)
-    reference = splits.load_split(dataset, arguments.split, with_depth=False,
-                                downscale=arguments.downscale or run_folder.trained_downscale(arguments.run))
+    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
+    chunk = arguments.chunk or memory.render_chunk(config)
+    _check_rendering_sizes(arguments, config, dataset, downscale, chunk, arguments.frames)
+    reference = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
     up_axis = (splits.read_info(dataset) or {}).get("up_axis", "z")
     poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
-    render = field_functions.render_frame_function(model, reference.intrinsics,
-                                                     arguments.chunk or memory.render_chunk(config))
+    render = field_functions.render_frame_function(model, reference.intrinsics, chunk)
     result = video.write_video(out, poses, render, (model.near, model.far), fps=arguments.fps)
     print(f"wrote {result.video} and {result.depth_video}: {len(poses)} frames ({result.rendered} rendered in "
           f"{result.render_seconds:.1f} s, {result.reused} reused from {video.frames_folder(out)}), encoded in "
@@ -361,8 +390,8 @@ def _add_mesh(commands, parent) -> None:
 
 def _run_mesh(arguments) -> None:
     import time
-    from pathlib import Path
 
+    from mi_nerf import memory
     from mi_nerf.training import checkpoint
     from mi_nerf.geometry import field_functions, ply, visibility
     from mi_nerf.data import files
@@ -371,7 +400,11 @@ def _run_mesh(arguments) -> None:
     if out.suffix.lower() != ".ply":
         raise UserError(f"{out}: the mesh must be a .ply file")
     files.make_output_folder(out.parent)
-    model, _, dataset = checkpoint.load_trained_model(arguments.run)
+    model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    memory.check(memory.mesh_estimate(config, arguments.resolution, arguments.chunk))
+    lattice = arguments.resolution ** 3
+    memory.warn_if_pointless(arguments.chunk, lattice, f"--chunk {arguments.chunk} is more than the {lattice} "
+                                                       "lattice points; the lattice is evaluated in one chunk")
     start = time.perf_counter()
     result, threshold = field_functions.model_mesh(model, dataset, arguments.resolution, arguments.threshold,
                                                    arguments.chunk)
@@ -399,21 +432,20 @@ def _add_eval(commands, parent) -> None:
 
 
 def _run_eval(arguments) -> None:
-    from pathlib import Path
-
     from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.evaluation import scoring
     from mi_nerf import memory
 
     model, config, dataset = _load_for_rendering(arguments)
-    split = splits.load_split(dataset, arguments.split,
-                            downscale=arguments.downscale or run_folder.trained_downscale(arguments.run))
+    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
+    chunk = arguments.chunk or memory.render_chunk(config)
+    _check_rendering_sizes(arguments, config, dataset, downscale, chunk)
+    split = splits.load_split(dataset, arguments.split, downscale=downscale)
     if arguments.views:
         split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
-    result = scoring.score_split(model, split, out, arguments.chunk or memory.render_chunk(config),
-                                  depth=arguments.depth)
+    result = scoring.score_split(model, split, out, chunk, depth=arguments.depth)
     print(scoring.format_summary(result))
     print(f"peak memory {memory.peak_resident_gb():.1f} GB")
     print(f"wrote {out / 'metrics.json'}")
@@ -450,8 +482,6 @@ def _add_depth_eval(commands) -> None:
 
 
 def _run_depth_eval(arguments) -> None:
-    from pathlib import Path
-
     from mi_nerf.evaluation import depth_eval
 
     plots = arguments.plots
@@ -487,8 +517,13 @@ def _add_mesh_eval(commands, parent) -> None:
 
 
 def _run_mesh_eval(arguments) -> None:
+    from mi_nerf import memory
+    from mi_nerf.data import splits
     from mi_nerf.evaluation import mesh_eval
 
+    info = splits.read_info(arguments.data) if Path(arguments.data).is_dir() else None
+    truth_points = int((info or {}).get("surface_points") or 0)
+    memory.check(memory.mesh_eval_estimate(arguments.samples or truth_points, truth_points))
     report = mesh_eval.run(arguments.mesh, arguments.data, json_path=arguments.json, picture=arguments.picture,
                            samples=arguments.samples, seed=arguments.seed, cull=not arguments.no_cull)
     print(mesh_eval.format_summary(report))

@@ -28,6 +28,13 @@ margin; culled samples (occupancy grid, box clipping) only make the true peak sm
 The fixed part is the training data in memory: the images (16 bytes a pixel; mi_nerf.data.rays
 computes the rays of a batch on demand), plus the hash table with its gradient and Adam
 moments.
+
+Sizes checked before a command starts (:class:`Estimate`, :func:`check`): every command that
+allocates by a number the user typed estimates its peak from those numbers alone, before it
+loads or renders anything, and refuses what exceeds the memory available now
+(:func:`available_memory`) in one line naming the estimate, the memory and the option to
+turn. The per-item constants below were fitted to peaks measured with ``ru_maxrss``
+(tests/test_size_checks.py pins each within 2x of a measured peak's growth).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 
 from mi_nerf.config import HashFieldConfig, MLPFieldConfig, TrainConfig
 from mi_nerf.fields.encoding import encoded_width
@@ -50,10 +58,29 @@ PACKED_FIELD_BYTES = 3.0 * GB  # a packed render's field activations, whatever t
 BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
 MINIMUM_MICRO_BATCH = 32
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
+GENERATE_BYTES_PER_PIXEL = 256  # Mitsuba's film and wavefront, the depth rays (float64), the PNG and EXR
+SURFACE_BYTES_PER_POINT = 96  # a ground-truth surface point: position, normal, visibility tests
+VIEW_RECORD_BYTES = 2048  # a camera pose and its transforms-JSON frame record as Python objects
+LOAD_BYTES_PER_PIXEL = 56  # a loaded pixel: float32 RGBA read, stacked, and the depth channels
+DOWNSCALE_BYTES_PER_PIXEL = 64  # a full-resolution pixel while it is box-filtered (float64 linear light)
+BATCH_BYTES_PER_RAY = 384  # a drawn ray before micro-batching: indices, float64 camera matrix, ray, target
+IMAGE_BYTES_PER_PIXEL = 64  # a rendered view's colour, opacity, depths and their host copies
+LATTICE_BYTES_PER_POINT = 12  # a mesh lattice point: density, cavity masks, marching-cubes copy
+LATTICE_CHUNK_BYTES_PER_POINT = 96  # a chunk's lattice coordinates (int64 indices, float64 points)
+MESH_EVAL_BYTES_PER_POINT = 256  # a sampled or true surface point: float64 position, normal, KD-tree
 
 
 def peak_resident_gb() -> float:
-    """This process's peak resident memory so far (the kernel's VmHWM), in GB."""
+    """This process's peak resident memory so far, in GB: the kernel's VmHWM
+    (/proc/self/status), else ru_maxrss. (ru_maxrss survives exec: a process started by a
+    large one reports at least its parent's resident memory at the fork.)"""
+    try:
+        with open("/proc/self/status") as handle:
+            for line in handle:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) * 1024 / GB
+    except OSError:
+        pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / GB
@@ -207,3 +234,123 @@ def plan(config: TrainConfig, training) -> Plan:
     """:func:`plan_for` the pixels of a :class:`mi_nerf.training.loop.TrainingData`."""
     return plan_for(config, len(training.table) + (0 if training.validation_table is None
                                                    else len(training.validation_table)))
+
+
+# --------------------------------------------------------------------------- sizes checked up front
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """The estimated peak of a command, from its sizes alone.
+
+    what: the command and its sizes, for the message; peak_bytes: the estimate in bytes;
+    knob: the option that lowers it."""
+
+    what: str
+    peak_bytes: float
+    knob: str
+
+
+def available_memory() -> float:
+    """Bytes this process may allocate now: the kernel's MemAvailable (/proc/meminfo), or
+    MACHINE_SHARE of the physical memory where that cannot be read."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return MACHINE_SHARE * physical_memory()
+
+
+def check(estimate: Estimate, available: float | None = None) -> None:
+    """Refuse (UserError) an estimate above ``available`` bytes (default
+    :func:`available_memory`): one line with the estimate, the memory and the knob."""
+    available = available_memory() if available is None else available
+    if estimate.peak_bytes > available:
+        raise UserError(f"{estimate.what} needs about {estimate.peak_bytes / GB:.1f} GB of memory but "
+                        f"{available / GB:.1f} GB is available; {estimate.knob}")
+
+
+def warn_if_pointless(value: int, useful: int, message: str) -> bool:
+    """Print one ``warning:`` line on stderr when ``value`` exceeds ``useful``; whether it did."""
+    if value <= useful:
+        return False
+    print(f"warning: {message}", file=sys.stderr)
+    return True
+
+
+def generate_estimate(width: int, height: int, views: int, surface_points: int) -> Estimate:
+    """``mi-nerf generate``: BASE_BYTES + GENERATE_BYTES_PER_PIXEL W H (one view at a time;
+    Mitsuba splits large spp into passes, so spp costs time, not memory) +
+    SURFACE_BYTES_PER_POINT surface_points + VIEW_RECORD_BYTES views."""
+    peak = (BASE_BYTES + GENERATE_BYTES_PER_PIXEL * width * height + SURFACE_BYTES_PER_POINT * surface_points
+            + VIEW_RECORD_BYTES * views)
+    return Estimate(f"generating {views} views of {width}x{height} with {surface_points} surface points", peak,
+                    "lower --res, --views or --surface-points")
+
+
+def loading_bytes(views: int, width: int, height: int, downscale: int) -> float:
+    """Bytes of loading ``views`` images of W x H at 1 / ``downscale``: LOAD_BYTES_PER_PIXEL
+    a full-resolution pixel, plus DOWNSCALE_BYTES_PER_PIXEL while it is box-filtered."""
+    pixels = views * width * height
+    return pixels * (LOAD_BYTES_PER_PIXEL + (DOWNSCALE_BYTES_PER_PIXEL if downscale > 1 else 0))
+
+
+def grid_bytes(config: TrainConfig) -> float:
+    """Bytes of refreshing the occupancy grid: every one of its resolution^3 cells evaluated
+    at once, FORWARD_FACTOR x (widest + RENDER_FLOATS) floats a cell."""
+    cells = config.sampling.grid_resolution ** 3
+    return cells * BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
+
+
+def training_estimate(config: TrainConfig, views: int, width: int, height: int, downscale: int) -> Estimate:
+    """``mi-nerf train`` before its data is loaded: BASE_BYTES + loading the train views +
+    the training data at the training resolution (:func:`data_bytes`) + the hash tables
+    (:func:`parameter_bytes`) + one drawn batch (BATCH_BYTES_PER_RAY a ray) + the grid
+    refresh (:func:`grid_bytes`). The step's activations are split into micro-batches that
+    fit the budget (:func:`plan_for`), so they are not counted here."""
+    rays = config.sampling.rays_per_step
+    trained_pixels = views * (width // downscale) * (height // downscale)
+    peak = (BASE_BYTES + loading_bytes(views, width, height, downscale) + data_bytes(trained_pixels)
+            + parameter_bytes(config) + BATCH_BYTES_PER_RAY * rays + grid_bytes(config))
+    return Estimate(f"training {rays} rays a step on {views} views of {width}x{height} (downscale {downscale})",
+                    peak, "lower sampling.rays_per_step, sampling.grid_resolution or field.table_size_log2, or "
+                          "raise --downscale")
+
+
+def render_estimate(config: TrainConfig, views: int, width: int, height: int, downscale: int, chunk: int,
+                    frames: int = 0) -> Estimate:
+    """``mi-nerf render``, ``eval`` and ``render --path`` (``frames`` > 0): BASE_BYTES +
+    loading the split's ``views`` + one chunk (min(chunk, pixels of a view) x
+    :func:`render_bytes_per_ray`; a single-field model's segments add :func:`packed_field_bytes`)
+    + one view's images (IMAGE_BYTES_PER_PIXEL a pixel) + VIEW_RECORD_BYTES a frame of the path."""
+    view_pixels = (width // downscale) * (height // downscale)
+    rays = min(chunk, view_pixels)
+    chunk_bytes = rays * render_bytes_per_ray(config) + (0.0 if config.double else packed_field_bytes(config))
+    peak = (BASE_BYTES + loading_bytes(views, width, height, downscale) + chunk_bytes
+            + IMAGE_BYTES_PER_PIXEL * view_pixels + VIEW_RECORD_BYTES * frames)
+    rendered = f"{frames} path frames" if frames else f"{views} views"
+    return Estimate(f"rendering {rendered} of {width // downscale}x{height // downscale} in chunks of {rays} rays",
+                    peak, "lower --chunk or --frames, or raise --downscale")
+
+
+def mesh_estimate(config: TrainConfig, resolution: int, chunk: int) -> Estimate:
+    """``mi-nerf mesh``: BASE_BYTES + LATTICE_BYTES_PER_POINT R^3 + a chunk of min(chunk, R^3)
+    points: LATTICE_CHUNK_BYTES_PER_POINT + the field's forward pass, FORWARD_FACTOR x
+    (widest + RENDER_FLOATS) floats, a point."""
+    points = resolution ** 3
+    per_point = LATTICE_CHUNK_BYTES_PER_POINT + BYTES_PER_FLOAT * FORWARD_FACTOR * (
+        widest_layer(config.field) + RENDER_FLOATS)
+    peak = BASE_BYTES + LATTICE_BYTES_PER_POINT * points + per_point * min(chunk, points)
+    return Estimate(f"a mesh at resolution {resolution} in chunks of {chunk} points", peak,
+                    "lower --resolution or --chunk")
+
+
+def mesh_eval_estimate(samples: int, truth_points: int) -> Estimate:
+    """``mi-nerf mesh-eval``: BASE_BYTES + MESH_EVAL_BYTES_PER_POINT x (mesh samples + true
+    points): positions, normals, visibility and the two KD-trees."""
+    peak = BASE_BYTES + MESH_EVAL_BYTES_PER_POINT * (samples + truth_points)
+    return Estimate(f"scoring {samples} mesh samples against {truth_points} surface points", peak,
+                    "lower --samples")

@@ -6,6 +6,7 @@ in support.py."""
 import shutil
 
 import pytest
+from support import TINY_TRAIN, run_cli
 
 from mi_nerf import backend
 
@@ -47,6 +48,22 @@ def dataset_copy(sphere_dataset, tmp_path):
     """A private copy of `sphere_dataset` that a test may damage."""
     copy = tmp_path / "dataset"
     shutil.copytree(sphere_dataset, copy)
+    return copy
+
+
+@pytest.fixture(scope="session")
+def trained_run(sphere_dataset, tmp_path_factory):
+    """A tiny run (4 steps) on `sphere_dataset`; tests copy it (`run_copy`) before damaging it."""
+    run = tmp_path_factory.mktemp("robust") / "run"
+    assert run_cli(["train", sphere_dataset, "--out", run, *TINY_TRAIN, "--iters", "4"]) == 0
+    return run
+
+
+@pytest.fixture
+def run_copy(trained_run, tmp_path):
+    """A private copy of `trained_run` that a test may damage."""
+    copy = tmp_path / "run"
+    shutil.copytree(trained_run, copy)
     return copy
 
 

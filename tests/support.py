@@ -1,9 +1,10 @@
-"""What several test modules share: running the CLI and the scripts, and short training options.
+"""What several test modules share: running the CLI and the scripts, refusal checks, and short training options.
 
-Datasets are made by the ``make_dataset`` fixture in conftest.py."""
+Datasets and a tiny trained run are fixtures in conftest.py."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import subprocess
 import sys
@@ -51,3 +52,28 @@ def run_script(relative_path: str, *arguments, timeout: float = 600) -> subproce
                                timeout=timeout)
     assert completed.returncode == 0, completed.stderr[-2000:]
     return completed
+
+
+def snapshot(*roots):
+    """Path -> (sha256, mtime_ns) of every file and None of every folder under ``roots``."""
+    state = {}
+    for root in roots:
+        for path in sorted(Path(root).rglob("*")):
+            if path.is_dir():
+                state[str(path)] = None
+            else:
+                state[str(path)] = (hashlib.sha256(path.read_bytes()).hexdigest(), path.stat().st_mtime_ns)
+    return state
+
+
+def assert_refused(capsys, arguments, message, *watched):
+    """Exit status 2, one stderr line ``error: ...message...``, nothing under ``watched`` changed."""
+    before = snapshot(*watched)
+    status = run_cli(arguments)
+    error = capsys.readouterr().err
+    assert status == 2, error
+    assert error.startswith("error: ") and error.count("\n") == 1, error
+    assert message in error, error
+    assert "Traceback" not in error
+    assert snapshot(*watched) == before, "nothing may be written or overwritten"
+    return error

@@ -24,7 +24,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 import pytest
-from support import TINY_TRAIN, run_cli
+from support import TINY_TRAIN, assert_refused, run_cli, snapshot
 
 from mi_nerf import config, losses
 from mi_nerf.backend import TensorXf
@@ -34,52 +34,12 @@ from mi_nerf.training import checkpoint, loop, run_folder
 # ------------------------------------------------------------------ helpers
 
 
-def snapshot(*roots):
-    """Path -> (sha256, mtime_ns) of every file and None of every folder under ``roots``."""
-    state = {}
-    for root in roots:
-        for path in sorted(Path(root).rglob("*")):
-            if path.is_dir():
-                state[str(path)] = None
-            else:
-                state[str(path)] = (hashlib.sha256(path.read_bytes()).hexdigest(), path.stat().st_mtime_ns)
-    return state
-
-
-def assert_refused(capsys, arguments, message, *watched):
-    """Exit status 2, one stderr line ``error: ...message...``, nothing under ``watched`` changed."""
-    before = snapshot(*watched)
-    status = run_cli(arguments)
-    error = capsys.readouterr().err
-    assert status == 2, error
-    assert error.startswith("error: ") and error.count("\n") == 1, error
-    assert message in error, error
-    assert "Traceback" not in error
-    assert snapshot(*watched) == before, "nothing may be written or overwritten"
-    return error
-
-
 def read_metrics(run):
     return [json.loads(line) for line in (run / run_folder.METRICS).read_text().splitlines()]
 
 
 def temporaries(folder):
     return [path.name for path in Path(folder).iterdir() if path.name.startswith(".")]
-
-
-@pytest.fixture(scope="module")
-def trained_run(sphere_dataset, tmp_path_factory):
-    """A tiny run (4 steps) on the session's sphere dataset; tests copy it before damaging it."""
-    run = tmp_path_factory.mktemp("robust") / "run"
-    assert run_cli(["train", sphere_dataset, "--out", run, *TINY_TRAIN, "--iters", "4"]) == 0
-    return run
-
-
-@pytest.fixture
-def run_copy(trained_run, tmp_path):
-    copy = tmp_path / "run"
-    shutil.copytree(trained_run, copy)
-    return copy
 
 
 # ------------------------------------------------------------------ bad input: train

@@ -189,6 +189,31 @@ def load_cameras(root: str | Path, split: str) -> tuple[np.ndarray, Intrinsics]:
     return np.stack(matrices), _intrinsics(transforms, path, width, height)
 
 
+def split_size(root: str | Path, split: str, downscale: int = 1) -> tuple[int, int, int]:
+    """(views, width, height) of a split without loading its images: the transforms file's
+    frame count and the first image's header (full resolution), with the same one-line errors
+    as :func:`load_split`, ``downscale`` included."""
+    from PIL import Image
+
+    path, _, frames, _, image_paths = _read_frames(Path(root), split)
+    try:
+        with Image.open(image_paths[0]) as image:
+            width, height = image.size
+    except FileNotFoundError:
+        raise UserError(f"{image_paths[0]}: image file not found") from None
+    except Exception as error:  # Pillow raises several types for corrupt files
+        raise UserError(f"{image_paths[0]}: cannot read image ({files.first_line(error)})") from None
+    check_downscale(path, width, height, downscale)
+    return len(frames), width, height
+
+
+def check_downscale(path: Path, width: int, height: int, downscale: int) -> None:
+    """Refuse (UserError naming ``path``) a downscale factor larger than the images' sides."""
+    if width < downscale or height < downscale:
+        raise UserError(f"{path}: images of {width}x{height} cannot be downscaled by {downscale}; "
+                        f"use a --downscale of at most {min(width, height)}")
+
+
 def load_split(root: str | Path, split: str, with_depth: bool = True, downscale: int = 1) -> Split:
     """Load one split: images, cameras, intrinsics, and ground-truth depth when present.
 
@@ -217,8 +242,7 @@ def load_split(root: str | Path, split: str, with_depth: bool = True, downscale:
         if (info is not None and "depth_convention" in info) or depth_path(image_paths[0]).exists():
             _attach_depth(split_data, image_paths)
     if downscale > 1:
-        if width < downscale or height < downscale:
-            raise UserError(f"{path}: images of {width}x{height} cannot be downscaled by {downscale}")
+        check_downscale(path, width, height, downscale)
         split_data = downscale_split(split_data, downscale)
     return split_data
 

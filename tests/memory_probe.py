@@ -1,0 +1,72 @@
+"""Print how far one sized operation raised this process's resident memory, in bytes: its
+peak (VmHWM, mi_nerf.memory.peak_resident_gb) less the resident memory just before it (after a tiny warm-up run), for tests/test_size_checks.py: ``python memory_probe.py KIND SIZE [DATASET [DOWNSCALE]]``, KIND one of
+
+- generate: one view of SIZE x SIZE pixels at 1 spp, no surface points;
+- surface: SIZE ground-truth surface points (one 8 px view);
+- batch: SIZE rays drawn from DATASET's train split and put on the device;
+- lattice: a mesh of an analytic sphere on a SIZE^3 lattice;
+- load: DATASET's train split at 1 / DOWNSCALE.
+"""
+
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+from mi_nerf import backend, memory
+
+
+def resident_bytes() -> float:
+    """This process's resident memory now (/proc/self/statm), in bytes."""
+    with open("/proc/self/statm") as handle:
+        return float(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def warm_up(kind: str, dataset: str = "") -> None:
+    """Run ``kind`` once at a tiny size (a load reads one image and one EXR), so that imports
+    and compiled kernels are in place before the measurement."""
+    if kind == "load":
+        from mi_nerf.data import files
+
+        files.read_png(f"{dataset}/train/r_0.png")
+        files.read_exr(f"{dataset}/train/r_0_depth.exr")
+    else:
+        probe(kind, {"generate": 8, "surface": 100, "batch": 16, "lattice": 8}[kind], dataset)
+
+
+def probe(kind: str, size: int, dataset: str = "", downscale: int = 1) -> None:
+    """Run operation ``kind`` of ``size`` (module docstring)."""
+    if kind in ("generate", "surface"):
+        from mi_nerf.data import generate
+
+        side, points = (size, 0) if kind == "generate" else (8, size)
+        generate.generate(generate.GenerateOptions("sphere", side, side, (1, 0, 0), 1, surface_points=points,
+                                                   progress=False), tempfile.mkdtemp() + "/dataset")
+    elif kind == "batch":
+        import drjit as dr
+
+        from mi_nerf.data import rays, splits
+
+        table = rays.RayTable(splits.load_split(dataset, "train", with_depth=False))
+        batch = table.gather(table.draw(size, np.random.default_rng(0)))
+        dr.eval(batch.origins, batch.directions, batch.target)
+    elif kind == "lattice":
+        from mi_nerf.geometry import mesh
+
+        mesh.extract_mesh(lambda points: 1.0 - np.linalg.norm(points, axis=1), np.array([[-1.0] * 3, [1.0] * 3]),
+                          0.5, size)
+    elif kind == "load":
+        from mi_nerf.data import splits
+
+        splits.load_split(dataset, "train", downscale=downscale)
+    else:
+        raise SystemExit(f"unknown probe {kind!r}")
+
+
+if __name__ == "__main__":
+    backend.use("llvm")
+    warm_up(sys.argv[1], *sys.argv[3:4])
+    before = resident_bytes()
+    probe(sys.argv[1], int(sys.argv[2]), *sys.argv[3:4], *map(int, sys.argv[4:5]))
+    print(memory.peak_resident_gb() * memory.GB - before)
