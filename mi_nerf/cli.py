@@ -1,8 +1,10 @@
 """The ``mi-nerf`` command: one sub-command per stage of the workflow.
 
-User mistakes (:class:`~mi_nerf.errors.UserError`) and file-system errors (a full disk, a
-denied permission) print ``error: <message>`` on one line and exit with status 2; Ctrl-C
-exits with 130. None leaves a traceback.
+User mistakes (:class:`~mi_nerf.errors.UserError`, which includes what Mitsuba and Dr.Jit
+refuse of the user's input, mi_nerf.errors.library_errors) and file-system errors (a full
+disk, a denied permission) print ``error: <message>`` on one line and exit with status 2;
+Ctrl-C exits with 130. None leaves a traceback unless ``--debug`` asks for it (then with the
+library's own error it came from); a programming error always shows its traceback.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mi_nerf.errors import UserError
+from mi_nerf.errors import UserError, library_errors
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -78,7 +80,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _backend_options(suppress: bool) -> argparse.ArgumentParser:
-    """--backend and --threads, accepted before the sub-command and after it.
+    """--backend, --threads and --debug, accepted before the sub-command and after it.
 
     The main parser holds the defaults; the sub-commands' copies default to SUPPRESS, so a
     value given after the sub-command overrides one given before it and nothing else does.
@@ -89,6 +91,8 @@ def _backend_options(suppress: bool) -> argparse.ArgumentParser:
                         help="Dr.Jit backend: llvm (CPU, default) or cuda (NVIDIA GPU)")
     parent.add_argument("--threads", type=positive_int, **({"default": None} | default),
                         help="Dr.Jit worker threads on the CPU (default: one per core)")
+    parent.add_argument("--debug", action="store_true", **({"default": False} | default),
+                        help="print the traceback of an error (and the library error it came from) above its line")
     return parent
 
 
@@ -244,6 +248,11 @@ def _check_rendering_sizes(arguments, config, dataset, downscale: int, chunk: in
                                                           "pixels of a view; a view renders in one chunk")
 
 
+def _rendering_errors(chunk: int):
+    """Dr.Jit's allocation failures while rendering in chunks of ``chunk`` rays, as UserErrors."""
+    return library_errors(f"rendering in chunks of {chunk} rays", "lower --chunk", allocations_only=True)
+
+
 def _run_command(commands, parent, name: str, handler, help: str, description: str, out_help: str,
                  views_help: str) -> argparse.ArgumentParser:
     """Add sub-command ``name`` that renders a trained run, with the arguments every such command takes:
@@ -323,8 +332,9 @@ def _run_render(arguments) -> None:
         split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
     start = time.perf_counter()
-    for _ in images.render_split(model, split, out, chunk, depth=arguments.depth):
-        pass
+    with _rendering_errors(chunk):
+        for _ in images.render_split(model, split, out, chunk, depth=arguments.depth):
+            pass
     print(f"wrote {len(split)} views of {split.intrinsics.width}x{split.intrinsics.height} to {out} in "
           f"{time.perf_counter() - start:.1f} s; peak memory {memory.peak_resident_gb():.1f} GB")
 
@@ -350,7 +360,8 @@ def _run_render_path(arguments) -> None:
     up_axis = (splits.read_info(dataset) or {}).get("up_axis", "z")
     poses = camera_path.camera_path(arguments.path, arguments.frames, reference.camera_to_world, centre, up_axis)
     render = field_functions.render_frame_function(model, reference.intrinsics, chunk)
-    result = video.write_video(out, poses, render, (model.near, model.far), fps=arguments.fps)
+    with _rendering_errors(chunk):
+        result = video.write_video(out, poses, render, (model.near, model.far), fps=arguments.fps)
     print(f"wrote {result.video} and {result.depth_video}: {len(poses)} frames ({result.rendered} rendered in "
           f"{result.render_seconds:.1f} s, {result.reused} reused from {video.frames_folder(out)}), encoded in "
           f"{result.encode_seconds:.1f} s")
@@ -381,7 +392,7 @@ def _add_mesh(commands, parent) -> None:
     command.add_argument("--threshold", type=_threshold, default="auto", metavar="auto|NUMBER",
                          help="density of the surface; auto (default): the median density where training rays' "
                               "transmittance falls to 1/2")
-    command.add_argument("--chunk", type=positive_int, default=mesh.DEFAULT_CHUNK,
+    command.add_argument("--chunk", type=positive_int,
                          help=f"points per field evaluation (bounds memory; default {mesh.DEFAULT_CHUNK})")
     command.add_argument("--cull", action="store_true",
                          help="keep only the faces a training camera sees (drops interior sheets the field was "
@@ -393,7 +404,7 @@ def _run_mesh(arguments) -> None:
 
     from mi_nerf import memory
     from mi_nerf.training import checkpoint
-    from mi_nerf.geometry import field_functions, ply, visibility
+    from mi_nerf.geometry import field_functions, mesh, ply, visibility
     from mi_nerf.data import files
 
     out = Path(arguments.out)
@@ -401,13 +412,14 @@ def _run_mesh(arguments) -> None:
         raise UserError(f"{out}: the mesh must be a .ply file")
     files.make_output_folder(out.parent)
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
-    memory.check(memory.mesh_estimate(config, arguments.resolution, arguments.chunk))
+    chunk = arguments.chunk or mesh.DEFAULT_CHUNK
+    memory.check(memory.mesh_estimate(config, arguments.resolution, chunk))
     lattice = arguments.resolution ** 3
-    memory.warn_if_pointless(arguments.chunk, lattice, f"--chunk {arguments.chunk} is more than the {lattice} "
-                                                       "lattice points; the lattice is evaluated in one chunk")
+    if arguments.chunk:
+        memory.warn_if_pointless(chunk, lattice, f"--chunk {chunk} is more than the {lattice} lattice points; "
+                                                 "the lattice is evaluated in one chunk")
     start = time.perf_counter()
-    result, threshold = field_functions.model_mesh(model, dataset, arguments.resolution, arguments.threshold,
-                                                   arguments.chunk)
+    result, threshold = field_functions.model_mesh(model, dataset, arguments.resolution, arguments.threshold, chunk)
     written, culled = result.mesh, ""
     if arguments.cull:
         cull_start = time.perf_counter()
@@ -445,7 +457,8 @@ def _run_eval(arguments) -> None:
     if arguments.views:
         split = splits.first_views(split, arguments.views)
     out = files.make_output_folder(arguments.out or Path(arguments.run) / arguments.split)
-    result = scoring.score_split(model, split, out, chunk, depth=arguments.depth)
+    with _rendering_errors(chunk):
+        result = scoring.score_split(model, split, out, chunk, depth=arguments.depth)
     print(scoring.format_summary(result))
     print(f"peak memory {memory.peak_resident_gb():.1f} GB")
     print(f"wrote {out / 'metrics.json'}")
@@ -546,6 +559,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _report(error: BaseException, message: str, debug: bool) -> None:
+    """Print ``error: message`` on stderr; with ``debug``, the traceback (its causes included) first."""
+    if debug:
+        import traceback
+
+        traceback.print_exception(error)
+    print(f"error: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mi-nerf`` console script; returns the exit status."""
     parser = build_parser()
@@ -557,11 +579,11 @@ def main(argv: list[str] | None = None) -> int:
             backend.use(arguments.backend, arguments.threads)
         arguments.handler(arguments)
     except UserError as error:
-        print(f"error: {error}", file=sys.stderr)
+        _report(error, str(error), arguments.debug)
         return 2
     except OSError as error:  # disk full, permission denied: name the file, no traceback
         where = f"{error.filename}: " if error.filename else ""
-        print(f"error: {where}{error.strerror or error}", file=sys.stderr)
+        _report(error, f"{where}{error.strerror or error}", arguments.debug)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -66,11 +66,17 @@ def snapshot(*roots):
     return state
 
 
+def without_progress_bars(stderr: str) -> str:
+    """``stderr`` without tqdm's progress-bar lines (it redraws them after carriage returns)."""
+    return "".join(f"{line}\n" for line in stderr.split("\n") if line and "\r" not in line)
+
+
 def assert_refused(capsys, arguments, message, *watched):
-    """Exit status 2, one stderr line ``error: ...message...``, nothing under ``watched`` changed."""
+    """Exit status 2, one stderr line ``error: ...message...`` (besides progress bars), nothing
+    under ``watched`` changed."""
     before = snapshot(*watched)
     status = run_cli(arguments)
-    error = capsys.readouterr().err
+    error = without_progress_bars(capsys.readouterr().err)
     assert status == 2, error
     assert error.startswith("error: ") and error.count("\n") == 1, error
     assert message in error, error

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf.errors import UserError
+from mi_nerf.errors import UserError, first_line
 
 
 @contextlib.contextmanager
@@ -41,12 +41,6 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
-
-
-def first_line(error: BaseException) -> str:
-    """The first non-empty line of an exception's message (library messages can be long)."""
-    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
-    return lines[0] if lines else type(error).__name__
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

@@ -18,6 +18,7 @@ place at the end, so an interrupted run never leaves a complete-looking dataset.
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
 import tempfile
@@ -29,7 +30,7 @@ import numpy as np
 
 from mi_nerf import backend
 from mi_nerf.data import cameras, files, surface
-from mi_nerf.errors import UserError
+from mi_nerf.errors import UserError, library_errors
 
 BLENDER_CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF-synthetic datasets' field of view
 DEFAULT_MAX_DEPTH = 8
@@ -99,7 +100,7 @@ def load_scene(name_or_path: str) -> LoadedScene:
     try:
         scene = mi.load_file(str(path))
     except Exception as error:  # Mitsuba raises RuntimeError with a long parser message
-        raise UserError(f"{path}: Mitsuba could not load this scene ({files.first_line(error)})") from None
+        raise UserError(f"{path}: Mitsuba could not load this scene ({files.first_line(error)})") from error
     if not scene.shapes():
         raise UserError(f"{path}: the scene has no shapes to render")
     if not scene.emitters():
@@ -217,10 +218,16 @@ def generate(options: GenerateOptions, out: str | Path, overwrite: bool = False)
             "test": cameras.orbit_poses(options.views[2], centre, distance, options.up_axis),
         }
         if options.surface_points:
-            samples = surface.ground_truth(loaded.scene, options.surface_points, poses["train"], intrinsics,
-                                           np.random.default_rng([options.seed, SURFACE_STREAM]))
+            with library_errors(f"{loaded.name}: Mitsuba could not sample {options.surface_points} surface points",
+                                "lower --surface-points or check the scene's shapes"):
+                samples = surface.ground_truth(loaded.scene, options.surface_points, poses["train"], intrinsics,
+                                               np.random.default_rng([options.seed, SURFACE_STREAM]))
             surface.write(staging / surface.SURFACE_FILE, samples)
-        renderer = ViewRenderer(loaded, intrinsics, options.spp, near)
+        rendering = functools.partial(library_errors, f"{loaded.name}: Mitsuba could not render "
+                                      f"{options.width}x{options.height} at {options.spp} spp",
+                                      "lower --res or --spp, or check the scene")
+        with rendering():
+            renderer = ViewRenderer(loaded, intrinsics, options.spp, near)
         seconds = []
         with tqdm(total=sum(options.views), desc=f"generate {loaded.name}", unit="view",
                   disable=not options.progress) as progress:
@@ -229,7 +236,8 @@ def generate(options: GenerateOptions, out: str | Path, overwrite: bool = False)
                 frames = []
                 for index, matrix in enumerate(matrices):
                     start = time.perf_counter()
-                    image, depth, mask = renderer.render(matrix, seed=options.seed * 1_000_003 + len(seconds))
+                    with rendering():
+                        image, depth, mask = renderer.render(matrix, seed=options.seed * 1_000_003 + len(seconds))
                     files.write_png(staging / split / f"r_{index}.png", straight_srgb(image))
                     files.write_exr(staging / split / f"r_{index}_depth.exr", {"Z": depth, "A": mask})
                     seconds.append(time.perf_counter() - start)

@@ -22,6 +22,7 @@ import drjit as dr
 import numpy as np
 
 from mi_nerf import backend
+from mi_nerf.errors import library_errors
 from mi_nerf.data import cameras, splits, files
 from mi_nerf.rendering import images, sampling
 from mi_nerf.geometry import mesh
@@ -39,7 +40,8 @@ def _evaluate_in_chunks(function, inputs: list[np.ndarray], chunk: int) -> np.nd
     parts = []
     for start in range(0, count, chunk):
         rows = np.minimum(np.arange(start, start + chunk), count - 1)  # pad by repeating the last point
-        with dr.suspend_grad():
+        with dr.suspend_grad(), library_errors(f"evaluating the field at {chunk} points at once", "lower --chunk",
+                                               allocations_only=True):
             tensors = (backend.TensorXf(np.ascontiguousarray(values[rows].T, dtype=np.float32)) for values in inputs)
             result = function(*tensors)
             values = np.asarray(result.numpy())

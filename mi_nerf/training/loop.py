@@ -29,7 +29,7 @@ from mi_nerf import memory
 from mi_nerf.evaluation import metrics
 from mi_nerf import config as configuration
 from mi_nerf.config import TrainConfig, learning_rate_at
-from mi_nerf.errors import UserError
+from mi_nerf.errors import UserError, library_errors
 from mi_nerf.model import NeRFModel
 from mi_nerf.data.rays import RayBatch, RayTable
 
@@ -173,11 +173,13 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
     try:
         while not until(run):
             started = time.perf_counter()
-            batch = draw_batch(run, run.step)
-            run.optimizer.set_learning_rate(run.learning_rate(run.step))
-            run.last = train_step(run.model, run.optimizer, batch, run.config,
-                                  randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
-                                  min(1.0, run.step / run.total_steps))
+            with library_errors(f"training step {run.step + 1} of {run.config.sampling.rays_per_step} rays",
+                                "lower sampling.rays_per_step or optimisation.memory_budget_gb", allocations_only=True):
+                batch = draw_batch(run, run.step)
+                run.optimizer.set_learning_rate(run.learning_rate(run.step))
+                run.last = train_step(run.model, run.optimizer, batch, run.config,
+                                      randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
+                                      min(1.0, run.step / run.total_steps))
             run.step += 1
             update_grid(run)
             dr.sync_thread()  # LLVM kernels run asynchronously: the time must include them
