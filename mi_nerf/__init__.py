@@ -2,7 +2,8 @@
 
 The package is layered; each subpackage imports only those listed before it:
 
-- ``errors``, ``backend``, ``config``: user errors, the Dr.Jit/Mitsuba backend, the run config;
+- ``errors``, ``backend``, ``config``: user errors (and fault injection for the tests), the
+  Dr.Jit/Mitsuba backend, the run config;
 - ``data``: dataset files, cameras, rays, surface samples, dataset generation, built-in scenes;
 - ``fields``: the radiance fields (MLP, hash grid) and the layers they are built of;
 - ``memory``: the memory plan (chunk sizes, peak estimates);

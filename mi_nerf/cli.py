@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mi_nerf.errors import UserError, library_errors
+from mi_nerf.errors import UserError, fault_point, library_errors
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -334,7 +334,7 @@ def _run_render(arguments) -> None:
     start = time.perf_counter()
     with _rendering_errors(chunk):
         for _ in images.render_split(model, split, out, chunk, depth=arguments.depth):
-            pass
+            fault_point("view")
     print(f"wrote {len(split)} views of {split.intrinsics.width}x{split.intrinsics.height} to {out} in "
           f"{time.perf_counter() - start:.1f} s; peak memory {memory.peak_resident_gb():.1f} GB")
 

@@ -1,10 +1,15 @@
 """User mistakes: the one exception type the CLI prints on one line, and the wrapper that
-turns a library's refusal of the user's input into one."""
+turns a library's refusal of the user's input into one; and fault injection for the tests
+(:func:`fault_point`)."""
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import os
+import signal
 
+KILL_AT = "MI_NERF_KILL_AT"
 ALLOCATION_MESSAGES = ("out of memory", "jit_malloc", "invalid size", "size too large", "cannot allocate",
                        "bad_alloc", "exceeds")
 
@@ -52,3 +57,33 @@ def library_errors(what: str, advice: str, allocations_only: bool = False):
         if allocations_only and not is_allocation_failure(error):
             raise
         raise UserError(f"{what}: {first_line(innermost(error))}; {advice}") from error
+
+
+_points_reached: collections.Counter = collections.Counter()
+
+
+def fault_point(name: str) -> None:
+    """Fault injection for the tests: a process SIGKILLs itself at point ``name``.
+
+    ``MI_NERF_KILL_AT=NAME`` (or ``NAME:N``) kills the process, with SIGKILL and nothing
+    cleaned up, the first (or N-th) time it reaches point NAME. The points:
+
+    - ``write``: inside every atomic write (mi_nerf.data.files.atomic_path), after the
+      temporary file is complete and before it is renamed onto the target;
+    - ``swap``: in mi_nerf.data.files.replace_directory, after the old folder is moved aside
+      and before the new one takes its place;
+    - ``view``: after each view generate, render and eval write;
+    - ``step``: after each training step (its hooks run);
+    - ``frame``: after each frame of ``render --path``.
+
+    Without the variable a point costs one environment look-up.
+    """
+    wanted = os.environ.get(KILL_AT)
+    if not wanted:
+        return
+    target, _, count = wanted.partition(":")
+    if target != name:
+        return
+    _points_reached[name] += 1
+    if _points_reached[name] == int(count or 1):
+        os.kill(os.getpid(), signal.SIGKILL)

@@ -1,5 +1,8 @@
 """Image and depth file I/O, all writes atomic (temporary file in the same folder + rename).
 
+A temporary is named ``.NAME.PID.XXXXXXXX.tmpSUFFIX``; one whose process is gone (killed
+mid-write) is removed by the next write of the same file (:func:`remove_stale_temporaries`).
+
 - PNG: 8-bit RGBA (or RGB), through imageio.
 - EXR: float32 channels through the OpenEXR 3.x API. (imageio has no EXR backend here and
   silently writes a TIFF under an .exr name, so it is never used for EXR.)
@@ -8,6 +11,7 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import math
 import os
@@ -17,19 +21,49 @@ from pathlib import Path
 
 import numpy as np
 
-from mi_nerf.errors import UserError, first_line
+from mi_nerf.errors import UserError, fault_point, first_line
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by someone else
+        return True
+    return True
+
+
+def owner_pid(name: str, prefix: str) -> int | None:
+    """The process id in a temporary's name ``PREFIX.PID.rest``, or None when it has none."""
+    pid = name[len(prefix):].split(".", 1)[0].split("-", 1)[0]
+    return int(pid) if pid.isdigit() else None
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Delete the temporaries of ``path`` (``.NAME.PID.*.tmpSUFFIX``, :func:`atomic_path`) whose
+    writer process no longer runs: what a writer killed mid-write left behind."""
+    prefix = f".{path.name}."
+    for stale in path.parent.glob(f"{glob.escape(prefix)}*.tmp{glob.escape(path.suffix)}"):
+        pid = owner_pid(stale.name, prefix)
+        if pid is not None and not process_alive(pid):
+            stale.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path next to ``path``; rename it onto ``path`` only on success."""
+    """Yield a temporary path next to ``path``; rename it onto ``path`` only on success. Stale
+    temporaries of ``path`` are removed first (:func:`remove_stale_temporaries`)."""
     path = Path(path)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+    remove_stale_temporaries(path)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp" + path.suffix,
                                          dir=path.parent)
     os.close(handle)
     try:
         yield Path(temporary)
         os.chmod(temporary, 0o666 & ~_umask())  # mkstemp makes 0600 files
+        fault_point("write")
         os.replace(temporary, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -181,16 +215,41 @@ def make_output_folder(path: str | os.PathLike) -> Path:
     return path
 
 
+def staging_directory(destination: Path) -> Path:
+    """A new hidden folder beside ``destination`` to assemble it in: ``.NAME.partial-PID-XXXX``
+    (:func:`recover_directory` removes it once its process is gone)."""
+    return Path(tempfile.mkdtemp(prefix=f".{destination.name}.partial-{os.getpid()}-", dir=destination.parent))
+
+
+def recover_directory(destination: Path) -> None:
+    """Undo what a killed :func:`replace_directory` or assembly left beside ``destination``:
+    a folder moved aside (``.NAME.old-PID``) goes back when ``destination`` is missing (the kill
+    came between the two renames) and is deleted otherwise; staging folders
+    (:func:`staging_directory`) of processes that are gone are deleted."""
+    for kind in ("old", "partial"):
+        prefix = f".{destination.name}.{kind}-"
+        for left in destination.parent.glob(f"{glob.escape(prefix)}*"):
+            pid = owner_pid(left.name, prefix)
+            if pid is None or process_alive(pid):
+                continue
+            if kind == "old" and not destination.exists():
+                os.replace(left, destination)
+            else:
+                shutil.rmtree(left, ignore_errors=True)
+
+
 def replace_directory(source: Path, destination: Path) -> None:
     """Move the finished folder ``source`` onto ``destination``, replacing what was there.
 
     The old folder is first renamed aside, so at every moment ``destination`` is either the
-    complete old folder or the complete new one.
+    complete old folder or the complete new one, or (killed between the two renames) missing
+    with the old one beside it, which :func:`recover_directory` puts back.
     """
     trash = None
     if destination.exists():
         trash = destination.with_name(f".{destination.name}.old-{os.getpid()}")
         os.replace(destination, trash)
+    fault_point("swap")
     os.replace(source, destination)
     if trash is not None:
         shutil.rmtree(trash, ignore_errors=True)

@@ -13,7 +13,9 @@ Blender's: ``srgb(rgb / a)`` (0 where a = 0) and ``a``.
 and whether a training camera sees them (:mod:`mi_nerf.data.surface`), for scoring meshes.
 
 The dataset is assembled in a hidden temporary folder next to the output and renamed into
-place at the end, so an interrupted run never leaves a complete-looking dataset.
+place at the end, so an interrupted run never leaves a complete-looking dataset; what a
+killed run left there is cleaned up (or an old dataset moved aside put back) when the next
+one starts (mi_nerf.data.files.recover_directory).
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ from __future__ import annotations
 import functools
 import math
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +31,7 @@ import numpy as np
 
 from mi_nerf import backend
 from mi_nerf.data import cameras, files, surface
-from mi_nerf.errors import UserError, library_errors
+from mi_nerf.errors import UserError, fault_point, library_errors
 
 BLENDER_CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF-synthetic datasets' field of view
 DEFAULT_MAX_DEPTH = 8
@@ -185,15 +186,16 @@ def _check_options(options: GenerateOptions) -> None:
 
 
 def _prepare_output(out: Path, overwrite: bool) -> Path:
-    """Check ``out`` may be written and return a fresh temporary folder beside it."""
+    """Check ``out`` may be written and return a fresh temporary folder beside it, after
+    recovering from a killed run (mi_nerf.data.files.recover_directory)."""
+    files.recover_directory(out.resolve())
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise UserError(f"{out}: folder exists and is not empty; pass --overwrite to replace it")
-    parent = out.resolve().parent
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+        out.resolve().parent.mkdir(parents=True, exist_ok=True)
+        return files.staging_directory(out.resolve())
     except OSError as error:
         raise UserError(f"{out}: cannot write here ({error.strerror})") from None
 
@@ -241,6 +243,7 @@ def generate(options: GenerateOptions, out: str | Path, overwrite: bool = False)
                     files.write_png(staging / split / f"r_{index}.png", straight_srgb(image))
                     files.write_exr(staging / split / f"r_{index}_depth.exr", {"Z": depth, "A": mask})
                     seconds.append(time.perf_counter() - start)
+                    fault_point("view")
                     frames.append({"file_path": f"./{split}/r_{index}", "rotation": 2 * math.pi / max(len(matrices), 1),
                                    "transform_matrix": matrix.tolist()})
                     progress.update()

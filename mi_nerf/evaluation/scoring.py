@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from mi_nerf.data import files, splits
+from mi_nerf.errors import fault_point
 from mi_nerf.data.rays import RayTable
 from mi_nerf.evaluation import metrics
 from mi_nerf.model import NeRFModel
@@ -48,6 +49,7 @@ def score_views(model: NeRFModel, split: splits.Split, chunk: int, depth: str = 
     for index, image in images:
         seconds.append(time.perf_counter() - started)
         scores.append(score_view(image, split, table, index))
+        fault_point("view")
         started = time.perf_counter()
     return scores, seconds
 

@@ -25,7 +25,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from mi_nerf.data import files
-from mi_nerf.errors import UserError
+from mi_nerf.errors import UserError, fault_point
 
 COLOUR_MAP = "turbo"
 QUALITY = 8  # imageio's ffmpeg quality, 0 .. 10
@@ -95,6 +95,7 @@ def render_frames(folder: Path, poses: np.ndarray, render_frame: Callable, depth
         files.write_png(depth_path, depth_picture(np.asarray(depth, np.float64), np.asarray(opacity, np.float64),
                                                   depth_range))
         rendered += 1
+        fault_point("frame")
     return rendered, reused
 
 

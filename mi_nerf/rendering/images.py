@@ -87,6 +87,7 @@ def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics
 def render_split(model: RayRenderer, split: splits.Split, out: str | Path, chunk: int, progress: bool = True,
                  table: RayTable | None = None, depth: str = "expected"):
     """Render every view of ``split`` into folder ``out``; yields (index, RenderedImage).
+    ``render.json`` is written after the last view: a folder without it is incomplete.
 
     ``table``: the split's rays, when the caller already built them.
     """
@@ -94,11 +95,11 @@ def render_split(model: RayRenderer, split: splits.Split, out: str | Path, chunk
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    files.write_json(out / "render.json", {"split": split.name, "views": len(split), "depth": depth,
-                                           "depth_channels": "Z = z-depth of the estimator, A = accumulated opacity"})
     table = RayTable(split) if table is None else table
     for index in tqdm(range(len(split)), desc=f"render {split.name}", unit="view", disable=not progress):
         image = render_view(model, table, index, split.intrinsics, chunk, depth)
         files.write_png(out / f"r_{index}.png", image.colour)
         files.write_exr(out / f"r_{index}_depth.exr", {"Z": image.z_depth, "A": image.opacity})
         yield index, image
+    files.write_json(out / "render.json", {"split": split.name, "views": len(split), "depth": depth,
+                                           "depth_channels": "Z = z-depth of the estimator, A = accumulated opacity"})

@@ -26,6 +26,7 @@ from mi_nerf.training import checkpoint, randomness, run_folder, sizing
 from mi_nerf.training.step import StepStats, train_step
 from mi_nerf.data import splits, files
 from mi_nerf import memory
+from mi_nerf.errors import fault_point
 from mi_nerf.evaluation import metrics
 from mi_nerf import config as configuration
 from mi_nerf.config import TrainConfig, learning_rate_at
@@ -186,6 +187,7 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
             run.trained_seconds += time.perf_counter() - started
             for hook in hooks:
                 hook.after_step(run)
+            fault_point("step")
     finally:
         for hook in hooks:
             if hasattr(hook, "close"):
@@ -237,15 +239,27 @@ class Validation:
 
 
 class Checkpoints:
-    """Writes the checkpoint every ``checkpoint_every`` steps and at the last step."""
+    """Writes the checkpoint every ``checkpoint_every`` steps and at the last step. A write the
+    file system refuses (a full disk, a read-only folder) stops the run with a UserError that
+    names the last good checkpoint, which the atomic write left in place."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, saved_step: int | None = None):
         self.path = path
+        self.saved_step = saved_step
+        """The step of the checkpoint on disk (None: none yet)."""
 
     def after_step(self, run: TrainingRun) -> None:
         if run.step % run.config.logging.checkpoint_every and run.step != run.config.optimisation.iterations:
             return
-        checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+        try:
+            checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+        except OSError as error:
+            kept = ("no checkpoint was written yet" if self.saved_step is None
+                    else f"the last good checkpoint ({self.path}, step {self.saved_step}) is kept")
+            raise UserError(f"{self.path}: cannot write the checkpoint of step {run.step} "
+                            f"({error.strerror or error}); {kept}. Free space or make the folder writable, then "
+                            "continue with --resume") from error
+        self.saved_step = run.step
 
 
 class ProgressBar:
@@ -300,12 +314,11 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
         announce(run.plan.describe())
     files.make_output_folder(folder)
     run_folder.remove_stale_temporaries(folder)
-    if resume_run:
-        run_folder.truncate_metrics(folder, run.step)
+    run_folder.truncate_metrics(folder, run.step)  # a fresh run (step 0) drops a killed run's lines
     run_folder.write_config(folder, run.config, training.dataset, downscale)
     log = MetricsLog(folder / run_folder.METRICS)
     validation = Validation(folder / run_folder.METRICS)
-    hooks = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT)]
+    hooks = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]
     if progress:
         hooks.append(ProgressBar(run, log, validation))
     fit(run, hooks)
