@@ -133,7 +133,7 @@ def _run_generate(arguments) -> None:
 
     width, height = arguments.res
     memory.check(memory.generate_estimate(width, height, sum(arguments.views), max(0, arguments.surface_points)))
-    options = generate.GenerateOptions(scene=arguments.scene, width=arguments.res[0], height=arguments.res[1],
+    options = generate.GenerateOptions(scene=arguments.scene, width=width, height=height,
                                        views=arguments.views, spp=arguments.spp, seed=arguments.seed,
                                        up_axis=arguments.up, surface_points=arguments.surface_points)
     info = generate.generate(options, arguments.out, overwrite=arguments.overwrite)

@@ -36,7 +36,8 @@ def process_alive(pid: int) -> bool:
 
 
 def owner_pid(name: str, prefix: str) -> int | None:
-    """The process id in a temporary's name ``PREFIX.PID.rest``, or None when it has none."""
+    """The process id in a hidden name ``PREFIX`` + PID + ``.rest`` or ``-rest`` (a temporary,
+    a staging folder, a folder moved aside), or None when it has none."""
     pid = name[len(prefix):].split(".", 1)[0].split("-", 1)[0]
     return int(pid) if pid.isdigit() else None
 
