@@ -13,14 +13,16 @@ Blender's: ``srgb(rgb / a)`` (0 where a = 0) and ``a``.
 and whether a training camera sees them (:mod:`mi_nerf.data.surface`), for scoring meshes.
 
 The dataset is assembled in a hidden temporary folder next to the output and renamed into
-place at the end, so an interrupted run never leaves a complete-looking dataset.
+place at the end, so an interrupted run never leaves a complete-looking dataset; what a
+killed run left there is cleaned up (or an old dataset moved aside put back) when the next
+one starts (mi_nerf.data.files.recover_directory).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +31,7 @@ import numpy as np
 
 from mi_nerf import backend
 from mi_nerf.data import cameras, files, surface
-from mi_nerf.errors import UserError
+from mi_nerf.errors import UserError, fault_point, library_errors
 
 BLENDER_CAMERA_ANGLE_X = 0.6911112070083618  # the NeRF-synthetic datasets' field of view
 DEFAULT_MAX_DEPTH = 8
@@ -99,7 +101,7 @@ def load_scene(name_or_path: str) -> LoadedScene:
     try:
         scene = mi.load_file(str(path))
     except Exception as error:  # Mitsuba raises RuntimeError with a long parser message
-        raise UserError(f"{path}: Mitsuba could not load this scene ({files.first_line(error)})") from None
+        raise UserError(f"{path}: Mitsuba could not load this scene ({files.first_line(error)})") from error
     if not scene.shapes():
         raise UserError(f"{path}: the scene has no shapes to render")
     if not scene.emitters():
@@ -184,15 +186,16 @@ def _check_options(options: GenerateOptions) -> None:
 
 
 def _prepare_output(out: Path, overwrite: bool) -> Path:
-    """Check ``out`` may be written and return a fresh temporary folder beside it."""
+    """Check ``out`` may be written and return a fresh temporary folder beside it, after
+    recovering from a killed run (mi_nerf.data.files.recover_directory)."""
+    files.recover_directory(out.resolve())
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise UserError(f"{out}: folder exists and is not empty; pass --overwrite to replace it")
-    parent = out.resolve().parent
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+        out.resolve().parent.mkdir(parents=True, exist_ok=True)
+        return files.staging_directory(out.resolve())
     except OSError as error:
         raise UserError(f"{out}: cannot write here ({error.strerror})") from None
 
@@ -217,10 +220,16 @@ def generate(options: GenerateOptions, out: str | Path, overwrite: bool = False)
             "test": cameras.orbit_poses(options.views[2], centre, distance, options.up_axis),
         }
         if options.surface_points:
-            samples = surface.ground_truth(loaded.scene, options.surface_points, poses["train"], intrinsics,
-                                           np.random.default_rng([options.seed, SURFACE_STREAM]))
+            with library_errors(f"{loaded.name}: Mitsuba could not sample {options.surface_points} surface points",
+                                "lower --surface-points or check the scene's shapes"):
+                samples = surface.ground_truth(loaded.scene, options.surface_points, poses["train"], intrinsics,
+                                               np.random.default_rng([options.seed, SURFACE_STREAM]))
             surface.write(staging / surface.SURFACE_FILE, samples)
-        renderer = ViewRenderer(loaded, intrinsics, options.spp, near)
+        rendering = functools.partial(library_errors, f"{loaded.name}: Mitsuba could not render "
+                                      f"{options.width}x{options.height} at {options.spp} spp",
+                                      "lower --res or --spp, or check the scene")
+        with rendering():
+            renderer = ViewRenderer(loaded, intrinsics, options.spp, near)
         seconds = []
         with tqdm(total=sum(options.views), desc=f"generate {loaded.name}", unit="view",
                   disable=not options.progress) as progress:
@@ -229,10 +238,12 @@ def generate(options: GenerateOptions, out: str | Path, overwrite: bool = False)
                 frames = []
                 for index, matrix in enumerate(matrices):
                     start = time.perf_counter()
-                    image, depth, mask = renderer.render(matrix, seed=options.seed * 1_000_003 + len(seconds))
+                    with rendering():
+                        image, depth, mask = renderer.render(matrix, seed=options.seed * 1_000_003 + len(seconds))
                     files.write_png(staging / split / f"r_{index}.png", straight_srgb(image))
                     files.write_exr(staging / split / f"r_{index}_depth.exr", {"Z": depth, "A": mask})
                     seconds.append(time.perf_counter() - start)
+                    fault_point("view")
                     frames.append({"file_path": f"./{split}/r_{index}", "rotation": 2 * math.pi / max(len(matrices), 1),
                                    "transform_matrix": matrix.tolist()})
                     progress.update()
