@@ -21,6 +21,18 @@ class Preset:
     """Group -> {key: value}, and top-level keys -> value."""
 
 
+def decay_over_run(iterations: int, learning_rate: float) -> dict:
+    """Optimisation values: ``iterations`` steps whose learning rate decays exponentially from
+    ``learning_rate`` to a tenth of it at the last step (lr(k) = lr 0.1^(k / iterations))."""
+    return dict(iterations=iterations, learning_rate=learning_rate, schedule="exponential", lr_decay=0.1,
+                decay_steps=iterations)
+
+
+def validate_and_save_every(steps: int) -> dict:
+    """Logging values: a one-view validation and a checkpoint every ``steps`` steps."""
+    return dict(validate_every=steps, validation_views=1, checkpoint_every=steps)
+
+
 PRESETS: dict[str, Preset] = {
     "fast": Preset(
         "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
@@ -29,10 +41,9 @@ PRESETS: dict[str, Preset] = {
         {"field": dict(kind="hash", hidden_width=64, colour_width=64, direction_frequencies=4),
          "sampling": dict(rays_per_step=1024, samples_coarse=128, samples_fine=0, grid_resolution=64,
                           grid_warmup=100, grid_update_every=16),
-         "optimisation": dict(iterations=3000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
-                              decay_steps=3000),
+         "optimisation": decay_over_run(3000, 1e-2),
          "loss": dict(distortion_weight=0.01),
-         "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)}),
+         "logging": validate_and_save_every(500)}),
     "surface": Preset(
         "a surface: the 'sdf' field (NeuS on an 8-level hash grid, sphere initialisation, eikonal term), 64 "
         "samples per ray with early termination, 512 rays, random backgrounds; dense rendering, no occupancy grid",
@@ -40,20 +51,18 @@ PRESETS: dict[str, Preset] = {
                        colour_width=64, direction_frequencies=4, cos_anneal_steps=300),
          "sampling": dict(rays_per_step=512, samples_coarse=64, samples_fine=0, grid_resolution=0,
                           termination_threshold=1e-3),
-         "optimisation": dict(iterations=2000, learning_rate=1e-2, schedule="exponential", lr_decay=0.1,
-                              decay_steps=2000),
+         "optimisation": decay_over_run(2000, 1e-2),
          "loss": dict(eikonal_weight=0.1),
-         "logging": dict(validate_every=500, validation_views=1, checkpoint_every=500)}),
+         "logging": validate_and_save_every(500)}),
     "cpu": Preset(
         "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
         "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
         {"field": dict(kind="mlp", mlp_depth=4, width=128, skip_layer=2, direction_width=64,
                        position_frequencies=8, direction_frequencies=4, density_activation="softplus"),
          "sampling": dict(rays_per_step=512, samples_coarse=32, samples_fine=64),
-         "optimisation": dict(iterations=900, learning_rate=2e-3, schedule="exponential", lr_decay=0.1,
-                              decay_steps=900),
+         "optimisation": decay_over_run(900, 2e-3),
          "loss": dict(distortion_weight=0.1, distortion_decay=0.3),
-         "logging": dict(validate_every=300, validation_views=1, checkpoint_every=300)}),
+         "logging": validate_and_save_every(300)}),
     "seed-single": Preset(
         "the reference SingleNeRF: 8x256, Ns = 256, 4096 rays, lr 5e-4, StepLR 0.9 / 1000 (a GPU)",
         {"sampling": dict(rays_per_step=4096, samples_coarse=256, samples_fine=0),
