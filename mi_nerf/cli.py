@@ -201,22 +201,37 @@ def _run_train(arguments) -> None:
     out = Path(arguments.out)
     overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
     downscale = arguments.downscale or 1
-    if arguments.resume:
+    resume = arguments.resume
+    if resume:
         stored, _ = run_folder.open_run(out)
         if arguments.preset or arguments.config or arguments.downscale:
             raise UserError("--resume continues the stored configuration; drop --preset, --config and --downscale")
         config = configuration.resolve(None, None, overrides, base=stored)
         downscale = run_folder.trained_downscale(out)
     else:
-        if (out / run_folder.CHECKPOINT).exists():
-            raise UserError(f"{out}: already holds a training run; pass --resume to continue it "
-                            "or choose another --out")
         config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
+        if (out / run_folder.CHECKPOINT).exists():
+            if not _is_the_same_run(out, arguments.data, config, downscale):
+                raise UserError(f"{out}: already holds a training run of another dataset or configuration; pass "
+                                "--resume to continue it with its own configuration, or choose another --out")
+            print(f"{out}: continuing the run this same command started, from its checkpoint")
+            resume = True
     _check_training_sizes(arguments.data, config, downscale)
-    run, last = loop.train_in_folder(arguments.data, out, config, resume_run=arguments.resume, announce=print,
+    run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
                                       downscale=downscale)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
+
+
+def _is_the_same_run(out: Path, dataset, config, downscale: int) -> bool:
+    """Whether run folder ``out`` was started by this same ``train`` command: the same dataset
+    folder, resolved configuration and downscale factor (so that rerunning a killed command
+    continues it, as ``--resume`` would)."""
+    from mi_nerf.training import run_folder
+
+    stored, stored_dataset = run_folder.open_run(out)
+    return (stored == config and stored_dataset.resolve() == Path(dataset).resolve()
+            and run_folder.trained_downscale(out) == downscale)
 
 
 def _check_training_sizes(dataset, config, downscale: int) -> None:

@@ -86,6 +86,26 @@ def test_train_killed_writing_its_second_checkpoint_resumes_from_the_first(spher
     assert metrics_steps(run) == list(range(1, 9)) and hidden(run) == []
 
 
+@pytest.mark.slow  # a killed process of its own: 1-4 s
+def test_train_killed_after_a_checkpoint_continues_when_the_same_command_is_rerun(sphere_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    arguments = ["train", sphere_dataset, "--out", run, *SHORT_TRAIN]
+    killed(arguments, "step:6")  # after the step-4 checkpoint
+    assert int(checkpoint.read(run / run_folder.CHECKPOINT)["step"]) == 4
+    status, out, _ = run_cli_captured(arguments, capsys)
+    assert status == 0 and "continuing the run this same command started" in out
+    assert int(checkpoint.read(run / run_folder.CHECKPOINT)["step"]) == 8
+    assert metrics_steps(run) == list(range(1, 9)) and hidden(run) == []
+
+
+def test_train_into_a_run_of_another_configuration_is_refused_and_changes_nothing(run_copy, sphere_dataset, capsys):
+    before = snapshot(run_copy)
+    status, _, error = run_cli_captured(["train", sphere_dataset, "--out", run_copy, *TINY_TRAIN, "--iters", "9"],
+                                        capsys)
+    assert status == 2 and "already holds a training run of another dataset or configuration" in error
+    assert snapshot(run_copy) == before
+
+
 @pytest.mark.parametrize("command, at", [("render", "view:1"), ("render", "write:2"), ("eval", "view:1"),
                                          ("eval", "write:1")])
 @pytest.mark.slow  # a killed process of its own: 1-4 s
