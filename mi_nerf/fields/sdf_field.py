@@ -2,7 +2,8 @@
 
     g   = hashgrid(u)                          u = (x_n + 1) / 2, L levels x F features
     h   = softplus_100(W_0 concat(x_n, g) + b_0)   hidden_width (softplus(100 z) / 100)
-    (f, z) = W_1 h + b_1                       signed distance (box-normalised units), geometry features
+    f   = w_f h + b_f                          signed distance (box-normalised units)
+    z   = W_z h + b_z                          geometry features (only at the midpoints)
     n   = grad f / |grad f|                    central differences of f (below)
     rgb = sigmoid(W_4 relu(W_3 relu(W_2 concat(z, n, gamma(d)) + b_2) + b_3) + b_4)
 
@@ -13,8 +14,8 @@ are box-normalised, so f is a distance there and |grad f| = 1 is the eikonal con
 Geometric initialisation, as instant-nsr-pl's ``VanillaMLP`` with ``sphere_init`` (after
 SAL / IGR) but with a quadrature for its random rows: W_0's columns of x_n are H unit
 directions u_j spread evenly over the sphere (a Fibonacci lattice, rotated at random by
-the seed) where instant-nsr-pl draws N(0, 2 / H), its grid columns and b_0 are 0; W_1's row
-of f is 4 / H, its bias -r. For u uniform on the sphere E[relu(u . x)] = |x| / 4, so
+the seed) where instant-nsr-pl draws N(0, 2 / H), its grid columns and b_0 are 0; w_f is
+4 / H, b_f is -r. For u uniform on the sphere E[relu(u . x)] = |x| / 4, so
 
     f(x) = (4 / H) sum_j relu(u_j . x) - r  ~  |x_n| - r
 
@@ -181,7 +182,8 @@ class SDFField(HashGridParameters):
         directions = encoded_width(config.direction_frequencies) if config.view_dependent else 0
         layers = {
             "geometry.0": (config.hidden_width, 3 + config.grid_features),
-            "geometry.1": (1 + config.geometry_features, config.hidden_width),
+            "geometry.sdf": (1, config.hidden_width),
+            "geometry.features": (config.geometry_features, config.hidden_width),
             "colour.0": (config.colour_width, config.geometry_features + 3 + directions),
             "colour.1": (config.colour_width, config.colour_width),
             "colour.2": (3, config.colour_width),
@@ -198,10 +200,9 @@ class SDFField(HashGridParameters):
         parameters["sharpness"][:] = config.initial_sharpness
         hidden = config.hidden_width
         parameters["geometry.0.weight"][:, :3] = sphere_directions(hidden, generator)
-        last = parameters["geometry.1.weight"]
-        last[0] = 4.0 / hidden
-        last[1:] = uniform_weights(last[1:].shape, 1.0, generator)
-        parameters["geometry.1.bias"][0] = -config.sphere_radius
+        parameters["geometry.sdf.weight"][:] = 4.0 / hidden
+        parameters["geometry.sdf.bias"][:] = -config.sphere_radius
+        parameters["geometry.features.weight"] = uniform_weights(shapes["geometry.features.weight"], 1.0, generator)
         for name in ("colour.0", "colour.1", "colour.2"):
             gain = 1.0 if name == "colour.2" else 2.0
             parameters[f"{name}.weight"] = uniform_weights(shapes[f"{name}.weight"], gain, generator)
@@ -217,15 +218,14 @@ class SDFField(HashGridParameters):
         """h of the finite differences: ``gradient_step`` cells of the finest level, box-normalised."""
         return self.config.gradient_step * 2.0 / self.config.finest_resolution
 
-    def geometry(self, points):
-        """TensorXf (1 + geometry_features, N): (f, z) at (3, N) box-normalised points."""
+    def hidden(self, points):
+        """TensorXf (hidden_width, N): the geometry MLP's hidden layer h at (3, N) box-normalised points."""
         pre_activation = affine(self._parameters, "geometry.0", points, self._grid_features(points))
-        hidden = softplus(SOFTPLUS_SHARPNESS * pre_activation) * (1.0 / SOFTPLUS_SHARPNESS)
-        return affine(self._parameters, "geometry.1", hidden)
+        return softplus(SOFTPLUS_SHARPNESS * pre_activation) * (1.0 / SOFTPLUS_SHARPNESS)
 
     def sdf_at(self, points):
         """f TensorXf (N,) at (3, N) box-normalised points (box-normalised units)."""
-        return self.geometry(points)[0]
+        return affine(self._parameters, "geometry.sdf", self.hidden(points))[0]
 
     def density_at(self, points):
         """:func:`logistic_density` of f at (3, N) box-normalised points (no colour)."""
@@ -243,16 +243,18 @@ class SDFField(HashGridParameters):
         """The renderer's inputs for N intervals: their midpoints ``points`` (3, N), the rays'
         unit ``directions`` (3, N) and the intervals' ``lengths`` (N,), all box-normalised;
         ``anneal_ratio`` the cos-annealing ratio r. The geometry MLP runs on 7 N points (the
-        centres and their six neighbours, :func:`offset_points`)."""
+        centres and their six neighbours, :func:`offset_points`) up to f; the features z only
+        at the centres."""
         count = points.shape[1]
         step = self.gradient_step
-        output = self.geometry(offset_points(points, step))
-        sdf, gradient, laplacian = central_differences(output[0], step)
+        hidden = self.hidden(offset_points(points, step))
+        sdf, gradient, laplacian = central_differences(affine(self._parameters, "geometry.sdf", hidden)[0], step)
         norm = dr.sqrt(dr.sum(dr.square(gradient), axis=0)) + NORMAL_EPSILON
         normals = gradient / dr.reshape(backend.TensorXf, norm, (1, count))
         cosine = dr.sum(normals * directions, axis=0)
         alpha = logistic_alphas(sdf, cosine, lengths, self.sharpness, anneal_ratio)
-        rgb = self.colour_from(output[1:, :count], normals, directions)
+        features = affine(self._parameters, "geometry.features", hidden[:, :count])
+        rgb = self.colour_from(features, normals, directions)
         return SurfaceSamples(alpha, rgb, gradient, laplacian)
 
     def anneal_ratio(self, step: int | None) -> float:
