@@ -33,8 +33,8 @@ Sizes checked before a command starts (:class:`Estimate`, :func:`check`): every 
 allocates by a number the user typed estimates its peak from those numbers alone, before it
 loads or renders anything, and refuses what exceeds the memory available now
 (:func:`available_memory`) in one line naming the estimate, the memory and the option to
-turn. The per-item constants below were fitted to peaks measured with ``ru_maxrss``
-(tests/test_size_checks.py pins each within 2x of a measured peak's growth).
+turn. The per-item constants below were fitted to measured peaks (:func:`peak_resident_gb`;
+tests/test_size_checks.py pins each within 2x of a measured peak's growth).
 """
 
 from __future__ import annotations
@@ -120,13 +120,19 @@ def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:
     return max(field.hidden_width, field.colour_width, field.grid_features)
 
 
+def forward_bytes_per_sample(config: TrainConfig) -> float:
+    """Bytes of the field's forward pass (no AD graph) at one sample or point: FORWARD_FACTOR x
+    (widest layer + RENDER_FLOATS) floats."""
+    return BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
+
+
 def render_bytes_per_ray(config: TrainConfig) -> float:
     """Estimated peak bytes of rendering (no AD graph) per ray of a chunk: a single-field
     model renders packed (mi_nerf.rendering.march), PACKED_FLOATS per interval; a coarse + fine one
     dense (module docstring)."""
     if not config.double:
         return BYTES_PER_FLOAT * PACKED_FLOATS * config.sampling.samples_coarse
-    return BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS) * max(samples_per_pass(config))
+    return forward_bytes_per_sample(config) * max(samples_per_pass(config))
 
 
 def packed_field_bytes(config: TrainConfig) -> float:
@@ -137,10 +143,8 @@ def packed_field_bytes(config: TrainConfig) -> float:
 
 def packed_segment_samples(config: TrainConfig) -> int:
     """The most candidate samples a packed render's segment takes at once (mi_nerf.rendering.march):
-    :func:`packed_field_bytes` of the field's activations, FORWARD_FACTOR x (widest +
-    RENDER_FLOATS) floats a sample."""
-    per_sample = BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
-    return max(1, int(packed_field_bytes(config) // per_sample))
+    :func:`packed_field_bytes` of the field's activations, :func:`forward_bytes_per_sample` a sample."""
+    return max(1, int(packed_field_bytes(config) // forward_bytes_per_sample(config)))
 
 
 def data_bytes(pixels: int) -> float:
@@ -300,9 +304,8 @@ def loading_bytes(views: int, width: int, height: int, downscale: int) -> float:
 
 def grid_bytes(config: TrainConfig) -> float:
     """Bytes of refreshing the occupancy grid: every one of its resolution^3 cells evaluated
-    at once, FORWARD_FACTOR x (widest + RENDER_FLOATS) floats a cell."""
-    cells = config.sampling.grid_resolution ** 3
-    return cells * BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
+    at once, :func:`forward_bytes_per_sample` a cell."""
+    return config.sampling.grid_resolution ** 3 * forward_bytes_per_sample(config)
 
 
 def training_estimate(config: TrainConfig, views: int, width: int, height: int, downscale: int) -> Estimate:
@@ -338,11 +341,10 @@ def render_estimate(config: TrainConfig, views: int, width: int, height: int, do
 
 def mesh_estimate(config: TrainConfig, resolution: int, chunk: int) -> Estimate:
     """``mi-nerf mesh``: BASE_BYTES + LATTICE_BYTES_PER_POINT R^3 + a chunk of min(chunk, R^3)
-    points: LATTICE_CHUNK_BYTES_PER_POINT + the field's forward pass, FORWARD_FACTOR x
-    (widest + RENDER_FLOATS) floats, a point."""
+    points: LATTICE_CHUNK_BYTES_PER_POINT + the field's forward pass (:func:`forward_bytes_per_sample`),
+    a point."""
     points = resolution ** 3
-    per_point = LATTICE_CHUNK_BYTES_PER_POINT + BYTES_PER_FLOAT * FORWARD_FACTOR * (
-        widest_layer(config.field) + RENDER_FLOATS)
+    per_point = LATTICE_CHUNK_BYTES_PER_POINT + forward_bytes_per_sample(config)
     peak = BASE_BYTES + LATTICE_BYTES_PER_POINT * points + per_point * min(chunk, points)
     return Estimate(f"a mesh at resolution {resolution} in chunks of {chunk} points", peak,
                     "lower --resolution or --chunk")
