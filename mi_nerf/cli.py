@@ -289,16 +289,22 @@ def _run_command(commands, parent, name: str, handler, help: str, description: s
     return command
 
 
-def _load_for_rendering(arguments):
-    """(model, config, dataset) of ``arguments.run``, with ``--render-threshold`` applied."""
-    from mi_nerf.training import checkpoint
+def _load_for_rendering(arguments, frames: int = 0):
+    """(model, config, dataset, downscale, chunk) of ``arguments.run`` for render, eval and
+    render --path: ``--render-threshold`` applied, the downscale and chunk chosen, and the
+    sizes checked (:func:`_check_rendering_sizes`) before any image is loaded."""
     from mi_nerf import config as configuration
+    from mi_nerf import memory
+    from mi_nerf.training import checkpoint, run_folder
 
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
     if arguments.render_threshold is not None:
         config = configuration.replace(config, sampling={"render_threshold": arguments.render_threshold})
         model.config = config
-    return model, config, dataset
+    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
+    chunk = arguments.chunk or memory.render_chunk(config)
+    _check_rendering_sizes(arguments, config, dataset, downscale, chunk, frames)
+    return model, config, dataset, downscale, chunk
 
 
 def _unit_interval(text: str) -> float:
@@ -329,7 +335,6 @@ def _add_render(commands, parent) -> None:
 def _run_render(arguments) -> None:
     import time
 
-    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.rendering import images
     from mi_nerf import memory
@@ -338,10 +343,7 @@ def _run_render(arguments) -> None:
         _run_render_path(arguments)
         return
 
-    model, config, dataset = _load_for_rendering(arguments)
-    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
-    chunk = arguments.chunk or memory.render_chunk(config)
-    _check_rendering_sizes(arguments, config, dataset, downscale, chunk)
+    model, config, dataset, downscale, chunk = _load_for_rendering(arguments)
     split = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     if arguments.views:
         split = splits.first_views(split, arguments.views)
@@ -358,18 +360,13 @@ def _run_render_path(arguments) -> None:
     import numpy as np
 
     from mi_nerf.geometry import camera_path, field_functions, video
-    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
-    from mi_nerf import memory
 
     if arguments.out is None or Path(arguments.out).suffix.lower() != ".mp4":
         raise UserError("--path needs --out FILE.mp4, the video to write")
     out = Path(arguments.out)
     files.make_output_folder(out.parent)
-    model, config, dataset = _load_for_rendering(arguments)
-    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
-    chunk = arguments.chunk or memory.render_chunk(config)
-    _check_rendering_sizes(arguments, config, dataset, downscale, chunk, arguments.frames)
+    model, config, dataset, downscale, chunk = _load_for_rendering(arguments, arguments.frames)
     reference = splits.load_split(dataset, arguments.split, with_depth=False, downscale=downscale)
     centre = 0.5 * (np.asarray(model.box_min) + np.asarray(model.box_max))
     up_axis = (splits.read_info(dataset) or {}).get("up_axis", "z")
@@ -459,15 +456,11 @@ def _add_eval(commands, parent) -> None:
 
 
 def _run_eval(arguments) -> None:
-    from mi_nerf.training import run_folder
     from mi_nerf.data import splits, files
     from mi_nerf.evaluation import scoring
     from mi_nerf import memory
 
-    model, config, dataset = _load_for_rendering(arguments)
-    downscale = arguments.downscale or run_folder.trained_downscale(arguments.run)
-    chunk = arguments.chunk or memory.render_chunk(config)
-    _check_rendering_sizes(arguments, config, dataset, downscale, chunk)
+    model, config, dataset, downscale, chunk = _load_for_rendering(arguments)
     split = splits.load_split(dataset, arguments.split, downscale=downscale)
     if arguments.views:
         split = splits.first_views(split, arguments.views)
