@@ -280,8 +280,8 @@ def test_sigkill_mid_training_then_resume_equals_an_uninterrupted_run(small_data
         assert all(np.all(np.isfinite(stored[key])) for key in stored.files if key.startswith("parameter/"))
     assert killed_step in (10, 20, 30, 40, 50)
     assert max(record["step"] for record in read_metrics(killed)) > killed_step
-    # A writer killed inside atomic_path leaves its temporary behind: simulate one.
-    (killed / ".checkpoint.npz.dead1234.tmp.npz").write_bytes(b"PK\x03\x04 half a checkpoint")
+    # A writer killed inside atomic_path leaves its temporary behind, named with its process id: simulate one.
+    (killed / f".checkpoint.npz.{process.pid}.dead1234.tmp.npz").write_bytes(b"PK\x03\x04 half a checkpoint")
 
     assert run_cli(["train", small_dataset, "--out", killed, "--resume"]) == 0
     assert run_cli(["train", small_dataset, "--out", whole, *FAULT_SETTINGS]) == 0

@@ -87,11 +87,10 @@ def truncate_metrics(run: Path, step: int) -> None:
 
 
 def remove_stale_temporaries(run: Path) -> None:
-    """Delete the temporaries of a writer that was killed mid-write (``.NAME.*.tmpSUFFIX``,
-    mi_nerf.data.files.atomic_path)."""
+    """Delete the temporaries a writer killed mid-write left of the run folder's files
+    (mi_nerf.data.files.remove_stale_temporaries: those whose writer process is gone)."""
     for name in (CHECKPOINT, CONFIG, METRICS):
-        for stale in run.glob(f".{name}.*.tmp{Path(name).suffix}"):
-            stale.unlink(missing_ok=True)
+        files.remove_stale_temporaries(run / name)
 
 
 def training_seconds(run: str | Path) -> float | None:
