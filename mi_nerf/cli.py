@@ -278,9 +278,11 @@ def _run_command(commands, parent, name: str, handler, help: str, description: s
     command.add_argument("--views", type=positive_int, help=views_help)
     command.add_argument("--out", help=out_help)
     command.add_argument("--chunk", type=positive_int, help="rays per chunk (default: what the memory budget allows)")
-    command.add_argument("--depth", choices=("expected", "median"), default="expected",
-                         help="depth estimator of the EXRs' Z: expected (sum w z / sum w) or median (where the "
-                              "transmittance crosses 1/2); recorded in render.json and metrics.json")
+    command.add_argument("--depth", choices=("expected", "median", "surface"),
+                         help="depth estimator of the EXRs' Z: expected (sum w z / sum w), median (where the "
+                              "transmittance crosses 1/2) or surface (the first zero crossing of an sdf run's "
+                              "signed distance); default: surface for sdf runs, else expected; recorded in "
+                              "render.json and metrics.json")
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="render (and score) at 1/N of the dataset's resolution (default: the run's own)")
     command.add_argument("--render-threshold", type=_unit_interval, metavar="E",
@@ -291,13 +293,17 @@ def _run_command(commands, parent, name: str, handler, help: str, description: s
 
 def _load_for_rendering(arguments, frames: int = 0):
     """(model, config, dataset, downscale, chunk) of ``arguments.run`` for render, eval and
-    render --path: ``--render-threshold`` applied, the downscale and chunk chosen, and the
-    sizes checked (:func:`_check_rendering_sizes`) before any image is loaded."""
+    render --path: ``--depth`` resolved to the run's default when not given (and refused when
+    the run lacks it), ``--render-threshold`` applied, the downscale and chunk chosen, and the
+    sizes checked (:func:`_check_rendering_sizes`) before any image is loaded or folder made."""
     from mi_nerf import config as configuration
     from mi_nerf import memory
     from mi_nerf.training import checkpoint, run_folder
 
+    from mi_nerf.rendering import images
+
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    arguments.depth = images.chosen_estimator(model, arguments.depth)
     if arguments.render_threshold is not None:
         config = configuration.replace(config, sampling={"render_threshold": arguments.render_threshold})
         model.config = config
@@ -395,15 +401,16 @@ def _add_mesh(commands, parent) -> None:
     command = _command(commands, "mesh", _run_mesh, parents=[parent],
         help="extract a coloured triangle mesh from a trained model",
         description="Evaluate the trained density on a lattice over the scene box (skipping cells the "
-                    "occupancy grid marks empty), run marching cubes at the threshold, colour each vertex as "
+                    "occupancy grid marks empty), run marching cubes at the threshold (an sdf run: at the zero "
+                    "level set of its signed distance, with normals from its gradient), colour each vertex as "
                     "seen along its normal, and write a binary PLY.")
     command.add_argument("run", help="run folder written by mi-nerf train")
     command.add_argument("--out", required=True, metavar="FILE.ply", help="the mesh to write")
     command.add_argument("--resolution", type=positive_int, default=mesh.DEFAULT_RESOLUTION,
                          help=f"lattice points per axis (default {mesh.DEFAULT_RESOLUTION})")
-    command.add_argument("--threshold", type=_threshold, default="auto", metavar="auto|NUMBER",
+    command.add_argument("--threshold", type=_threshold, metavar="auto|NUMBER",
                          help="density of the surface; auto (default): the median density where training rays' "
-                              "transmittance falls to 1/2")
+                              "transmittance falls to 1/2. Not for sdf runs, whose surface is the zero level set")
     command.add_argument("--chunk", type=positive_int,
                          help=f"points per field evaluation (bounds memory; default {mesh.DEFAULT_CHUNK})")
     command.add_argument("--cull", action="store_true",
@@ -422,8 +429,11 @@ def _run_mesh(arguments) -> None:
     out = Path(arguments.out)
     if out.suffix.lower() != ".ply":
         raise UserError(f"{out}: the mesh must be a .ply file")
-    files.make_output_folder(out.parent)
     model, config, dataset = checkpoint.load_trained_model(arguments.run)
+    if model.has_surface and arguments.threshold is not None:
+        raise UserError(f"{arguments.run} is an sdf run: its mesh is the zero level set of the signed distance; "
+                        "drop --threshold")
+    files.make_output_folder(out.parent)
     chunk = arguments.chunk or mesh.DEFAULT_CHUNK
     memory.check(memory.mesh_estimate(config, arguments.resolution, chunk))
     lattice = arguments.resolution ** 3
@@ -431,7 +441,8 @@ def _run_mesh(arguments) -> None:
         memory.warn_if_pointless(chunk, lattice, f"--chunk {chunk} is more than the {lattice} lattice points; "
                                                  "the lattice is evaluated in one chunk")
     start = time.perf_counter()
-    result, threshold = field_functions.model_mesh(model, dataset, arguments.resolution, arguments.threshold, chunk)
+    result, threshold = field_functions.model_mesh(model, dataset, arguments.resolution, arguments.threshold or "auto",
+                                                   chunk)
     written, culled = result.mesh, ""
     if arguments.cull:
         cull_start = time.perf_counter()
@@ -441,8 +452,9 @@ def _run_mesh(arguments) -> None:
         culled = (f", {len(result.mesh.faces) - len(written.faces)} faces no training camera sees culled in "
                   f"{time.perf_counter() - cull_start:.1f} s")
     ply.write(out, written)
-    print(f"wrote {out}: {len(written.faces)} faces, {len(written.vertices)} vertices at threshold "
-          f"{threshold:.4g}, resolution {arguments.resolution}; {time.perf_counter() - start:.1f} s "
+    level = "the zero level set of the signed distance" if model.has_surface else f"threshold {threshold:.4g}"
+    print(f"wrote {out}: {len(written.faces)} faces, {len(written.vertices)} vertices at {level}, "
+          f"resolution {arguments.resolution}; {time.perf_counter() - start:.1f} s "
           f"({result.lattice_seconds:.1f} s lattice with {result.evaluated_points} points evaluated, "
           f"{result.marching_seconds:.1f} s marching cubes{culled})")
 

@@ -37,9 +37,9 @@ from typing import NamedTuple
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend, losses
-from mi_nerf.rendering import culling, march, compositing, sampling
-from mi_nerf.fields.base_field import DENSITY, RadianceField, field_hands
+from mi_nerf import backend, losses, memory
+from mi_nerf.rendering import culling, march, compositing, sampling, zero_crossing
+from mi_nerf.fields.base_field import DENSITY, INTERVAL_OPACITY, RadianceField, field_hands
 from mi_nerf.config import HashFieldConfig, LossConfig, SDFFieldConfig, TrainConfig
 from mi_nerf.data.splits import SceneBounds
 from mi_nerf.fields.encoding import normalize_to_box
@@ -278,6 +278,31 @@ class NeRFModel:
                 return self(rays, rng=None)
         rendered, count = march.march(self, rays)
         return ModelOutput(rendered, None, count)
+
+    @property
+    def has_surface(self) -> bool:
+        """Whether the final field is a signed distance (an 'sdf' run), so surface depth exists."""
+        return field_hands(self.fine if self.fine is not None else self.coarse) == INTERVAL_OPACITY
+
+    def surface_distance(self, rays: RayBatch):
+        """Float (R): the distance along each ray (scene units) of the final field's first zero
+        crossing of f in the scene box, 0 where there is none
+        (:func:`mi_nerf.rendering.zero_crossing.first_zero_crossing`, on the uniform edges of
+        ``sampling.samples_coarse`` intervals). Only for :attr:`has_surface` models."""
+        if not self.has_surface:
+            raise ValueError("surface depth needs a signed-distance field (field.kind = 'sdf')")
+        field = self.fine if self.fine is not None else self.coarse
+        settings = self.config.sampling
+
+        def sdf(points):
+            return field.sdf_at(normalize_to_box(backend.as_columns(points), self.box_min, self.box_max)).array
+
+        t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
+                                                 self.near, self.far)
+        distance, _ = zero_crossing.first_zero_crossing(sdf, rays.origins, rays.directions, t_start, t_end,
+                                                        settings.samples_coarse, settings.segment_samples,
+                                                        memory.packed_segment_samples(self.config))
+        return distance
 
     def get_loss_dict(self, output: ModelOutput, batch: RayBatch) -> dict:
         """The named, unweighted loss terms of a rendered batch (Float, one entry each);

@@ -6,7 +6,7 @@ in support.py."""
 import shutil
 
 import pytest
-from support import TINY_TRAIN, run_cli
+from support import TINY_SURFACE, TINY_TRAIN, run_cli
 
 from mi_nerf import backend
 
@@ -56,6 +56,14 @@ def trained_run(sphere_dataset, tmp_path_factory):
     """A tiny run (4 steps) on `sphere_dataset`; tests copy it (`run_copy`) before damaging it."""
     run = tmp_path_factory.mktemp("robust") / "run"
     assert run_cli(["train", sphere_dataset, "--out", run, *TINY_TRAIN, "--iters", "4"]) == 0
+    return run
+
+
+@pytest.fixture(scope="session")
+def surface_run(sphere_dataset, tmp_path_factory):
+    """A tiny sdf run (6 steps of the shrunk surface preset) on `sphere_dataset`; tests must not change it."""
+    run = tmp_path_factory.mktemp("surface") / "run"
+    assert run_cli(["train", sphere_dataset, "--out", run, *TINY_SURFACE, "--iters", "6"]) == 0
     return run
 
 

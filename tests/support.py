@@ -18,6 +18,12 @@ NO_VALIDATION = ["--set", "logging.validate_every=0"]
 TINY_TRAIN = ["--preset", "tiny", *NO_VALIDATION]
 # Overrides for the report scripts, which take their presets themselves: six steps, no validation.
 SIX_STEPS = ["--set", "optimisation.iterations=6", *NO_VALIDATION]
+# `train` options: the surface preset shrunk to a seconds-long sdf run (add "--iters N").
+TINY_SURFACE = ["--preset", "surface", *NO_VALIDATION, "--set", "logging.log_every=3",
+                "--set", "logging.checkpoint_every=6", "--set", "field.levels=4", "--set", "field.table_size_log2=10",
+                "--set", "field.finest_resolution=32", "--set", "field.hidden_width=32", "--set", "field.colour_width=16",
+                "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16",
+                "--set", "sampling.termination_threshold=0", "--set", "field.cos_anneal_steps=6", "--set", "optimisation.learning_rate=2e-2"]
 
 
 def run_cli(arguments) -> int:

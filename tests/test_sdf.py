@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from analytic_fields import rays_at_sphere, sphere_model
+from support import TINY_SURFACE
 from mi_nerf import config, losses
 from mi_nerf.backend import TensorXf
 from mi_nerf.config import SDFFieldConfig
@@ -185,13 +186,6 @@ def test_the_cos_annealing_ratio_grows_over_its_steps():
     cosine = TensorXf(np.array([-1.0, 0.0, 1.0], np.float32))
     np.testing.assert_allclose(sdf_field.cos_annealed(cosine, 0.0).numpy(), [-1.0, -0.5, 0.0])
     np.testing.assert_allclose(sdf_field.cos_annealed(cosine, 1.0).numpy(), [-1.0, 0.0, 0.0])
-
-
-TINY_SURFACE = ["--preset", "surface", "--set", "logging.validate_every=0", "--set", "logging.log_every=3",
-                "--set", "logging.checkpoint_every=6", "--set", "field.levels=4", "--set", "field.table_size_log2=10",
-                "--set", "field.finest_resolution=32", "--set", "field.hidden_width=32", "--set", "field.colour_width=16",
-                "--set", "sampling.rays_per_step=64", "--set", "sampling.samples_coarse=16",
-                "--set", "sampling.termination_threshold=0", "--set", "field.cos_anneal_steps=6", "--set", "optimisation.learning_rate=2e-2"]
 
 
 @pytest.mark.slow

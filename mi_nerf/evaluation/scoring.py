@@ -12,7 +12,7 @@ from mi_nerf.errors import fault_point
 from mi_nerf.data.rays import RayTable
 from mi_nerf.evaluation import metrics
 from mi_nerf.model import NeRFModel
-from mi_nerf.rendering.images import RenderedImage, render_split, render_view
+from mi_nerf.rendering.images import RenderedImage, chosen_estimator, render_split, render_view
 
 
 def score_view(image: RenderedImage, split: splits.Split, table: RayTable, index: int) -> dict:
@@ -27,7 +27,7 @@ def score_view(image: RenderedImage, split: splits.Split, table: RayTable, index
     return scores
 
 
-def score_views(model: NeRFModel, split: splits.Split, chunk: int, depth: str = "expected",
+def score_views(model: NeRFModel, split: splits.Split, chunk: int, depth: str | None = None,
                 out: str | Path | None = None, progress: bool = False,
                 table: RayTable | None = None) -> tuple[list[dict], list[float]]:
     """Render every view of ``split`` in chunks of ``chunk`` rays with the ``depth`` estimator
@@ -55,13 +55,15 @@ def score_views(model: NeRFModel, split: splits.Split, chunk: int, depth: str = 
 
 
 def score_split(model: NeRFModel, split: splits.Split, out: str | Path, chunk: int, progress: bool = True,
-                depth: str = "expected") -> dict:
+                depth: str | None = None) -> dict:
     """Render every view of ``split`` into ``out``, score it (:func:`score_views`), and write
     ``out/metrics.json``.
 
-    Returns {"split", "depth": the estimator, "mean": :func:`summarise` of the views,
+    Returns {"split", "depth": the estimator (``depth``, or when None the model's default,
+    mi_nerf.rendering.images.default_estimator), "mean": :func:`summarise` of the views,
     "views": per-view scores}.
     """
+    depth = chosen_estimator(model, depth)
     views, _ = score_views(model, split, chunk, depth, out, progress)
     result = {"split": split.name, "depth": depth, "mean": summarise(views), "views": views}
     files.write_json(Path(out) / "metrics.json", result)

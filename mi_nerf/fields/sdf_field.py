@@ -84,6 +84,17 @@ class SurfaceSamples(NamedTuple):
     """TensorXf (N,): the Laplacian of f there, from the same differences."""
 
 
+class _Geometry(NamedTuple):
+    """The geometry MLP's outputs at N points: f (N,), grad f and unit normals (3, N), the
+    Laplacian (N,), the geometry features (C, N); TensorXf each."""
+
+    sdf: object
+    gradient: object
+    laplacian: object
+    normals: object
+    features: object
+
+
 def offset_points(points, step: float):
     """TensorXf (3, 7 N): the (3, N) ``points``, then the points moved by +step and -step
     along each axis in turn (x + h e_0, x - h e_0, x + h e_1, ...), N columns each."""
@@ -239,23 +250,39 @@ class SDFField(HashGridParameters):
         hidden = relu(affine(self._parameters, "colour.1", hidden))
         return sigmoid(affine(self._parameters, "colour.2", hidden))
 
-    def evaluate_intervals(self, points, directions, lengths, anneal_ratio: float = 1.0) -> SurfaceSamples:
-        """The renderer's inputs for N intervals: their midpoints ``points`` (3, N), the rays'
-        unit ``directions`` (3, N) and the intervals' ``lengths`` (N,), all box-normalised;
-        ``anneal_ratio`` the cos-annealing ratio r. The geometry MLP runs on 7 N points (the
-        centres and their six neighbours, :func:`offset_points`) up to f; the features z only
-        at the centres."""
+    def gradient_at(self, points):
+        """grad f TensorXf (3, N) at (3, N) box-normalised points, central differences (module docstring)."""
+        return numerical_gradient(self.sdf_at, points, self.gradient_step)[1]
+
+    def evaluate(self, points, directions):
+        """(:func:`logistic_density` of f, rgb TensorXf (3, N)) at (3, N) box-normalised points seen
+        along (3, N) unit directions, the colour head given the normal there: the density-field
+        view of this field (mesh vertex colours)."""
+        geometry = self._geometry(points)
+        return logistic_density(geometry.sdf, self.sharpness), self.colour_from(geometry.features, geometry.normals,
+                                                                                 directions)
+
+    def _geometry(self, points) -> "_Geometry":
+        """The geometry MLP on 7 N points (the N centres of (3, N) box-normalised ``points`` and
+        their six neighbours, :func:`offset_points`) up to f; the features z only at the centres."""
         count = points.shape[1]
         step = self.gradient_step
         hidden = self.hidden(offset_points(points, step))
         sdf, gradient, laplacian = central_differences(affine(self._parameters, "geometry.sdf", hidden)[0], step)
         norm = dr.sqrt(dr.sum(dr.square(gradient), axis=0)) + NORMAL_EPSILON
         normals = gradient / dr.reshape(backend.TensorXf, norm, (1, count))
-        cosine = dr.sum(normals * directions, axis=0)
-        alpha = logistic_alphas(sdf, cosine, lengths, self.sharpness, anneal_ratio)
         features = affine(self._parameters, "geometry.features", hidden[:, :count])
-        rgb = self.colour_from(features, normals, directions)
-        return SurfaceSamples(alpha, rgb, gradient, laplacian)
+        return _Geometry(sdf, gradient, laplacian, normals, features)
+
+    def evaluate_intervals(self, points, directions, lengths, anneal_ratio: float = 1.0) -> SurfaceSamples:
+        """The renderer's inputs for N intervals: their midpoints ``points`` (3, N), the rays'
+        unit ``directions`` (3, N) and the intervals' ``lengths`` (N,), all box-normalised;
+        ``anneal_ratio`` the cos-annealing ratio r (the geometry as :meth:`_geometry`)."""
+        geometry = self._geometry(points)
+        cosine = dr.sum(geometry.normals * directions, axis=0)
+        alpha = logistic_alphas(geometry.sdf, cosine, lengths, self.sharpness, anneal_ratio)
+        rgb = self.colour_from(geometry.features, geometry.normals, directions)
+        return SurfaceSamples(alpha, rgb, geometry.gradient, geometry.laplacian)
 
     def anneal_ratio(self, step: int | None) -> float:
         """The cos-annealing ratio at training ``step``: min(1, step / cos_anneal_steps); 1

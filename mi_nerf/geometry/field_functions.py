@@ -64,6 +64,32 @@ def density_function(model, chunk: int = mesh.DEFAULT_CHUNK):
     return density
 
 
+def inside_function(model, chunk: int = mesh.DEFAULT_CHUNK):
+    """points (N, 3) scene units -> -f (N,) of a signed-distance model's final field (box-normalised
+    units, > 0 inside): its surface is the level 0, meshed as a density at threshold 0."""
+    field = _final_field(model)
+
+    def inside(points):
+        return -_evaluate_in_chunks(lambda p: field.sdf_at(normalize_to_box(p, model.box_min, model.box_max)),
+                                    [points], chunk)
+
+    return inside
+
+
+def normal_function(model, chunk: int = mesh.DEFAULT_CHUNK):
+    """points (N, 3) scene units -> (N, 3) unit outward normals of a signed-distance model: grad f
+    by the field's central differences, scaled from box-normalised to scene units, normalised."""
+    field = _final_field(model)
+    scale = 2.0 / (np.asarray(model.box_max) - np.asarray(model.box_min))  # d x_n / d x per axis
+
+    def normals(points):
+        gradient = _evaluate_in_chunks(
+            lambda p: field.gradient_at(normalize_to_box(p, model.box_min, model.box_max)), [points], chunk) * scale
+        return (gradient / np.maximum(np.linalg.norm(gradient, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+    return normals
+
+
 def occupied_function(model, chunk: int = mesh.DEFAULT_CHUNK):
     """points (N, 3) -> bool (N,): the occupancy grid's cell is occupied; None without a grid."""
     if model.grid is None:
@@ -115,14 +141,26 @@ def training_half_transmittance_points(model, dataset: str | Path, density, rays
 
 def model_mesh(model, dataset: str | Path, resolution: int, threshold: float | str = "auto",
                chunk: int = mesh.DEFAULT_CHUNK) -> tuple[mesh.Extraction, float]:
-    """The coloured mesh of a trained model (what ``mi-nerf mesh`` writes) and its density
-    threshold: ``threshold`` as given, or 'auto' (:func:`mi_nerf.geometry.mesh.auto_threshold` at the
-    training rays' transmittance-1/2 points)."""
-    density = density_function(model, chunk)
-    if threshold == "auto":
-        threshold = mesh.auto_threshold(density, training_half_transmittance_points(model, dataset, density))
-    result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, resolution,
-                               occupied_function(model, chunk), chunk)
+    """The coloured mesh of a trained model (what ``mi-nerf mesh`` writes) and its level.
+
+    A density model's surface is {density = ``threshold``}: as given, or 'auto'
+    (:func:`mi_nerf.geometry.mesh.auto_threshold` at the training rays' transmittance-1/2
+    points). A signed-distance model's is the zero level set {f = 0} (``threshold`` must be
+    'auto'; the level returned is 0), with vertex normals from grad f. Vertex colours are
+    the colour head's seen along the normal."""
+    if model.has_surface:
+        if threshold != "auto":
+            raise ValueError("a signed-distance model is meshed at its zero level set, not at a threshold")
+        result = mesh.extract_mesh(inside_function(model, chunk), [model.box_min, model.box_max], 0.0, resolution,
+                                   occupied_function(model, chunk), chunk, quantity="-f")
+        result.mesh.normals = normal_function(model, chunk)(result.mesh.vertices)
+        threshold = 0.0
+    else:
+        density = density_function(model, chunk)
+        if threshold == "auto":
+            threshold = mesh.auto_threshold(density, training_half_transmittance_points(model, dataset, density))
+        result = mesh.extract_mesh(density, [model.box_min, model.box_max], threshold, resolution,
+                                   occupied_function(model, chunk), chunk)
     result.mesh.colours = mesh.vertex_colours(colour_function(model, chunk), result.mesh.vertices,
                                               result.mesh.normals, chunk)
     return result, float(threshold)

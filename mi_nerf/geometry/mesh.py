@@ -105,8 +105,10 @@ def fill_cavities(density: np.ndarray, threshold: float) -> np.ndarray:
 
 
 def extract_mesh(density_function: DensityFunction, box, threshold: float, resolution: int = DEFAULT_RESOLUTION,
-                 occupied_function=None, chunk: int = DEFAULT_CHUNK) -> Extraction:
-    """The surface {density = threshold} of a field over ``box`` ((2, 3): min and max corner).
+                 occupied_function=None, chunk: int = DEFAULT_CHUNK, quantity: str = "density") -> Extraction:
+    """The surface {density = threshold} of a field over ``box`` ((2, 3): min and max corner);
+    ``quantity`` names what ``density_function`` returns in the error messages (a signed
+    distance is meshed as the density -f at threshold 0).
 
     Densities are evaluated ``chunk`` lattice points at a time (memory: the R^3 float32
     lattice plus one chunk); lattice points where ``occupied_function`` is False count as
@@ -129,11 +131,12 @@ def extract_mesh(density_function: DensityFunction, box, threshold: float, resol
     density, evaluated = _evaluate_lattice(density_function, box, resolution, occupied_function, chunk)
     lattice_seconds = time.perf_counter() - start
     if not np.all(np.isfinite(density)):
-        raise UserError(f"the density is not finite at {np.count_nonzero(~np.isfinite(density))} lattice points")
+        raise UserError(f"the {quantity} is not finite at {np.count_nonzero(~np.isfinite(density))} lattice points")
     low, high = float(density.min()), float(density.max())
     if not low < threshold < high:
-        raise UserError(f"no surface at threshold {threshold:g}: the density over the box lies in "
-                        f"[{low:g}, {high:g}]; choose a threshold inside that range")
+        raise UserError(f"no surface at threshold {threshold:g}: the {quantity} over the box lies in "
+                        f"[{low:g}, {high:g}]; " + ("choose a threshold inside that range" if quantity == "density"
+                                                    else "the field has no surface in the box"))
     start = time.perf_counter()
     density = fill_cavities(density, threshold)
     spacing = tuple((box[1] - box[0]) / (resolution - 1))

@@ -13,6 +13,10 @@ opacity; ``render.json`` in the folder records the estimator:
   the opacity stays <= 1/2). Robust to thin fog and floaters, and exactly the surface of a
   sharp density step; it cannot average two surfaces (a glass pane in front of an object
   gives the nearer one that blocks half the light).
+- ``surface`` (signed-distance runs only): the first zero crossing of f along the ray
+  (mi_nerf.rendering.zero_crossing; 0 where the ray never crosses). The geometry itself,
+  independent of how opaque the field has made it; the default for those runs
+  (:func:`default_estimator`).
 """
 
 from __future__ import annotations
@@ -26,16 +30,50 @@ import numpy as np
 
 from mi_nerf.data import cameras, files, splits
 from mi_nerf.data.rays import RayBatch, RayTable
+from mi_nerf.errors import UserError
 
-DEPTH_ESTIMATORS = ("expected", "median")
+DEPTH_ESTIMATORS = ("expected", "median", "surface")
 
 
 class RayRenderer(Protocol):
     """What image rendering needs of a model (mi_nerf.model.NeRFModel is one): ``render(batch,
     packed)`` returns an output whose ``final`` holds per-ray colour (3, N), opacity, z_depth,
-    distance and median_distance (N), with ``coarse_samples`` and ``fine_samples`` counts."""
+    distance and median_distance (N), with ``coarse_samples`` and ``fine_samples`` counts;
+    ``has_surface`` says whether ``surface_distance(batch)`` (Float (N), 0 where no hit) exists."""
+
+    has_surface: bool
 
     def render(self, rays: RayBatch, packed: bool = True): ...
+
+    def surface_distance(self, rays: RayBatch): ...
+
+
+def estimators(model: RayRenderer) -> tuple[str, ...]:
+    """The depth estimators ``model`` offers: expected and median always, surface for a
+    signed-distance model."""
+    return DEPTH_ESTIMATORS if model.has_surface else DEPTH_ESTIMATORS[:2]
+
+
+def default_estimator(model: RayRenderer) -> str:
+    """'surface' for a signed-distance model, else 'expected'."""
+    return "surface" if model.has_surface else "expected"
+
+
+def chosen_estimator(model: RayRenderer, depth: str | None) -> str:
+    """``depth``, or :func:`default_estimator` when None; UserError when ``model`` does not offer it."""
+    depth = default_estimator(model) if depth is None else depth
+    if depth not in estimators(model):
+        raise UserError(f"depth estimator {depth!r} is not available for this run; it offers "
+                        f"{', '.join(estimators(model))} (surface depth needs an 'sdf' run)")
+    return depth
+
+
+def _z_depth(model: RayRenderer, output, batch: RayBatch, depth: str):
+    """Float (N): the z-depth of estimator ``depth`` for the rendered ``output`` of ``batch``."""
+    if depth == "expected":
+        return output.z_depth
+    distance = output.median_distance if depth == "median" else model.surface_distance(batch)
+    return distance * batch.z_scale
 
 
 @dataclass
@@ -51,12 +89,12 @@ class RenderedImage:
 
 
 def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics: cameras.Intrinsics,
-                chunk: int, depth: str = "expected", packed: bool = True) -> RenderedImage:
+                chunk: int, depth: str | None = None, packed: bool = True) -> RenderedImage:
     """Render image ``view_index`` of ``table`` deterministically (no jitter); ``depth``: the
-    estimator of ``z_depth`` (module docstring). ``distance`` is always the expected one.
+    estimator of ``z_depth`` (module docstring; None: :func:`default_estimator`). ``distance``
+    is always the expected one.
     ``packed``: see :meth:`mi_nerf.model.NeRFModel.render`."""
-    if depth not in DEPTH_ESTIMATORS:
-        raise ValueError(f"unknown depth estimator {depth!r}")
+    depth = chosen_estimator(model, depth)
     pixels = intrinsics.width * intrinsics.height
     chunk = min(chunk, pixels)
     first = view_index * pixels
@@ -71,7 +109,7 @@ def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics
             rendered = model.render(batch, packed)
             samples += rendered.coarse_samples + rendered.fine_samples
             output = rendered.final
-            z_depth = output.z_depth if depth == "expected" else output.median_distance * batch.z_scale
+            z_depth = _z_depth(model, output, batch, depth)
             dr.eval(output.colour, output.opacity, z_depth, output.distance)  # one launch, not four
             parts["colour"].append(output.colour.numpy()[:, :count].T)
             parts["opacity"].append(output.opacity.numpy()[:count])
@@ -85,14 +123,16 @@ def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics
 
 
 def render_split(model: RayRenderer, split: splits.Split, out: str | Path, chunk: int, progress: bool = True,
-                 table: RayTable | None = None, depth: str = "expected"):
+                 table: RayTable | None = None, depth: str | None = None):
     """Render every view of ``split`` into folder ``out``; yields (index, RenderedImage).
     ``render.json`` is written after the last view: a folder without it is incomplete.
 
-    ``table``: the split's rays, when the caller already built them.
+    ``table``: the split's rays, when the caller already built them; ``depth``: the estimator
+    (None: :func:`default_estimator`).
     """
     from tqdm import tqdm
 
+    depth = chosen_estimator(model, depth)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table = RayTable(split) if table is None else table

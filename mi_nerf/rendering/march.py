@@ -12,8 +12,8 @@ neither (instant-ngp's and nerfacc's marching):
    kept intervals, then twice, four times as many (each segment costs a fixed amount of
    tracing and host synchronisation, so they grow). A segment runs only on the rays still
    live, transmittance at least ``sampling.render_threshold`` and kept intervals left,
-   compacted: L rays x s candidates (in groups of rays, so that the field's activations
-   stay within :func:`mi_nerf.memory.packed_field_bytes`). The field's density (and
+   compacted: L rays x s candidates (in groups of rays, :func:`ray_groups`, so that the
+   field's activations stay within :func:`mi_nerf.memory.packed_field_bytes`). The field's density (and
    features) is evaluated at every kept candidate, the weights follow, and the colour head
    runs only on samples of weight >= the threshold;
 3. each segment is composited in its (L, s) layout, continuing each ray's sums:
@@ -55,6 +55,18 @@ def segment_bounds(count: int, first_segment: int) -> list[tuple[int, int]]:
         bounds.append((first, min(first + size, count)))
         first, size = first + size, 2 * size
     return bounds
+
+
+def ray_groups(live, size: int, budget: int):
+    """``live`` (UInt32 (L), ray ids) in groups of rays whose ``size`` candidates each come to at
+    most ``budget`` points (at least one ray a group): this bounds a field's batch, and so its
+    activations' memory, whatever the chunk. Yields UInt32 arrays."""
+    group = max(1, budget // size)
+    live_count = dr.width(live)
+    for group_first in range(0, live_count, group):
+        members = min(group, live_count - group_first)
+        yield live if members == live_count else dr.gather(backend.UInt32, live,
+                                                           dr.arange(backend.UInt32, members) + group_first)
 
 
 def march(model, rays) -> tuple[compositing.RenderedRays, int]:
@@ -141,21 +153,11 @@ class _PackedMarch:
         alive = self.kept_count > 0
         evaluated = 0
         for first, end in segment_bounds(most, settings.segment_samples):
-            for group in self._groups(dr.compress(alive & (self.kept_count > first)), end - first):
+            live = dr.compress(alive & (self.kept_count > first))
+            for group in ray_groups(live, end - first, memory.packed_segment_samples(self.model.config)):
                 evaluated += self._segment(group, first, end - first)
             alive &= self.optical_depth < limit
         return evaluated
-
-    def _groups(self, live, size: int):
-        """``live`` (UInt32 (L)) in groups of rays whose ``size`` candidates each stay within
-        :func:`mi_nerf.memory.packed_segment_samples`: this bounds the field's batch, and so
-        its activations' memory, whatever the chunk."""
-        group = max(1, memory.packed_segment_samples(self.model.config) // size)
-        live_count = dr.width(live)
-        for group_first in range(0, live_count, group):
-            members = min(group, live_count - group_first)
-            yield live if members == live_count else dr.gather(backend.UInt32, live,
-                                                               dr.arange(backend.UInt32, members) + group_first)
 
     def _segment(self, live, first: int, size: int) -> int:
         """Composite ranks [first, first + size) of the rays ``live`` (UInt32 (L)) into the

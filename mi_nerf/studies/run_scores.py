@@ -12,9 +12,9 @@ from mi_nerf.training import checkpoint
 
 
 def score_run(run: Path, dataset: Path, split_name: str, out: Path | None = None, views: int | None = None,
-              depth: str = "expected", progress: bool = False) -> dict:
+              depth: str | None = None, progress: bool = False) -> dict:
     """The metrics.json of ``run``'s model on split ``split_name`` of ``dataset`` (its first
-    ``views`` views when given; ``depth``: the estimator), in ``out`` (default
+    ``views`` views when given; ``depth``: the estimator, None for the run's default), in ``out`` (default
     ``run/<split_name>``) with the rendered images (mi_nerf.evaluation.scoring.score_split,
     chunks from the run's memory budget). A folder that already holds a metrics.json is only
     read back, so a rerun skips what is scored. Returns the file's content (non-finite

@@ -51,7 +51,7 @@ THRESHOLDS = (25.0, 28.0, 30.0)
 RECENT_STEPS = 50
 
 
-def evaluate_views(model, split: splits.Split, table: RayTable, chunk: int, depth: str = "expected") -> dict:
+def evaluate_views(model, split: splits.Split, table: RayTable, chunk: int, depth: str | None = None) -> dict:
     """Render the kept test views (mi_nerf.evaluation.scoring.score_views, no files written);
     mean PSNR, SSIM, depth AbsRel, delta < 1.01 and opacity in the ground-truth mask
     (``depth``: the estimator), median seconds per image, and the process's peak memory."""
@@ -89,7 +89,7 @@ class EvaluateAt:
     ``done`` once the last one is passed."""
 
     def __init__(self, name: str, times: list[float], split: splits.Split, chunk: int, log=print,
-                 depth: str = "expected"):
+                 depth: str | None = None):
         self.name, self.times, self.split = name, sorted(times), split
         self.table = RayTable(split)
         self.chunk, self.log, self.depth = chunk, log, depth
@@ -113,7 +113,7 @@ class EvaluateAt:
 
 
 def run_variant(name: str, dataset: str | Path, minutes: float, eval_at: list[float], eval_views: int,
-                overrides: list[str] = (), log=print, depth: str = "expected", keep: Path | None = None) -> dict:
+                overrides: list[str] = (), log=print, depth: str | None = None, keep: Path | None = None) -> dict:
     """Train variant ``name`` of :data:`VARIANTS` for ``minutes`` of training time on
     ``dataset``, scoring it at the minutes of ``eval_at`` (the budget is always one of them)
     with the ``depth`` estimator; with ``keep``, the trained run is saved there as a run

@@ -29,7 +29,8 @@ def main() -> None:
     parser.add_argument("--variants", default="classic,classic+grid,fast")
     parser.add_argument("--eval-views", type=int, default=2)
     parser.add_argument("--eval-at", default="1,2,4,6,8,10")
-    parser.add_argument("--depth", choices=("expected", "median"), default="expected", help="depth estimator scored")
+    parser.add_argument("--depth", choices=("expected", "median", "surface"),
+                        help="depth estimator scored (default: each run's own, surface for sdf runs, else expected)")
     parser.add_argument("--keep", action="store_true",
                         help="save each trained variant as a run folder REPORT_DIR/runs/<variant>")
     parser.add_argument("--plot-only", action="store_true",
