@@ -10,6 +10,11 @@ sample of the batch. Per sample a field keeps about
     hash field:  4 levels + levels x features + 2 hidden + 2 (1 + geometry) + D
                  + 4 colour_width + 8 floats (the 4 per level: the interpolation state
                  the table gradient needs)
+    sdf field:   7 (4 levels + levels x features + 3 hidden + 5) + 2 geometry + 12 + D
+                 + 4 colour_width + 8 floats (the geometry runs at the sample and its six
+                 finite-difference neighbours, mi_nerf.fields.sdf_field, each with its point
+                 and the softplus's three hidden-wide values; 12: the gradient, normal,
+                 cosine, alpha and residuals)
 
 and the renderer about RENDER_FLOATS more (positions, directions, intervals, alphas,
 transmittance, weights, colours and their adjoints). A coarse + fine model evaluates Nc
@@ -44,7 +49,7 @@ import math
 import os
 import sys
 
-from mi_nerf.config import HashFieldConfig, MLPFieldConfig, TrainConfig
+from mi_nerf.config import HashFieldConfig, MLPFieldConfig, SDFFieldConfig, TrainConfig
 from mi_nerf.fields.encoding import encoded_width
 from mi_nerf.errors import UserError
 
@@ -57,6 +62,7 @@ PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position)
 PACKED_FIELD_BYTES = 3.0 * GB  # a packed render's field activations, whatever the chunk
 BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
 MINIMUM_MICRO_BATCH = 32
+SDF_POINTS = 7  # an sdf sample's geometry points: itself and its six finite-difference neighbours
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
 GENERATE_BYTES_PER_PIXEL = 256  # Mitsuba's film and wavefront, the depth rays (float64), the PNG and EXR
 SURFACE_BYTES_PER_POINT = 96  # a ground-truth surface point: position, normal, visibility tests
@@ -94,6 +100,10 @@ def physical_memory() -> float:
 def field_floats(field: MLPFieldConfig | HashFieldConfig) -> int:
     """Floats one evaluated sample keeps for the backward pass of ``field`` (module docstring)."""
     directions = encoded_width(field.direction_frequencies)
+    if isinstance(field, SDFFieldConfig):
+        geometry = 4 * field.levels + field.grid_features + 3 * field.hidden_width + 5  # per point, up to f
+        return (SDF_POINTS * geometry + 2 * field.geometry_features + 12 + directions + 4 * field.colour_width
+                + 8)
     if isinstance(field, HashFieldConfig):
         return (4 * field.levels + field.grid_features + 2 * field.hidden_width + 2 * (1 + field.geometry_features)
                 + directions + 4 * field.colour_width + 8)
@@ -122,8 +132,10 @@ def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:
 
 def forward_bytes_per_sample(config: TrainConfig) -> float:
     """Bytes of the field's forward pass (no AD graph) at one sample or point: FORWARD_FACTOR x
-    (widest layer + RENDER_FLOATS) floats."""
-    return BYTES_PER_FLOAT * FORWARD_FACTOR * (widest_layer(config.field) + RENDER_FLOATS)
+    (widest layer + RENDER_FLOATS) floats, the widest layer counted at each of an sdf sample's
+    SDF_POINTS geometry points."""
+    points = SDF_POINTS if isinstance(config.field, SDFFieldConfig) else 1
+    return BYTES_PER_FLOAT * FORWARD_FACTOR * (points * widest_layer(config.field) + RENDER_FLOATS)
 
 
 def render_bytes_per_ray(config: TrainConfig) -> float:

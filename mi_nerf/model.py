@@ -18,8 +18,8 @@ sigma at the midpoints and tau = sigma delta; the SDF field (``INTERVAL_OPACITY`
 NeuS's interval opacities alpha, from box-normalised midpoints, directions and lengths,
 and tau = -log(1 - alpha). A culled sample has sigma = 0 or alpha = 0, i.e. tau = 0, either
 way. The SDF field's gradients at the evaluated samples also give the eikonal and
-curvature terms (``ModelOutput.surface_terms``). An SDF model has no occupancy grid yet and
-renders with the dense path.
+curvature terms (``ModelOutput.surface_terms``); its occupancy grid keeps the cells the
+surface may cross (:meth:`NeRFModel.density`).
 
 Rendering without gradients (:meth:`NeRFModel.render`) takes a packed path for a
 single-field density model (mi_nerf.rendering.march) and this dense one otherwise.
@@ -45,7 +45,7 @@ from mi_nerf.data.splits import SceneBounds
 from mi_nerf.fields.encoding import normalize_to_box
 from mi_nerf.fields.hash_field import HashGridField
 from mi_nerf.fields.mlp_field import MLPField
-from mi_nerf.fields.sdf_field import SDFField
+from mi_nerf.fields import sdf_field
 from mi_nerf.rendering.occupancy import OccupancyGrid
 from mi_nerf.data.rays import RayBatch
 
@@ -92,7 +92,7 @@ class FieldSamples(NamedTuple):
 def make_field(config: TrainConfig, seed: int) -> RadianceField:
     """The field ``config.field`` describes, initialised from ``seed``."""
     if isinstance(config.field, SDFFieldConfig):
-        return SDFField(config.field, seed)
+        return sdf_field.SDFField(config.field, seed)
     if isinstance(config.field, HashFieldConfig):
         return HashGridField(config.field, seed)
     return MLPField(config.field, seed, config.deterministic)
@@ -110,7 +110,7 @@ class NeRFModel:
         self.fine = make_field(config, config.seed + 1) if config.double else None
         self.grid: OccupancyGrid | None = None
         sampling_config = config.sampling
-        if sampling_config.grid_resolution > 0 and field_hands(self.coarse) == DENSITY:
+        if sampling_config.grid_resolution > 0:
             spacing = self.diagonal / sampling_config.samples_coarse
             self.grid = OccupancyGrid(self.box_min, self.box_max, sampling_config.grid_resolution, spacing,
                                       sampling_config.grid_threshold, sampling_config.grid_decay)
@@ -141,10 +141,21 @@ class NeRFModel:
             field.from_numpy({name[len(prefix):]: value for name, value in arrays.items() if name.startswith(prefix)})
 
     def density(self, points):
-        """Coarse-field density at (3, N) points in scene units: TensorXf (N,) (grid updates)."""
-        return self.coarse.density_at(normalize_to_box(points, self.box_min, self.box_max))
+        """Coarse-field density at (3, N) points in scene units, TensorXf (N,) (1 / scene unit), for
+        the occupancy grid's updates. An SDF field's is the density that makes an interval of
+        the grid's spacing delta = diagonal / samples_coarse as opaque as
+        :func:`mi_nerf.fields.sdf_field.cell_opacity` says one in the point's cell may be:
+        -log(1 - alpha) / delta, so the grid's alpha threshold means the same for both."""
+        normalised = normalize_to_box(points, self.box_min, self.box_max)
+        if field_hands(self.coarse) == DENSITY:
+            return self.coarse.density_at(normalised)
+        settings = self.config.sampling
+        # Box-normalised units: the box's diagonal is 2 sqrt(3), a cell's 2 sqrt(3) / G.
+        alpha = sdf_field.cell_opacity(self.coarse.sdf_at(normalised), 2.0 * math.sqrt(3.0) / settings.grid_resolution,
+                                       2.0 * math.sqrt(3.0) / settings.samples_coarse, self.coarse.sharpness)
+        return compositing.thickness_from_opacity(alpha) * (settings.samples_coarse / self.diagonal)
 
-    def _samples(self, field: RadianceField, points, directions, lengths, step: int | None) -> FieldSamples:
+    def field_samples(self, field: RadianceField, points, directions, lengths, step: int | None) -> FieldSamples:
         """``field`` at the (3, N) midpoints ``points`` (scene units) of intervals of
         ``lengths`` (1, N) along unit ``directions`` (3, N), as :class:`FieldSamples`: a density
         field's sigma; an SDF field's tau = -log(1 - alpha), in box-normalised space (the
@@ -190,7 +201,7 @@ class NeRFModel:
         directions = sampling.sample_directions(rays.directions, samples)
         lengths = dr.reshape(backend.TensorXf, dr.detach(sampling.interval_lengths(edges).array), (1, dr.width(midpoints.array)))
         if self.grid is None and stop is None and not in_segments:
-            field_samples, kept = self._samples(field, points, directions, lengths, step), dr.width(midpoints.array)
+            field_samples, kept = self.field_samples(field, points, directions, lengths, step), dr.width(midpoints.array)
         else:
             keep = lengths.array > 0
             if self.grid is not None:
@@ -213,7 +224,7 @@ class NeRFModel:
             residuals = None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, count))
             return FieldSamples(dr.zeros(backend.TensorXf, (1, count)), dr.zeros(backend.TensorXf, (3, count)),
                                 residuals), 0
-        found = self._samples(field, culling.select_columns(points, index), culling.select_columns(directions, index),
+        found = self.field_samples(field, culling.select_columns(points, index), culling.select_columns(directions, index),
                               culling.select_columns(lengths, index), step)
         values = culling.expand_columns(dr.reshape(backend.TensorXf, found.values, (1, dr.width(index))), inverse, keep)
         residuals = None if found.residuals is None else culling.expand_columns(found.residuals, inverse, keep)
@@ -270,10 +281,10 @@ class NeRFModel:
 
     def render(self, rays: RayBatch, packed: bool = True) -> ModelOutput:
         """Render a batch of rays deterministically and without gradients (evaluation, video):
-        a single-field density model marches packed (:func:`mi_nerf.rendering.march.march`, no
-        per-sample weights); a coarse + fine one, an SDF one (no packed march yet), or any with
-        ``packed=False`` (for comparison) takes :meth:`__call__`'s dense path."""
-        if self.fine is not None or not packed or field_hands(self.coarse) != DENSITY:
+        a single-field model marches packed (:func:`mi_nerf.rendering.march.march`, no
+        per-sample weights); a coarse + fine one, or any with ``packed=False`` (for comparison),
+        takes :meth:`__call__`'s dense path."""
+        if self.fine is not None or not packed:
             with dr.suspend_grad():
                 return self(rays, rng=None)
         rendered, count = march.march(self, rays)

@@ -16,7 +16,7 @@ from mi_nerf.config import SDFFieldConfig
 from mi_nerf.errors import UserError
 from mi_nerf.fields import sdf_field
 from mi_nerf.fields.base_field import INTERVAL_OPACITY
-from mi_nerf.rendering import compositing
+from mi_nerf.rendering import compositing, march, sampling
 
 RADIUS = 0.5
 SMALL = SDFFieldConfig(levels=4, table_size_log2=10, base_resolution=4, finest_resolution=32, hidden_width=64,
@@ -209,3 +209,42 @@ def test_a_tiny_surface_run_trains_resumes_and_evaluates(sphere_dataset, tmp_pat
     assert cli.main(["eval", str(whole), "--split", "test", "--views", "1"]) == 0
     metrics = json.loads((whole / "test" / "metrics.json").read_text())
     assert np.isfinite(metrics["mean"]["psnr"])
+
+
+def analytic_surface_model(*overrides, sharpness=100.0):
+    field = AnalyticSphereSDF(sharpness)
+    field.sdf_at = sphere_sdf
+    return sphere_model("sampling.render_threshold=0", *overrides, field=field)
+
+
+@pytest.mark.parametrize("grid", [0, 16])
+def test_an_sdf_field_renders_packed_as_it_does_dense(grid):
+    batch = rays_at_sphere(spread=2.0)  # some rays miss the box, some the sphere
+    model = analytic_surface_model(f"sampling.grid_resolution={grid}")
+    if grid:
+        model.grid.update(model.density, None)
+        assert 0.05 < model.grid.occupied_fraction() < 0.9
+    packed, evaluated = march.march(model, batch)
+    with dr.suspend_grad():
+        full = model(batch)
+    for name in ("colour", "opacity", "distance", "median_distance", "z_depth"):
+        np.testing.assert_allclose(getattr(packed, name).numpy(), getattr(full.final, name).numpy(), atol=2e-5,
+                                   err_msg=name)
+    # Without a grid the dense path evaluates the empty intervals of rays that miss the box too.
+    _, _, hits = sampling.clip_to_box(batch.origins, batch.directions, model.box_min, model.box_max, model.near,
+                                      model.far)
+    assert evaluated == (full.coarse_samples if grid else 96 * dr.count(hits)[0])
+
+
+@pytest.mark.parametrize("sharpness", [20.0, 400.0, 1e5])
+def test_the_grid_of_an_sdf_keeps_every_cell_the_surface_crosses_however_sharp(sharpness):
+    model = analytic_surface_model("sampling.grid_resolution=16", sharpness=sharpness)
+    model.grid.update(model.density, np.random.default_rng(0))  # one random point in each cell
+    centres = model.grid.cell_points(None).numpy()
+    distance = np.abs(np.linalg.norm(centres, axis=0) - RADIUS)  # to the surface, box units = scene units here
+    occupied = model.grid.occupied.numpy()
+    half_diagonal = np.sqrt(3.0) / 16  # a cell is 2 / 16 wide
+    assert occupied[distance < half_diagonal].all()
+    if sharpness >= 400:
+        far_outside = np.linalg.norm(centres, axis=0) - RADIUS > 6 * half_diagonal
+        assert not occupied[far_outside].any()

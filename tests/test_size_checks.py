@@ -125,6 +125,17 @@ def test_estimates_are_within_2x_of_the_measured_growth(sphere_dataset, kind):
 
 
 @pytest.mark.slow
+def test_the_surface_step_estimate_is_within_2x_of_the_measured_growth(sphere_dataset):
+    """An sdf step runs its geometry at seven points a sample (measured 0.85 GB against 0.81 GB
+    estimated at 1024 rays on the 100 px sphere)."""
+    from memory_probe import step_config
+
+    estimated = memory.step_bytes_per_ray(step_config(1024)) * 1024
+    growth = measured_growth("step", 1024, sphere_dataset)
+    assert 0.5 <= estimated / growth <= 2.0, (estimated, growth)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("downscale", [1, 4])
 def test_the_loading_estimate_is_within_2x_of_the_measured_growth(make_dataset, downscale):
     """Loading 8 views of 384 px (with depth) at 1 / downscale, within 2x (measured 57 MB against

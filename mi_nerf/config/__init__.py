@@ -139,9 +139,9 @@ class SDFFieldConfig(HashFieldConfig):
     """A surface field (mi_nerf.fields.sdf_field, NeuS on a hash grid): the hash grid and
     the small MLP of 'hash' give a signed distance f (box-normalised units) and geometry
     features; the colour MLP sees (features, normal, view direction). The renderer gets
-    NeuS's interval opacities instead of densities. The occupancy grid
-    (sampling.grid_resolution) is not built for this field in this first part, and
-    rendering takes the dense path (no packed march)."""
+    NeuS's interval opacities instead of densities; the occupancy grid
+    (sampling.grid_resolution) keeps the cells its surface may cross
+    (mi_nerf.fields.sdf_field.cell_opacity), and a single field renders packed."""
 
     kind: ClassVar[str] = "sdf"
     sphere_radius: float = 0.5

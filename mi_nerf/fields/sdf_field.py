@@ -146,14 +146,31 @@ def logistic_alphas(sdf, cosine, lengths, sharpness, ratio: float = 1.0):
         ratio: the cos-annealing ratio r in [0, 1].
 
     Returns:
-        TensorXf (N,) in [0, 1]. Example: f = 0 at the midpoint of an interval of length 0.1
+        TensorXf (N,) in [0, 1], 0 for an interval of length 0. Example: f = 0 at the midpoint of an interval of length 0.1
         crossed head-on (c = -1), s = 20: Phi(1) = 0.731059, Phi(-1) = 0.268941,
         alpha = (0.462117 + 1e-5) / (0.731059 + 1e-5) = 0.632126.
     """
     half_step = cos_annealed(cosine, ratio) * lengths * 0.5
     previous = sigmoid((sdf - half_step) * sharpness)
     following = sigmoid((sdf + half_step) * sharpness)
-    return dr.clip((previous - following + ALPHA_EPSILON) / (previous + ALPHA_EPSILON), 0.0, 1.0)
+    alpha = dr.clip((previous - following + ALPHA_EPSILON) / (previous + ALPHA_EPSILON), 0.0, 1.0)
+    # The epsilon gives every interval an opacity of at least about 1e-5; one of length 0 (a ray
+    # that misses the box) has none.
+    return dr.select(lengths > 0, alpha, 0.0)
+
+
+def cell_opacity(sdf, cell_diagonal: float, length: float, sharpness):
+    """The most opaque a head-on interval of ``length`` could be somewhere in a grid cell of
+    diagonal ``cell_diagonal`` whose f was measured as ``sdf`` (TensorXf (N,)) at one point of
+    it (box-normalised units). If the surface crosses the cell, it passes within a diagonal of
+    that point, so with |grad f| ~ 1 f is moved towards 0 by the diagonal,
+    f' = sign(f) max(|f| - diagonal, 0), and the result is :func:`logistic_alphas` of f' with
+    c = -1. A cell the surface may cross gets the alpha of an interval centred on the surface,
+    (Phi(s l / 2) - Phi(-s l / 2)) / Phi(s l / 2), whatever the sharpness s; one well outside,
+    about 0 (the occupancy grid, mi_nerf.rendering.occupancy)."""
+    nearest = dr.sign(sdf) * relu(dr.abs(sdf) - cell_diagonal)
+    return logistic_alphas(nearest, dr.full(backend.TensorXf, -1.0, sdf.shape), dr.full(backend.TensorXf, length,
+                                                                                        sdf.shape), sharpness)
 
 
 def logistic_density(sdf, sharpness):

@@ -43,6 +43,7 @@ import drjit as dr
 
 from mi_nerf import backend, memory
 from mi_nerf.rendering import culling, compositing, sampling
+from mi_nerf.fields.base_field import DENSITY, field_hands
 from mi_nerf.fields.encoding import normalize_to_box
 
 
@@ -74,7 +75,9 @@ def march(model, rays) -> tuple[compositing.RenderedRays, int]:
     field, packed (module docstring); returns (rendered rays, samples the field evaluated).
 
     ``model`` is a single-field :class:`~mi_nerf.model.NeRFModel` whose field offers
-    ``density_and_features`` and ``colour_from``; its sampling settings give S
+    ``density_and_features`` and ``colour_from`` (a density field), or hands interval
+    opacities (an SDF field: ``model.field_samples`` gives its tau and colour, and every
+    evaluated sample is coloured); its sampling settings give S
     (``samples_coarse``), the threshold (``render_threshold``) and the first segment size.
     The result's ``weights`` is None: no per-sample layout exists. Rays that miss the box
     or whose intervals are all culled come out white with opacity and depth 0.
@@ -110,6 +113,7 @@ class _PackedMarch:
         self.model = model
         settings = model.config.sampling
         self.sample_count, self.threshold = settings.samples_coarse, settings.render_threshold
+        self.hands_density = field_hands(model.coarse) == DENSITY
         self.origins, self.directions = dr.detach(rays.origins), dr.detach(rays.directions)
         self.t_start, t_end, _ = sampling.clip_to_box(self.origins, self.directions, model.box_min, model.box_max,
                                                       model.near, model.far)
@@ -163,14 +167,38 @@ class _PackedMarch:
         """Composite ranks [first, first + size) of the rays ``live`` (UInt32 (L)) into the
         sums; returns the samples the field was evaluated at."""
         candidates = self._candidates(live, first, size)
-        sigma, features, inverse, kept = self._densities(candidates)
-        depth = sigma * candidates.delta
+        if self.hands_density:
+            sigma, features, inverse, kept = self._densities(candidates)
+            depth = sigma * candidates.delta
+        else:
+            depth, colour, kept = self._surface(candidates)
         before = dr.gather(backend.Float, self.optical_depth, candidates.ray)
         tau = before + dr.block_prefix_sum(depth, size, exclusive=True)
         weight = dr.exp(-tau) * (1.0 - dr.exp(-depth))
-        colour = self._colours(candidates, weight, features, inverse)
+        if self.hands_density:
+            colour = self._colours(candidates, weight, features, inverse)
         self._accumulate(live, candidates, depth, weight, colour, size)
         return kept
+
+    def _surface(self, candidates: _Candidates):
+        """An interval-opacity (SDF) field at the valid candidates, through the model's
+        :meth:`~mi_nerf.model.NeRFModel.field_samples`: (thickness tau Float (L s) and colour
+        Array3f (L s), 0 at the others; their count). Every evaluated sample is coloured: its
+        normal, which the colour head takes, already cost the geometry's six neighbours."""
+        index, _, kept = culling.compact(candidates.valid)
+        model = self.model
+        points = backend.as_columns(dr.gather(backend.Array3f, self._points(candidates.ray, candidates.midpoint), index))
+        ray = dr.gather(backend.UInt32, candidates.ray, index)
+        directions = backend.as_columns(dr.gather(backend.Array3f, self.directions, ray))
+        lengths = dr.reshape(backend.TensorXf, dr.gather(backend.Float, candidates.delta, index), (1, dr.width(index)))
+        found = model.field_samples(model.coarse, points, directions, lengths, None)
+        dr.eval(found.values, found.colour)
+        thickness, colour = dr.zeros(backend.Float, dr.width(candidates.valid)), dr.zeros(backend.Array3f,
+                                                                                          dr.width(candidates.valid))
+        # The padding repeats the last kept index with its own value: the scatters are exact.
+        dr.scatter(thickness, found.values.array, index)
+        dr.scatter(colour, backend.as_array3f(found.colour), index)
+        return thickness, colour, kept
 
     def _candidates(self, live, first: int, size: int) -> _Candidates:
         """The intervals of ranks [first, first + size) among the kept ones of the rays ``live``."""
