@@ -127,15 +127,15 @@ def numerical_gradient(function, points, step: float):
     return central_differences(function(offset_points(points, step)), step)
 
 
-def cos_annealed(cosine, ratio: float):
+def cos_annealed(cosine, ratio):
     """NeuS's annealed cos c' = -(relu(0.5 - 0.5 c)(1 - r) + relu(-c) r) <= 0 of the cos c
-    between ray and normal (TensorXf (N,)), r = ``ratio`` in [0, 1]. At r = 1 it is
+    between ray and normal (TensorXf (N,)), r = ``ratio`` in [0, 1] (a float or TensorXf (1,)). At r = 1 it is
     min(c, 0): an interval the ray leaves the surface through is transparent; before, every
     interval gets some opacity, which helps the start of training."""
     return -(relu(0.5 - 0.5 * cosine) * (1.0 - ratio) + relu(-cosine) * ratio)
 
 
-def logistic_alphas(sdf, cosine, lengths, sharpness, ratio: float = 1.0):
+def logistic_alphas(sdf, cosine, lengths, sharpness, ratio=1.0):
     """NeuS's unbiased interval opacity (module docstring).
 
     Args:
@@ -143,7 +143,7 @@ def logistic_alphas(sdf, cosine, lengths, sharpness, ratio: float = 1.0):
         cosine: TensorXf (N,), d . n at the midpoints.
         lengths: TensorXf (N,), delta of each interval (box-normalised units).
         sharpness: s > 0 (1 / box-normalised unit): a float or a TensorXf (1,).
-        ratio: the cos-annealing ratio r in [0, 1].
+        ratio: the cos-annealing ratio r in [0, 1], a float or TensorXf (1,).
 
     Returns:
         TensorXf (N,) in [0, 1], 0 for an interval of length 0. Example: f = 0 at the midpoint of an interval of length 0.1
@@ -297,7 +297,9 @@ class SDFField(HashGridParameters):
         ``anneal_ratio`` the cos-annealing ratio r (the geometry as :meth:`_geometry`)."""
         geometry = self._geometry(points)
         cosine = dr.sum(geometry.normals * directions, axis=0)
-        alpha = logistic_alphas(geometry.sdf, cosine, lengths, self.sharpness, anneal_ratio)
+        # Opaque: as a literal, each step's new ratio would compile every kernel of the step anew.
+        ratio = dr.opaque(backend.TensorXf, anneal_ratio, (1,))
+        alpha = logistic_alphas(geometry.sdf, cosine, lengths, self.sharpness, ratio)
         rgb = self.colour_from(geometry.features, geometry.normals, directions)
         return SurfaceSamples(alpha, rgb, geometry.gradient, geometry.laplacian)
 

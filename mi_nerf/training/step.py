@@ -14,6 +14,7 @@ import dataclasses
 
 import drjit as dr
 
+from mi_nerf import backend
 from mi_nerf.config import TrainConfig
 from mi_nerf.data.rays import RayBatch
 from mi_nerf.model import NeRFModel, loss_weights
@@ -56,7 +57,9 @@ def train_step(model: NeRFModel, optimizer: dr.opt.Adam, batch: RayBatch, config
     rays = len(batch)
     size = rays if micro_batch_rays is None else max(1, min(micro_batch_rays, rays))
     parts = [(start, min(size, rays - start)) for start in range(0, rays, size)]
-    weights = loss_weights(config.loss, progress)
+    # Opaque: a weight that changes with the step (a decaying distortion weight) would, as a
+    # literal, compile the loss and backward kernels anew every step.
+    weights = {name: dr.opaque(backend.Float, value) for name, value in loss_weights(config.loss, progress).items()}
     shared = randomness.SlicedGenerator(rng, rays) if len(parts) > 1 and rng is not None else None
     model.load_parameters(optimizer)
     totals: dict = {}
