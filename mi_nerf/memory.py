@@ -10,9 +10,10 @@ sample of the batch. Per sample a field keeps about
     hash field:  4 levels + levels x features + 2 hidden + 2 (1 + geometry) + D
                  + 4 colour_width + 8 floats (the 4 per level: the interpolation state
                  the table gradient needs)
-    sdf field:   7 (4 levels + levels x features + 3 hidden + 5) + 2 geometry + 12 + D
-                 + 4 colour_width + 8 floats (the geometry runs at the sample and its six
-                 finite-difference neighbours, mi_nerf.fields.sdf_field, each with its point
+    sdf field:   P (4 levels + levels x features + 3 hidden + 5) + 2 geometry + 12 + D
+                 + 4 colour_width + 8 floats (the geometry runs at P = 7 points, the sample
+                 and its six finite-difference neighbours, or at the P = 4 corners of a
+                 tetrahedron, mi_nerf.fields.sdf_field, each with its point
                  and the softplus's three hidden-wide values; 12: the gradient, normal,
                  cosine, alpha and residuals)
 
@@ -62,7 +63,6 @@ PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position)
 PACKED_FIELD_BYTES = 3.0 * GB  # a packed render's field activations, whatever the chunk
 BASE_BYTES = 0.6 * GB  # Python, Dr.Jit, Mitsuba and their compiled kernels
 MINIMUM_MICRO_BATCH = 32
-SDF_POINTS = 7  # an sdf sample's geometry points: itself and its six finite-difference neighbours
 MACHINE_SHARE = 0.9  # of the physical memory a run may plan to use in all
 GENERATE_BYTES_PER_PIXEL = 256  # Mitsuba's film and wavefront, the depth rays (float64), the PNG and EXR
 SURFACE_BYTES_PER_POINT = 96  # a ground-truth surface point: position, normal, visibility tests
@@ -102,13 +102,19 @@ def field_floats(field: MLPFieldConfig | HashFieldConfig) -> int:
     directions = encoded_width(field.direction_frequencies)
     if isinstance(field, SDFFieldConfig):
         geometry = 4 * field.levels + field.grid_features + 3 * field.hidden_width + 5  # per point, up to f
-        return (SDF_POINTS * geometry + 2 * field.geometry_features + 12 + directions + 4 * field.colour_width
+        return (sdf_points(field) * geometry + 2 * field.geometry_features + 12 + directions + 4 * field.colour_width
                 + 8)
     if isinstance(field, HashFieldConfig):
         return (4 * field.levels + field.grid_features + 2 * field.hidden_width + 2 * (1 + field.geometry_features)
                 + directions + 4 * field.colour_width + 8)
     return (encoded_width(field.position_frequencies) + 2 * field.width * field.mlp_depth + 2 * field.width
             + directions + 2 * field.direction_width + 8)
+
+
+def sdf_points(field: SDFFieldConfig) -> int:
+    """Geometry points an sdf sample is evaluated at: 7 (itself and its six neighbours, central
+    differences) or 4 (the tetrahedron's corners)."""
+    return 4 if field.differences == "tetrahedral" else 7
 
 
 def samples_per_pass(config: TrainConfig) -> list[int]:
@@ -133,8 +139,8 @@ def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:
 def forward_bytes_per_sample(config: TrainConfig) -> float:
     """Bytes of the field's forward pass (no AD graph) at one sample or point: FORWARD_FACTOR x
     (widest layer + RENDER_FLOATS) floats, the widest layer counted at each of an sdf sample's
-    SDF_POINTS geometry points."""
-    points = SDF_POINTS if isinstance(config.field, SDFFieldConfig) else 1
+    geometry points (:func:`sdf_points`)."""
+    points = sdf_points(config.field) if isinstance(config.field, SDFFieldConfig) else 1
     return BYTES_PER_FLOAT * FORWARD_FACTOR * (points * widest_layer(config.field) + RENDER_FLOATS)
 
 

@@ -171,9 +171,11 @@ class NeRFModel:
         stretch = dr.sqrt(dr.sum(dr.square(scaled), axis=0))
         unit = scaled / dr.reshape(backend.TensorXf, stretch, (1, count))
         surface = field.evaluate_intervals(normalised, unit, dr.reshape(backend.TensorXf, lengths, (count,)) * stretch,
-                                           field.anneal_ratio(step))
+                                           step)
+        curvature = (dr.zeros(backend.TensorXf, (count,)) if surface.laplacian is None  # tetrahedral: no term
+                     else losses.curvature_residuals(surface.laplacian))
         residuals = dr.concat([dr.reshape(backend.TensorXf, values, (1, count)) for values in (
-            losses.eikonal_residuals(surface.gradient), losses.curvature_residuals(surface.laplacian))], axis=0)
+            losses.eikonal_residuals(surface.gradient), curvature)], axis=0)
         thickness = compositing.thickness_from_opacity(surface.alpha)
         return FieldSamples(thickness, surface.rgb, residuals)
 

@@ -44,14 +44,11 @@ class AnalyticSphereSDF:
     def __init__(self, sharpness=400.0):
         self.sharpness = sharpness
 
-    def anneal_ratio(self, step):
-        return 1.0
-
-    def evaluate_intervals(self, points, directions, lengths, anneal_ratio):
+    def evaluate_intervals(self, points, directions, lengths, step):
         sdf, gradient, laplacian = sdf_field.numerical_gradient(sphere_sdf, points, 1e-3)
         normals = gradient / dr.reshape(TensorXf, dr.sqrt(dr.sum(dr.square(gradient), axis=0)), (1, points.shape[1]))
         cosine = dr.sum(normals * directions, axis=0)
-        alpha = sdf_field.logistic_alphas(sdf, cosine, lengths, self.sharpness, anneal_ratio)
+        alpha = sdf_field.logistic_alphas(sdf, cosine, lengths, self.sharpness)
         return sdf_field.SurfaceSamples(alpha, 0.5 + 0.4 * normals, gradient, laplacian)
 
 
@@ -165,6 +162,9 @@ def test_the_sdf_fields_parameters_round_trip():
     ("field.gradient_step=0", "field.gradient_step"),
     ("field.cos_anneal_steps=-1", "field.cos_anneal_steps"),
     ("field.initial_sharpness=nan", "field.initial_sharpness"),
+    ("field.initial_levels=9", "field.initial_levels"),  # the surface preset has 8 levels
+    ("field.initial_levels=-1", "field.initial_levels"),
+    ("field.level_every=0", "field.level_every"),
 ])
 def test_bad_surface_values_are_one_line_config_errors(setting, key):
     with pytest.raises(UserError, match=key) as error:
@@ -248,3 +248,64 @@ def test_the_grid_of_an_sdf_keeps_every_cell_the_surface_crosses_however_sharp(s
     if sharpness >= 400:
         far_outside = np.linalg.norm(centres, axis=0) - RADIUS > 6 * half_diagonal
         assert not occupied[far_outside].any()
+
+
+def test_tetrahedral_differences_match_the_analytic_gradient():
+    points = random_points(500, low=0.3)
+
+    def function(p):  # f = sin(x) y^2 + z^3 / 3 + x^2 - z^2
+        return dr.sin(p[0]) * dr.square(p[1]) + p[2] ** 3 / 3.0 + dr.square(p[0]) - dr.square(p[2])
+
+    step = 1e-2
+    gradient = sdf_field.tetrahedral_gradient(function(sdf_field.tetrahedron_points(TensorXf(points), step)), step)
+    x, y, z = points
+    exact = np.stack([np.cos(x) * y**2 + 2 * x, 2 * np.sin(x) * y, z**2 - 2 * z])
+    # sum_k v_k (v_k^T H v_k) = 8 (H_yz, H_xz, H_xy), as v_x v_y v_z = 1 at every corner: the
+    # scheme is first order, off by h (H_yz, H_xz, H_xy) = h (0, 0, 2 y cos x), plus O(h^2).
+    bias = np.stack([np.zeros_like(x), np.zeros_like(x), 2 * y * np.cos(x)]) * step
+    np.testing.assert_allclose(gradient.numpy(), exact + bias, atol=3 * step**2)
+    assert np.abs(gradient.numpy() - exact).max() > 0.5 * step  # the bias is there
+
+
+def test_the_tetrahedral_field_starts_as_the_sphere_and_its_gradient_is_the_central_one():
+    central = sdf_field.SDFField(SMALL, 0)
+    tetrahedral = sdf_field.SDFField(dataclasses.replace(SMALL, differences="tetrahedral"), 0)
+    points = TensorXf(random_points(1000, low=0.6))
+    directions = TensorXf(random_points(1000, low=0.6) / np.linalg.norm(random_points(1000, low=0.6), axis=0))
+    lengths = TensorXf(np.full(1000, 0.02, np.float32))
+    first, second = (field.evaluate_intervals(points, directions, lengths) for field in (central, tetrahedral))
+    # First order: off by h (f_yz, f_xz, f_xy), h = 2 / 32 here, f_ij up to 1 / (2 |x|) for |x|.
+    difference = np.abs(second.gradient.numpy() - first.gradient.numpy())
+    assert np.median(difference) < 0.02 and difference.max() < 0.0625 / (2 * 0.6) + 0.03, difference.max()
+    assert second.laplacian is None
+    np.testing.assert_allclose(tetrahedral.sdf_at(points).numpy(), central.sdf_at(points).numpy())
+    assert dr.mean(losses.eikonal_residuals(second.gradient)).numpy() < 1e-3
+
+
+def test_the_curvature_term_needs_central_differences():
+    with pytest.raises(UserError, match="curvature_weight = 0.1 needs the Laplacian of central differences"):
+        config.resolve("surface", None, ["field.differences=tetrahedral", "loss.curvature_weight=0.1"])
+    with pytest.raises(UserError, match="field.differences must be central or tetrahedral"):
+        config.resolve("surface", None, ["field.differences=forward"])
+
+
+def test_coarse_to_fine_levels_activate_on_schedule_and_masked_levels_stay_untrained():
+    staged = dataclasses.replace(SMALL, initial_levels=2, level_every=10)
+    field = sdf_field.SDFField(staged, 0)
+    assert [field.active_levels(step) for step in (0, 9, 10, 25, 1000, None)] == [2, 2, 3, 4, 4, 4]
+    assert field.gradient_step_at(0) == pytest.approx(2.0 / (SMALL.base_resolution * SMALL.per_level_scale))
+    assert field.gradient_step_at(None) == pytest.approx(2.0 / SMALL.finest_resolution)
+    # One gradient step at step 0: the columns of geometry.0 that read levels 2 and 3 get none.
+    parameters = field.parameters()
+    for value in parameters.values():
+        dr.enable_grad(value)
+    field.load_parameters(parameters)
+    points = TensorXf(random_points(256, low=0.3))
+    samples = field.evaluate_intervals(points, points * 0.0 + TensorXf([0.0, 0.0, 1.0], shape=(3, 1)),
+                                       TensorXf(np.full(256, 0.05, np.float32)), step=0)
+    dr.backward(dr.sum(samples.alpha) + dr.sum(samples.rgb))
+    gradient = dr.grad(parameters["geometry.0.weight"]).numpy()
+    grid_columns = gradient[:, 3:]  # after the 3 position columns: level-major features
+    width = SMALL.features_per_level
+    assert np.abs(grid_columns[:, :2 * width]).max() > 0
+    np.testing.assert_array_equal(grid_columns[:, 2 * width:], 0.0)

@@ -154,15 +154,34 @@ class SDFFieldConfig(HashFieldConfig):
     """Steps over which NeuS's cos-annealing ratio grows linearly from 0 to 1 (0: 1 from
     the start); the ratio is 1 when rendering."""
     gradient_step: float = 1.0
-    """Step of the central finite differences of f (normals, eikonal and curvature terms),
-    in cells of the hash grid's finest level (Neuralangelo: one cell)."""
+    """Step h of the finite differences of f (normals, eikonal and curvature terms), in cells
+    of the hash grid's finest level (Neuralangelo: one cell)."""
+    initial_levels: int = 0
+    """Coarse-to-fine training (Neuralangelo): the hash levels active at step 0 (0 = all of
+    them from the start); one more becomes active every ``level_every`` steps, and the
+    finite-difference step h follows the finest active level. An inactive level's features
+    are masked to 0 in training, so its weights stay 0 and rendering, which uses every
+    level, sees the same f."""
+    level_every: int = 100
+    """Steps between two level activations of the coarse-to-fine schedule."""
+    differences: str = "central"
+    """How grad f is estimated: 'central' (f at the sample and its six neighbours x +- h e_k,
+    seven geometry evaluations a sample; gives the Laplacian for loss.curvature_weight) or
+    'tetrahedral' (four, at x + h v_k for the tetrahedron's corners v_k: 43% fewer, but first
+    order, off by h times the mixed second derivatives; f and the geometry features are then
+    those of the four points' mean hidden layer, which differs from the point's by about
+    h^2 / 2 of the Laplacian; no curvature term)."""
 
     def __post_init__(self):
         super().__post_init__()
         _check(0 < self.sphere_radius < 1, "field.sphere_radius", "be in (0, 1)", self.sphere_radius)
         _check(math.isfinite(self.initial_sharpness), "field.initial_sharpness", "be finite", self.initial_sharpness)
         _non_negative("field", self, "cos_anneal_steps")
-        _positive("field", self, "gradient_step")
+        _positive("field", self, "gradient_step", "level_every")
+        _check(0 <= self.initial_levels <= self.levels, "field.initial_levels", f"be in [0, levels = {self.levels}]",
+               self.initial_levels)
+        _check(self.differences in ("central", "tetrahedral"), "field.differences", "be central or tetrahedral",
+               self.differences)
 
 
 FIELD_KINDS: dict[str, type] = {"mlp": MLPFieldConfig, "hash": HashFieldConfig, "sdf": SDFFieldConfig}
@@ -339,6 +358,9 @@ class TrainConfig:
 
     def __post_init__(self):
         _check(self.chunk > 0, "chunk", "be positive", self.chunk)
+        if self.loss.curvature_weight > 0 and getattr(self.field, "differences", "central") != "central":
+            raise UserError(f"config: loss.curvature_weight = {self.loss.curvature_weight} needs the Laplacian of "
+                            "central differences; set field.differences = 'central' or the weight to 0")
 
     @property
     def double(self) -> bool:

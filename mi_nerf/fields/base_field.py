@@ -33,8 +33,9 @@ class RadianceField(Protocol):
     """The interface of :class:`mi_nerf.fields.mlp_field.MLPField` and
     :class:`mi_nerf.fields.hash_field.HashGridField`, which hand densities.
     :class:`mi_nerf.fields.sdf_field.SDFField` hands interval opacities instead: it has
-    ``evaluate_intervals(points, directions, lengths, anneal_ratio)`` and ``anneal_ratio(step)``
-    in place of ``evaluate``, ``density_and_features`` and this ``colour_from``."""
+    ``evaluate_intervals(points, directions, lengths, step)`` in place of
+    ``density_and_features`` and this ``colour_from``, and ``sdf_at`` (its ``evaluate`` and
+    ``density_at`` give a density stand-in, for meshes' colours)."""
 
     hands: str
     """DENSITY or INTERVAL_OPACITY (:func:`field_hands`)."""

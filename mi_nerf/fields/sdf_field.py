@@ -42,7 +42,19 @@ level (2 / finest_resolution box-normalised units a cell),
     laplacian f  = sum_k (f(x + h e_k) + f(x - h e_k) - 2 f(x)) / h^2
 
 so the training needs first-order autodiff only; both also give the eikonal and curvature
-terms (mi_nerf.losses). Sizes: :class:`mi_nerf.config.SDFFieldConfig`.
+terms (mi_nerf.losses). With ``differences = 'tetrahedral'`` (Neuralangelo's other scheme)
+the geometry runs at the four corners x + h v_k of a tetrahedron, v = (1, -1, -1),
+(-1, -1, 1), (-1, 1, -1), (1, 1, 1), instead of seven points; as sum_k v_k = 0 and
+sum_k v_k v_k^T = 4 I,
+
+    grad f(x) ~ (1 / (4 h)) sum_k v_k f(x + h v_k) = grad f + h (f_yz, f_xz, f_xy) + O(h^2)
+
+(first order: v_x v_y v_z = 1 at every corner, so the mixed second derivatives do not
+cancel; for a surface of curvature radius R, an error of about h / R),
+
+and f and the features at x are those of the corners' mean hidden layer (the mean of their
+f is f(x) + h^2 / 2 laplacian f + O(h^4)); there is no Laplacian. Sizes:
+:class:`mi_nerf.config.SDFFieldConfig`.
 """
 
 from __future__ import annotations
@@ -80,13 +92,13 @@ class SurfaceSamples(NamedTuple):
     """TensorXf (3, N): linear colour in (0, 1)."""
     gradient: backend.TensorXf
     """TensorXf (3, N): grad f at the midpoints, central differences, box-normalised."""
-    laplacian: backend.TensorXf
-    """TensorXf (N,): the Laplacian of f there, from the same differences."""
+    laplacian: backend.TensorXf | None
+    """TensorXf (N,): the Laplacian of f there, from the same differences (None: tetrahedral)."""
 
 
 class _Geometry(NamedTuple):
     """The geometry MLP's outputs at N points: f (N,), grad f and unit normals (3, N), the
-    Laplacian (N,), the geometry features (C, N); TensorXf each."""
+    Laplacian (N,) or None, the geometry features (C, N); TensorXf each."""
 
     sdf: object
     gradient: object
@@ -105,6 +117,26 @@ def offset_points(points, step: float):
         offset = backend.TensorXf(shift, shape=(3, 1))
         parts += [points + offset, points - offset]
     return dr.concat(parts, axis=1)
+
+
+TETRAHEDRON = ((1.0, -1.0, -1.0), (-1.0, -1.0, 1.0), (-1.0, 1.0, -1.0), (1.0, 1.0, 1.0))
+"""The corners v_k of the tetrahedral differences (module docstring)."""
+
+
+def tetrahedron_points(points, step: float):
+    """TensorXf (3, 4 N): the (3, N) ``points`` moved by ``step`` v_k for each corner v_k of
+    :data:`TETRAHEDRON` in turn, N columns each."""
+    return dr.concat([points + backend.TensorXf([step * value for value in corner], shape=(3, 1))
+                      for corner in TETRAHEDRON], axis=1)
+
+
+def tetrahedral_gradient(values, step: float):
+    """grad f TensorXf (3, N) from f at :func:`tetrahedron_points`' 4 N columns, ``values``
+    TensorXf (4 N,): (1 / (4 h)) sum_k v_k f(x + h v_k), first-order accurate (module docstring)."""
+    count = dr.width(values) // len(TETRAHEDRON)
+    corners = [values[k * count:(k + 1) * count] for k in range(len(TETRAHEDRON))]
+    rows = [sum(corner[axis] * f for corner, f in zip(TETRAHEDRON, corners)) * (0.25 / step) for axis in range(3)]
+    return dr.concat([dr.reshape(backend.TensorXf, row, (1, count)) for row in rows], axis=0)
 
 
 def central_differences(values, step: float):
@@ -244,11 +276,34 @@ class SDFField(HashGridParameters):
     @property
     def gradient_step(self) -> float:
         """h of the finite differences: ``gradient_step`` cells of the finest level, box-normalised."""
-        return self.config.gradient_step * 2.0 / self.config.finest_resolution
+        return self.gradient_step_at(None)
 
-    def hidden(self, points):
-        """TensorXf (hidden_width, N): the geometry MLP's hidden layer h at (3, N) box-normalised points."""
-        pre_activation = affine(self._parameters, "geometry.0", points, self._grid_features(points))
+    def active_levels(self, step: int | None) -> int:
+        """Hash levels active at training ``step`` (coarse-to-fine, ``initial_levels`` +
+        step // ``level_every``, at most all); all of them when ``step`` is None or the
+        schedule is off."""
+        config = self.config
+        if step is None or config.initial_levels == 0:
+            return config.levels
+        return min(config.levels, config.initial_levels + step // config.level_every)
+
+    def gradient_step_at(self, step: int | None) -> float:
+        """h at training ``step``: ``gradient_step`` cells of the finest active level l, whose
+        resolution is base b^(l - 1) (the finest level's: finest_resolution), box-normalised."""
+        config = self.config
+        resolution = config.base_resolution * config.per_level_scale ** (self.active_levels(step) - 1)
+        return config.gradient_step * 2.0 / resolution
+
+    def hidden(self, points, step: int | None = None):
+        """TensorXf (hidden_width, N): the geometry MLP's hidden layer h at (3, N) box-normalised
+        points, the hash levels inactive at training ``step`` masked to 0."""
+        features = self._grid_features(points)
+        active = self.active_levels(step)
+        if active < self.config.levels:
+            width = self.config.features_per_level
+            mask = [1.0] * (active * width) + [0.0] * ((self.config.levels - active) * width)
+            features = features * backend.TensorXf(np.asarray(mask, np.float32).reshape(-1, 1))  # data, not a literal
+        pre_activation = affine(self._parameters, "geometry.0", points, features)
         return softplus(SOFTPLUS_SHARPNESS * pre_activation) * (1.0 / SOFTPLUS_SHARPNESS)
 
     def sdf_at(self, points):
@@ -268,8 +323,9 @@ class SDFField(HashGridParameters):
         return sigmoid(affine(self._parameters, "colour.2", hidden))
 
     def gradient_at(self, points):
-        """grad f TensorXf (3, N) at (3, N) box-normalised points, central differences (module docstring)."""
-        return numerical_gradient(self.sdf_at, points, self.gradient_step)[1]
+        """grad f TensorXf (3, N) at (3, N) box-normalised points, by the field's differences
+        (module docstring)."""
+        return self._geometry(points).gradient
 
     def evaluate(self, points, directions):
         """(:func:`logistic_density` of f, rgb TensorXf (3, N)) at (3, N) box-normalised points seen
@@ -279,26 +335,39 @@ class SDFField(HashGridParameters):
         return logistic_density(geometry.sdf, self.sharpness), self.colour_from(geometry.features, geometry.normals,
                                                                                  directions)
 
-    def _geometry(self, points) -> "_Geometry":
-        """The geometry MLP on 7 N points (the N centres of (3, N) box-normalised ``points`` and
-        their six neighbours, :func:`offset_points`) up to f; the features z only at the centres."""
+    def _geometry(self, points, step: int | None = None) -> "_Geometry":
+        """The geometry MLP up to f at the finite-difference points of the N centres (3, N)
+        ``points`` (box-normalised): their six axis neighbours and themselves (central,
+        :func:`offset_points`), or the four tetrahedron corners (:func:`tetrahedron_points`,
+        f and the features from their mean hidden layer); the features z only for the centres.
+        ``laplacian`` is None for the tetrahedral scheme. ``step``: the training step (the
+        active levels and h, :meth:`gradient_step_at`), None when rendering."""
         count = points.shape[1]
-        step = self.gradient_step
-        hidden = self.hidden(offset_points(points, step))
-        sdf, gradient, laplacian = central_differences(affine(self._parameters, "geometry.sdf", hidden)[0], step)
+        step_size = self.gradient_step_at(step)
+        if self.config.differences == "tetrahedral":
+            hidden = self.hidden(tetrahedron_points(points, step_size), step)
+            gradient = tetrahedral_gradient(affine(self._parameters, "geometry.sdf", hidden)[0], step_size)
+            centre = sum(hidden[:, k * count:(k + 1) * count] for k in range(len(TETRAHEDRON))) * (1.0 / len(TETRAHEDRON))
+            sdf, laplacian = affine(self._parameters, "geometry.sdf", centre)[0], None
+        else:
+            hidden = self.hidden(offset_points(points, step_size), step)
+            sdf, gradient, laplacian = central_differences(affine(self._parameters, "geometry.sdf", hidden)[0],
+                                                           step_size)
+            centre = hidden[:, :count]
         norm = dr.sqrt(dr.sum(dr.square(gradient), axis=0)) + NORMAL_EPSILON
         normals = gradient / dr.reshape(backend.TensorXf, norm, (1, count))
-        features = affine(self._parameters, "geometry.features", hidden[:, :count])
+        features = affine(self._parameters, "geometry.features", centre)
         return _Geometry(sdf, gradient, laplacian, normals, features)
 
-    def evaluate_intervals(self, points, directions, lengths, anneal_ratio: float = 1.0) -> SurfaceSamples:
+    def evaluate_intervals(self, points, directions, lengths, step: int | None = None) -> SurfaceSamples:
         """The renderer's inputs for N intervals: their midpoints ``points`` (3, N), the rays'
-        unit ``directions`` (3, N) and the intervals' ``lengths`` (N,), all box-normalised;
-        ``anneal_ratio`` the cos-annealing ratio r (the geometry as :meth:`_geometry`)."""
-        geometry = self._geometry(points)
+        unit ``directions`` (3, N) and the intervals' ``lengths`` (N,), all box-normalised, at
+        training ``step`` (the cos-annealing ratio, :meth:`anneal_ratio`, and the active levels;
+        None when rendering). The geometry as :meth:`_geometry`."""
+        geometry = self._geometry(points, step)
         cosine = dr.sum(geometry.normals * directions, axis=0)
         # Opaque: as a literal, each step's new ratio would compile every kernel of the step anew.
-        ratio = dr.opaque(backend.TensorXf, anneal_ratio, (1,))
+        ratio = dr.opaque(backend.TensorXf, self.anneal_ratio(step), (1,))
         alpha = logistic_alphas(geometry.sdf, cosine, lengths, self.sharpness, ratio)
         rgb = self.colour_from(geometry.features, geometry.normals, directions)
         return SurfaceSamples(alpha, rgb, geometry.gradient, geometry.laplacian)
