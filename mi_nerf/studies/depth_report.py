@@ -4,9 +4,10 @@ both depth estimators (``scripts/reports/depth_table.py`` is the command line).
 For every scene a dataset ``DATA_ROOT/<scene><res>`` is generated when missing (``views``
 train/val/test, ``spp`` samples per pixel); every (scene, preset) trains in
 ``OUT/<label>/<scene>-<preset>`` (resumed or skipped when finished) and is scored on all its
-test views with the expected and the median depth (``test-expected/``, ``test-median/``).
-A row holds PSNR, SSIM, depth AbsRel, delta < 1.01, opacity in and outside the ground-truth
-mask, and the training seconds the run logged. Runs trained elsewhere (an earlier version
+test views with each depth estimator it offers (``test-expected/``, ``test-median/``, and
+``test-surface/`` for an sdf run). A row holds PSNR, SSIM, depth AbsRel, delta < 1.01,
+opacity in and outside the ground-truth mask, per estimator, its default estimator (surface
+for an sdf run, else expected), and the training seconds and steps the run logged. Runs trained elsewhere (an earlier version
 of mi_nerf: old run folders load) are scored the same way with ``existing``.
 """
 
@@ -16,8 +17,7 @@ from pathlib import Path
 
 from mi_nerf.training import loop, run_folder
 from mi_nerf.data import generate
-from mi_nerf.rendering import images
-from mi_nerf.studies.run_scores import score_run
+from mi_nerf.studies.run_scores import run_estimators, score_run, trained_steps
 from mi_nerf import config as configuration
 
 COLUMNS = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "abs_rel", "{:.2%}"),
@@ -26,10 +26,12 @@ COLUMNS = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "a
 
 
 def row(scene: str, preset: str, run: Path, dataset: Path) -> dict:
-    """One table row: both estimators' metrics and the training seconds."""
+    """One table row: each estimator's metrics, the default one, the training seconds and steps."""
+    estimators = run_estimators(run)
     return {"scene": scene, "preset": preset, "run": str(run), "seconds": run_folder.training_seconds(run),
+            "steps": trained_steps(run), "default": estimators[0],
             **{depth: score_run(run, dataset, "test", run / f"test-{depth}", depth=depth)["mean"]
-               for depth in images.DEPTH_ESTIMATORS}}
+               for depth in estimators}}
 
 
 def train_run(dataset: Path, run: Path, preset: str, overrides: list[str]) -> None:
@@ -44,15 +46,22 @@ def train_run(dataset: Path, run: Path, preset: str, overrides: list[str]) -> No
     loop.train_in_folder(dataset, run, config, resume_run=finished, progress=False)
 
 
-def markdown(rows: list[dict], depth: str) -> str:
-    """The table of ``rows`` with the metrics of estimator ``depth``."""
-    header = "| scene | preset | " + " | ".join(label for label, _, _ in COLUMNS) + " | training s |"
+def markdown(rows: list[dict], depth: str = "default") -> str:
+    """The table of ``rows`` with the metrics of estimator ``depth``, or with 'default' each
+    row's own default estimator (named in a column); rows without that estimator are left out."""
+    header = ("| scene | preset | " + ("depth | " if depth == "default" else "")
+              + " | ".join(label for label, _, _ in COLUMNS) + " | training s | steps |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for entry in rows:
-        metrics = entry[depth]
+        estimator = entry["default"] if depth == "default" else depth
+        if estimator not in entry:
+            continue
+        metrics = entry[estimator]
         cells = [template.format(metrics[key]) if metrics.get(key) is not None else "-" for _, key, template in COLUMNS]
         seconds = "-" if entry["seconds"] is None else f"{entry['seconds']:.0f}"
-        lines.append(f"| {entry['scene']} | {entry['preset']} | " + " | ".join(cells) + f" | {seconds} |")
+        named = f"{estimator} | " if depth == "default" else ""
+        lines.append(f"| {entry['scene']} | {entry['preset']} | {named}" + " | ".join(cells)
+                     + f" | {seconds} | {entry.get('steps') or '-'} |")
     return "\n".join(lines)
 
 

@@ -6,9 +6,26 @@ from __future__ import annotations
 from pathlib import Path
 
 from mi_nerf import memory
+from mi_nerf.config import SDFFieldConfig
 from mi_nerf.data import files, splits
 from mi_nerf.evaluation import scoring
-from mi_nerf.training import checkpoint
+from mi_nerf.rendering import images
+from mi_nerf.training import checkpoint, run_folder
+
+
+def run_estimators(run: Path) -> tuple[str, ...]:
+    """The depth estimators ``run`` offers (mi_nerf.rendering.images.estimators), its default
+    first: surface, expected, median for an sdf run; expected, median otherwise."""
+    config, _ = run_folder.open_run(run)
+    if isinstance(config.field, SDFFieldConfig):
+        return ("surface", *images.DEPTH_ESTIMATORS[:2])
+    return images.DEPTH_ESTIMATORS[:2]
+
+
+def trained_steps(run: Path) -> int | None:
+    """The last step ``run``'s metrics log recorded, None when it has none."""
+    steps = [record["step"] for record in run_folder.read_metrics(run) if "step" in record]
+    return steps[-1] if steps else None
 
 
 def score_run(run: Path, dataset: Path, split_name: str, out: Path | None = None, views: int | None = None,

@@ -5,8 +5,9 @@
         [--existing RUNS_DIR] [--threads N]
 
 Trains every (scene, preset) in REPORT_DIR/<scene>-<preset> (resumed or skipped when done),
-scores all test views with the expected and the median depth, and writes REPORT_DIR/table.md
-(one table per estimator) and table.json. ``--existing`` scores run folders trained
+scores all test views with each depth estimator the run offers, and writes REPORT_DIR/table.md
+(a table of each run's default estimator, surface for sdf runs and expected otherwise, then one
+per estimator) and table.json. ``--existing`` scores run folders trained
 elsewhere (RUNS_DIR/<scene>-<preset>, e.g. by an earlier mi_nerf) instead of training.
 What is in a row: mi_nerf.studies.depth_report.
 """
@@ -43,7 +44,8 @@ def main() -> None:
                             arguments.set, Path(arguments.existing) if arguments.existing else None,
                             log=lambda entry: print(json.dumps(entry), flush=True))
     command = " ".join(["scripts/reports/depth_table.py", *sys.argv[1:]])
-    tables = "\n\n".join(f"{depth} depth:\n\n{depth_report.markdown(rows, depth)}" for depth in ("expected", "median"))
+    tables = "\n\n".join(f"{depth} depth:\n\n{depth_report.markdown(rows, depth)}"
+                           for depth in ("default", "expected", "median", "surface"))
     files.write_text(out / "table.md", f"Command: `{command}`\n\n{tables}\n")
     files.write_json(out / "table.json", {"command": command, "rows": rows})
     print(tables)
