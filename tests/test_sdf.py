@@ -309,3 +309,26 @@ def test_coarse_to_fine_levels_activate_on_schedule_and_masked_levels_stay_untra
     width = SMALL.features_per_level
     assert np.abs(grid_columns[:, :2 * width]).max() > 0
     np.testing.assert_array_equal(grid_columns[:, 2 * width:], 0.0)
+
+
+@pytest.mark.slow
+def test_an_sdf_run_resumes_bitwise_in_deterministic_mode_on_one_thread(sphere_dataset, tmp_path):
+    # One thread: the hash table's gradient is a scatter-add whose order varies between threads.
+    from support import run_cli
+
+    previous = dr.thread_count()
+    deterministic = [*TINY_SURFACE, "--set", "deterministic=true", "--set", "sampling.grid_resolution=8",
+                     "--set", "sampling.grid_warmup=2", "--set", "sampling.grid_update_every=2", "--threads", "1"]
+    try:
+        whole, parts = tmp_path / "whole", tmp_path / "parts"
+        assert run_cli(["train", sphere_dataset, "--out", whole, "--iters", "8", *deterministic]) == 0
+        assert run_cli(["train", sphere_dataset, "--out", parts, "--iters", "4", *deterministic]) == 0
+        assert run_cli(["train", sphere_dataset, "--out", parts, "--resume", "--iters", "8", "--threads", "1"]) == 0
+    finally:
+        dr.set_thread_count(previous)
+    with np.load(whole / "checkpoint.npz") as first, np.load(parts / "checkpoint.npz") as second:
+        assert sorted(first.files) == sorted(second.files)
+        compared = [key for key in first.files if key != "trained_seconds"]
+        assert any(key.startswith("parameter/") for key in compared) and any("grid" in key for key in compared)
+        for key in compared:
+            np.testing.assert_array_equal(first[key], second[key], err_msg=key)
