@@ -10,6 +10,7 @@ library's own error it came from); a programming error always shows its tracebac
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -50,6 +51,17 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def positive_minutes(text: str) -> float:
+    """A finite number of minutes > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of minutes, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number of minutes, got {text}")
     return value
 
 
@@ -187,6 +199,10 @@ def _add_train(commands, parent) -> None:
     command.add_argument("--set", action="append", default=[], metavar="GROUP.KEY=VALUE",
                          help="override one config key, e.g. sampling.rays_per_step=512 (repeatable; applied last)")
     command.add_argument("--iters", type=positive_int, help="shorthand for --set optimisation.iterations=N")
+    command.add_argument("--minutes", type=positive_minutes, metavar="M",
+                         help="train for about M minutes: a few throwaway steps are timed, the step count is fixed "
+                              "from their speed and the schedule stretched to it (recorded in config.json; --resume "
+                              "and rerunning the command continue to that step count)")
     command.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "
@@ -202,34 +218,45 @@ def _run_train(arguments) -> None:
     overrides = list(arguments.set) + ([f"optimisation.iterations={arguments.iters}"] if arguments.iters else [])
     downscale = arguments.downscale or 1
     resume = arguments.resume
+    if arguments.minutes and arguments.iters:
+        raise UserError("--minutes decides the step count; drop --iters")
     if resume:
         stored, _ = run_folder.open_run(out)
-        if arguments.preset or arguments.config or arguments.downscale:
-            raise UserError("--resume continues the stored configuration; drop --preset, --config and --downscale")
+        if arguments.preset or arguments.config or arguments.downscale or arguments.minutes:
+            raise UserError("--resume continues the stored configuration and step count; drop --preset, --config, "
+                            "--downscale and --minutes")
         config = configuration.resolve(None, None, overrides, base=stored)
         downscale = run_folder.trained_downscale(out)
     else:
         config = configuration.resolve(arguments.preset or presets.DEFAULT_PRESET, arguments.config, overrides)
         if (out / run_folder.CHECKPOINT).exists():
-            if not _is_the_same_run(out, arguments.data, config, downscale):
-                raise UserError(f"{out}: already holds a training run of another dataset or configuration; pass "
-                                "--resume to continue it with its own configuration, or choose another --out")
+            if not _is_the_same_run(out, arguments.data, config, downscale, arguments.minutes):
+                raise UserError(f"{out}: already holds a training run of another dataset or configuration (or "
+                                "time budget); pass --resume to continue it with its own configuration, or choose "
+                                "another --out")
             print(f"{out}: continuing the run this same command started, from its checkpoint")
             resume = True
+            config, _ = run_folder.open_run(out)
     _check_training_sizes(arguments.data, config, downscale)
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
-                                      downscale=downscale)
+                                      downscale=downscale, minutes=arguments.minutes)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
 
-def _is_the_same_run(out: Path, dataset, config, downscale: int) -> bool:
+def _is_the_same_run(out: Path, dataset, config, downscale: int, minutes: float | None) -> bool:
     """Whether run folder ``out`` was started by this same ``train`` command: the same dataset
-    folder, resolved configuration and downscale factor (so that rerunning a killed command
-    continues it, as ``--resume`` would)."""
-    from mi_nerf.training import run_folder
+    folder, resolved configuration, downscale factor and time budget (a budgeted run's
+    configuration stretched to its recorded steps), so that rerunning a killed command
+    continues it, as ``--resume`` would."""
+    from mi_nerf.training import budget, run_folder
 
     stored, stored_dataset = run_folder.open_run(out)
+    recorded = run_folder.recorded_budget(out)
+    if (None if recorded is None else recorded.minutes) != minutes:
+        return False
+    if recorded is not None:
+        config = budget.stretched(config, recorded.steps)
     return (stored == config and stored_dataset.resolve() == Path(dataset).resolve()
             and run_folder.trained_downscale(out) == downscale)
 

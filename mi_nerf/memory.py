@@ -215,7 +215,7 @@ def plan_for(config: TrainConfig, pixels: int, machine_bytes: float | None = Non
     """
     machine_bytes = physical_memory() if machine_bytes is None else machine_bytes
     allowed = budget(config)
-    rays = config.sampling.rays_per_step
+    rays = config.sampling.largest_batch
     per_ray = step_bytes_per_ray(config)
     fitting = int(allowed // per_ray)
     if fitting < min(MINIMUM_MICRO_BATCH, rays):
@@ -314,7 +314,7 @@ def training_estimate(config: TrainConfig, views: int, width: int, height: int, 
     (:func:`parameter_bytes`) + one drawn batch (BATCH_BYTES_PER_RAY a ray) + the grid
     refresh (:func:`grid_bytes`). The step's activations are split into micro-batches that
     fit the budget (:func:`plan_for`), so they are not counted here."""
-    rays = config.sampling.rays_per_step
+    rays = config.sampling.largest_batch
     trained_pixels = views * (width // downscale) * (height // downscale)
     peak = (BASE_BYTES + loading_bytes(views, width, height, downscale) + data_bytes(trained_pixels)
             + parameter_bytes(config) + BATCH_BYTES_PER_RAY * rays + grid_bytes(config))

@@ -44,7 +44,7 @@ def test_micro_batches_give_the_same_step(sphere_dataset, overrides):
     settings = config.resolve("tiny", None, ["logging.validate_every=0", *overrides])
     training = loop.load_training_data(sphere_dataset)
     whole, split = loop.start(training, settings), loop.start(training, settings)
-    batch = loop.draw_batch(whole, 0)
+    batch = loop.draw_batch(whole, 0, settings.sampling.rays_per_step)
     one = step.train_step(whole.model, whole.optimizer, batch, settings, randomness.device(0, 0))
     four = step.train_step(split.model, split.optimizer, batch, settings, randomness.device(0, 0), micro_batch_rays=64)
     assert (one.micro_batches, four.micro_batches) == (1, 4)

@@ -299,9 +299,9 @@ def _poison_step(monkeypatch, step):
     original_mse, original_draw = losses.colour_mse, loop.draw_batch
     current = {}
 
-    def draw_batch(run, index):
+    def draw_batch(run, index, rays):
         current["step"] = index
-        return original_draw(run, index)
+        return original_draw(run, index, rays)
 
     def colour_mse(colour, target):
         loss = original_mse(colour, target)

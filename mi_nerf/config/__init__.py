@@ -174,7 +174,19 @@ class SamplingConfig:
     """Which rays a step trains on and where along them the field is evaluated."""
 
     rays_per_step: int = 1024
-    """Rays (pixels) in each step's batch, drawn at random across all training images."""
+    """Rays (pixels) in each step's batch, drawn at random across all training images (with
+    samples_per_step: the first step's)."""
+    samples_per_step: int = 0
+    """Samples a step should evaluate (instant-ngp's batch rule; 0 = off, every step draws
+    rays_per_step rays). After the first step each step draws
+    R = clamp(bucket(round(samples_per_step / s)), min_rays_per_step, max_rays_per_step)
+    rays, s = evaluated samples / rays summed over the last 16 steps, bucket = the next of
+    four sizes per doubling (mi_nerf.training.batch_size)."""
+    min_rays_per_step: int = 128
+    """The fewest rays the samples_per_step rule draws in a step."""
+    max_rays_per_step: int = 16384
+    """The most rays the samples_per_step rule draws in a step (the memory plan sizes a step
+    by it)."""
     samples_coarse: int = 64
     """Stratified samples per ray for the coarse field (Ns of SingleNeRF, Nc of DoubleNeRF)."""
     samples_fine: int = 0
@@ -213,14 +225,23 @@ class SamplingConfig:
     images can resolve)."""
 
     def __post_init__(self):
-        _positive("sampling", self, "rays_per_step", "samples_coarse", "grid_update_every", "segment_samples")
-        _non_negative("sampling", self, "samples_fine", "grid_resolution", "grid_warmup")
+        _positive("sampling", self, "rays_per_step", "samples_coarse", "grid_update_every", "segment_samples",
+                  "min_rays_per_step")
+        _non_negative("sampling", self, "samples_fine", "grid_resolution", "grid_warmup", "samples_per_step")
+        _check(self.max_rays_per_step >= self.min_rays_per_step, "sampling.max_rays_per_step",
+               f"be at least sampling.min_rays_per_step ({self.min_rays_per_step})", self.max_rays_per_step)
         _check(self.foreground_weight >= 1, "sampling.foreground_weight", "be >= 1", self.foreground_weight)
         _check(0 <= self.grid_threshold < 1, "sampling.grid_threshold", "be in [0, 1)", self.grid_threshold)
         _check(0 < self.grid_decay <= 1, "sampling.grid_decay", "be in (0, 1]", self.grid_decay)
         _check(0 <= self.termination_threshold < 1, "sampling.termination_threshold", "be in [0, 1)",
                self.termination_threshold)
         _check(0 <= self.render_threshold < 1, "sampling.render_threshold", "be in [0, 1)", self.render_threshold)
+
+    @property
+    def largest_batch(self) -> int:
+        """The most rays a step may draw: max_rays_per_step under the samples_per_step rule,
+        else rays_per_step (the memory plan sizes a step by it)."""
+        return self.max_rays_per_step if self.samples_per_step else self.rays_per_step
 
 
 SCHEDULES = ("step", "exponential", "constant")

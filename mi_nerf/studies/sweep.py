@@ -6,9 +6,11 @@ Every variant is a preset with overrides (:data:`VARIANTS`). It trains with
 :func:`mi_nerf.training.loop.fit` until its budget of training time (evaluation excluded) is spent;
 at each time of ``eval_at`` an :class:`EvaluateAt` hook renders the first test views and
 records test PSNR, SSIM, depth AbsRel (on the ground-truth hit mask) and the render time per
-image. A :class:`StretchSchedule` hook stretches an exponential learning-rate schedule over
-the steps the remaining time allows (re-estimated every 50 steps), so a faster variant does
-not decay its learning rate early.
+image. A :class:`StretchSchedule` hook stretches the learning-rate schedule over the steps
+the remaining time allows (mi_nerf.training.budget.stretched, re-estimated every 50 steps),
+so a faster variant does not decay its learning rate early. (``mi-nerf train --minutes``
+fixes the step count once instead, so that its runs resume exactly; a sweep must stop on
+time.)
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from mi_nerf import config as configuration
-from mi_nerf.training import checkpoint, loop, run_folder
+from mi_nerf.training import budget, checkpoint, loop, run_folder
 from mi_nerf.data import splits, files
 from mi_nerf import memory
 from mi_nerf.evaluation import plots, scoring
@@ -62,26 +64,25 @@ def evaluate_views(model, split: splits.Split, table: RayTable, chunk: int, dept
 
 
 class StretchSchedule:
-    """Re-fits an exponential schedule's decay_steps, and the run's expected total steps (over
-    which the loss weights' schedules run), to the steps the remaining budget allows:
+    """Re-fits the learning-rate schedule of ``run``'s config (mi_nerf.training.budget.stretched)
+    and the run's expected total steps (over which the loss weights' schedules run) to the
+    steps the remaining budget allows, every RECENT_STEPS steps:
     expected = steps so far + remaining seconds / median recent step time."""
 
-    def __init__(self, budget_seconds: float):
+    def __init__(self, run: loop.TrainingRun, budget_seconds: float):
         self.budget = budget_seconds
-        self.durations: list[float] = []
-        self.previous = 0.0
+        self.requested = run.config
+        self.times = loop.StepTimes(run)
 
     def after_step(self, run: loop.TrainingRun) -> None:
-        self.durations.append(run.trained_seconds - self.previous)
-        self.previous = run.trained_seconds
+        self.times.after_step(run)
         if run.step % RECENT_STEPS:
             return
         remaining = self.budget - run.trained_seconds
-        expected = max(run.step + int(remaining / statistics.median(self.durations[-RECENT_STEPS:])), 1)
+        expected = max(run.step + int(remaining / statistics.median(self.times.durations[-RECENT_STEPS:])), 1)
         run.total_steps = expected
-        if run.config.optimisation.schedule == "exponential":
-            stretched = configuration.replace(run.config, optimisation={"decay_steps": expected}).optimisation
-            run.learning_rate = lambda step: learning_rate_at(stretched, step)
+        schedule = budget.stretched(self.requested, expected).optimisation
+        run.learning_rate = lambda step: learning_rate_at(schedule, step)
 
 
 class EvaluateAt:
@@ -117,19 +118,22 @@ def run_variant(name: str, dataset: str | Path, minutes: float, eval_at: list[fl
     """Train variant ``name`` of :data:`VARIANTS` for ``minutes`` of training time on
     ``dataset``, scoring it at the minutes of ``eval_at`` (the budget is always one of them)
     with the ``depth`` estimator; with ``keep``, the trained run is saved there as a run
-    folder (config.json and checkpoint.npz, for render, eval, mesh)."""
+    folder (config.json, with the schedule stretched to the steps taken, and checkpoint.npz,
+    for render, eval, mesh). The variant's own iterations are what its schedule is
+    stretched from; it stops on time, not at them."""
     preset, own = VARIANTS[name]
-    config = configuration.resolve(preset, None, [*own, *overrides, "optimisation.iterations=100000000",
-                                                  "logging.validate_every=0"])
+    config = configuration.resolve(preset, None, [*own, *overrides, "logging.validate_every=0"])
     run = loop.start(loop.load_training_data(dataset), config)
     split = splits.first_views(splits.load_split(dataset, "test"), eval_views)
     times = sorted({60.0 * value for value in eval_at if value < minutes} | {60.0 * minutes})
     evaluation = EvaluateAt(name, times, split, run.plan.render_chunk, log, depth)
-    loop.fit(run, [StretchSchedule(60.0 * minutes), evaluation], until=evaluation.done)
+    loop.fit(run, [StretchSchedule(run, 60.0 * minutes), evaluation], until=evaluation.done)
     if keep is not None:
         files.make_output_folder(keep)
-        run_folder.write_config(keep, run.config, Path(dataset))
-        checkpoint.save(keep / run_folder.CHECKPOINT, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+        taken = budget.stretched(run.config, run.step)
+        run_folder.write_config(keep, taken, Path(dataset))
+        checkpoint.save(keep / run_folder.CHECKPOINT, run.model, run.optimizer, run.step, run.trained_seconds, taken,
+                        run.recent_batches)
     return {"variant": name, "preset": preset, "overrides": own, "depth": depth, "points": evaluation.points}
 
 

@@ -5,7 +5,10 @@ A run folder's ``checkpoint.npz`` (mi_nerf.training.run_folder) holds:
 - ``parameter/<name>``: every parameter of the model ('coarse.trunk.0.weight', ...);
 - ``adam_count/<name>``, ``adam_first/<name>``, ``adam_second/<name>``: Adam's state;
 - ``grid_density``: the occupancy grid's cell densities (when the model has a grid);
-- ``step``, ``trained_seconds``, ``config`` (JSON).
+- ``step``, ``trained_seconds``, ``config`` (JSON);
+- ``recent_batches``: int64 (K, 2), the (evaluated samples, rays) of the last K steps, which
+  the samples-per-step rule draws the next step's rays from (mi_nerf.training.batch_size;
+  absent in older checkpoints: an empty history).
 
 Every randomness of a run derives from (seed, step) (mi_nerf.training.randomness), so the step is
 all a resumed run needs to draw what an uninterrupted one would. Checkpoints are written
@@ -66,8 +69,9 @@ def restore_adam_state(optimizer: dr.opt.Adam, arrays: dict[str, np.ndarray]) ->
 
 
 def save(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam, step: int, trained_seconds: float,
-         config: TrainConfig) -> None:
-    """Write parameters, Adam state, grid, step and training time atomically.
+         config: TrainConfig, recent_batches: list[tuple[int, int]] = ()) -> None:
+    """Write parameters, Adam state, grid, step, training time and the recent batches'
+    (evaluated samples, rays) atomically.
 
     Refuses (UserError) to write non-finite parameters or moments: a NaN gradient can leave
     the parameters NaN while the logged loss still looked finite.
@@ -80,6 +84,7 @@ def save(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam, step: int, 
         arrays["grid_density"] = model.grid.state()
     arrays["step"] = np.array(step)
     arrays["trained_seconds"] = np.array(trained_seconds)
+    arrays["recent_batches"] = np.array(list(recent_batches), dtype=np.int64).reshape(-1, 2)
     arrays["config"] = np.array(json.dumps(configuration.as_dict(config)))
     broken = [key for key, value in arrays.items()
               if key.startswith(("parameter/", "adam_")) and not np.all(np.isfinite(value))]
@@ -109,9 +114,10 @@ def parameters_of(arrays: dict, model: NeRFModel, path: str | Path) -> dict[str,
     return parameters
 
 
-def load_into(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam) -> tuple[int, float]:
+def load_into(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam
+              ) -> tuple[int, float, list[tuple[int, int]]]:
     """Restore what :func:`save` wrote into ``model`` and ``optimizer`` (registered on it);
-    returns (step, trained seconds)."""
+    returns (step, trained seconds, recent batches' (evaluated samples, rays))."""
     arrays = read(path)
     parameters = parameters_of(arrays, model, path)
     needed = ["step"] + [f"adam_{kind}/{name}" for name in parameters for kind in ("count", "first", "second")]
@@ -122,7 +128,8 @@ def load_into(path: str | Path, model: NeRFModel, optimizer: dr.opt.Adam) -> tup
     optimizer.update(model.parameters())
     restore_adam_state(optimizer, arrays)
     _restore_grid(model, arrays)
-    return int(arrays["step"]), float(arrays.get("trained_seconds", 0.0))
+    recent = [(int(samples), int(rays)) for samples, rays in arrays.get("recent_batches", np.zeros((0, 2)))]
+    return int(arrays["step"]), float(arrays.get("trained_seconds", 0.0)), recent
 
 
 def initialise_from(path: str | Path, model: NeRFModel) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ from typing import Callable, Protocol, Sequence
 import drjit as dr
 import numpy as np
 
-from mi_nerf.training import checkpoint, randomness, run_folder, sizing
+from mi_nerf.training import batch_size, budget, checkpoint, randomness, run_folder, sizing
 from mi_nerf.training.step import StepStats, train_step
 from mi_nerf.data import splits, files
 from mi_nerf import memory
@@ -97,6 +98,9 @@ class TrainingRun:
     """The steps the run expects to take in all (the loss weights' schedules run over them);
     optimisation.iterations unless a hook re-estimated it (time budgets)."""
     last: StepStats | None = None
+    recent_batches: list[tuple[int, int]] = dataclasses.field(default_factory=list)
+    """(evaluated samples, rays) of the last steps, oldest first, for the samples-per-step
+    rule (mi_nerf.training.batch_size); kept in the checkpoint."""
 
     def __post_init__(self):
         if self.learning_rate is None:
@@ -123,7 +127,7 @@ def start(training: TrainingData, config: TrainConfig, initialise: str | Path | 
 
 def resume(run: TrainingRun, path: str | Path) -> TrainingRun:
     """Continue ``run`` from the checkpoint at ``path``."""
-    run.step, run.trained_seconds = checkpoint.load_into(path, run.model, run.optimizer)
+    run.step, run.trained_seconds, run.recent_batches = checkpoint.load_into(path, run.model, run.optimizer)
     return run
 
 
@@ -133,15 +137,14 @@ def random_backgrounds(config: TrainConfig, training: TrainingData) -> bool:
     return config.loss.random_background and training.split.has_alpha
 
 
-def draw_batch(run: TrainingRun, step: int) -> RayBatch:
-    """The rays step ``step`` trains on, and their random backgrounds when the run uses them
-    (both from mi_nerf.training.randomness.pixels)."""
-    sampling_config = run.config.sampling
+def draw_batch(run: TrainingRun, step: int, rays: int) -> RayBatch:
+    """The ``rays`` rays step ``step`` trains on, and their random backgrounds when the run
+    uses them (both from mi_nerf.training.randomness.pixels)."""
     table = run.training.table
     generator = randomness.pixels(run.config.seed, step)
-    batch = table.gather(table.draw(sampling_config.rays_per_step, generator, sampling_config.foreground_weight))
+    batch = table.gather(table.draw(rays, generator, run.config.sampling.foreground_weight))
     if random_backgrounds(run.config, run.training):
-        batch = batch.with_background(generator.random((sampling_config.rays_per_step, 3)))
+        batch = batch.with_background(generator.random((rays, 3)))
     return batch
 
 
@@ -173,14 +176,17 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
     try:
         while not until(run):
             started = time.perf_counter()
-            with library_errors(f"training step {run.step + 1} of {run.config.sampling.rays_per_step} rays",
-                                "lower sampling.rays_per_step or optimisation.memory_budget_gb", allocations_only=True):
-                batch = draw_batch(run, run.step)
+            rays = batch_size.next_rays(run.config.sampling, run.recent_batches)
+            with library_errors(f"training step {run.step + 1} of {rays} rays",
+                                "lower sampling.rays_per_step (or max_rays_per_step) or optimisation.memory_budget_gb",
+                                allocations_only=True):
+                batch = draw_batch(run, run.step, rays)
                 run.optimizer.set_learning_rate(run.learning_rate(run.step))
                 run.last = train_step(run.model, run.optimizer, batch, run.config,
                                       randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
                                       min(1.0, run.step / run.total_steps), run.step)
             run.step += 1
+            run.recent_batches = batch_size.remember(run.recent_batches, sum(run.last.samples), rays)
             update_grid(run)
             dr.sync_thread()  # LLVM kernels run asynchronously: the time must include them
             run.trained_seconds += time.perf_counter() - started
@@ -192,6 +198,39 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
             if hasattr(hook, "close"):
                 hook.close()
     return run
+
+
+class StepTimes:
+    """Records the training seconds of each step of ``run`` from now on (``durations``, in order)."""
+
+    def __init__(self, run: TrainingRun):
+        self.durations: list[float] = []
+        self.previous = run.trained_seconds
+
+    def after_step(self, run: TrainingRun) -> None:
+        self.durations.append(run.trained_seconds - self.previous)
+        self.previous = run.trained_seconds
+
+
+def calibrate(training: TrainingData, config: TrainConfig, steps: int = budget.CALIBRATION_STEPS
+              ) -> tuple[float, float]:
+    """(median seconds of a step, seconds in all) of ``steps`` throwaway steps of a fresh run
+    of ``config`` on ``training``, the first budget.COMPILING_STEPS (which compile the
+    kernels) left out of the median; the run is discarded."""
+    started = time.perf_counter()
+    run = start(training, config)
+    times = StepTimes(run)
+    fit(run, [times], until=lambda run: run.step >= steps)
+    timed = times.durations[budget.COMPILING_STEPS:] or times.durations
+    return statistics.median(timed), time.perf_counter() - started
+
+
+def budgeted(training: TrainingData, config: TrainConfig, minutes: float) -> tuple[TrainConfig, budget.Budget]:
+    """``config`` stretched to the steps ``minutes`` of training allow on this machine, and
+    the budget record (mi_nerf.training.budget: calibrate, then fix the step count once)."""
+    step_seconds, seconds = calibrate(training, config)
+    steps = budget.steps_within(minutes, step_seconds, seconds)
+    return budget.stretched(config, steps), budget.Budget(minutes, steps, step_seconds, seconds)
 
 
 # --------------------------------------------------------------------------- the standard hooks
@@ -217,7 +256,8 @@ class MetricsLog:
                             "Try a lower optimisation.learning_rate.")
         terms = {name: float(value.array[0]) for name, value in stats.terms.items()}
         self.last = {"step": run.step, "loss": loss, "psnr": metrics.psnr_from_mse(terms["colour"]),
-                     "lr": run.learning_rate(run.step - 1), "samples_per_ray": stats.samples_per_ray,
+                     "lr": run.learning_rate(run.step - 1), "rays": stats.rays, "samples": sum(stats.samples),
+                     "samples_per_ray": stats.samples_per_ray,
                      "seconds": run.trained_seconds, "terms": terms}
         run_folder.append_metrics(self.path, self.last)
 
@@ -251,7 +291,8 @@ class Checkpoints:
         if run.step % run.config.logging.checkpoint_every and run.step != run.config.optimisation.iterations:
             return
         try:
-            checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config)
+            checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config,
+                            run.recent_batches)
         except OSError as error:
             kept = ("no checkpoint was written yet" if self.saved_step is None
                     else f"the last good checkpoint ({self.path}, step {self.saved_step}) is kept")
@@ -297,15 +338,23 @@ def validation_psnr(run: TrainingRun) -> float:
 
 def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
                     initialise: str | Path | None = None, progress: bool = True,
-                    announce: Callable[[str], None] | None = None, downscale: int = 1) -> tuple[TrainingRun, dict]:
+                    announce: Callable[[str], None] | None = None, downscale: int = 1,
+                    minutes: float | None = None) -> tuple[TrainingRun, dict]:
     """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
     (metrics log, validation, checkpoints): a new run, the folder's own run resumed
-    (``resume_run``), or a new run from another run's parameters (``initialise``), on the
-    dataset's images at 1 / ``downscale`` of their resolution. ``announce`` receives the
-    one-line memory estimate. Returns the run and its last log record."""
+    (``resume_run``: to its recorded step count, a budgeted run's too), or a new run from
+    another run's parameters (``initialise``), on the dataset's images at 1 / ``downscale``
+    of their resolution. ``minutes``: a new run's time budget, turned into its step count
+    (:func:`budgeted`, recorded in config.json). ``announce`` receives the one-line memory
+    estimate (and the budget's line). Returns the run and its last log record."""
     folder = Path(folder)
     training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,
                                   downscale)
+    recorded = run_folder.recorded_budget(folder) if resume_run else None
+    if minutes is not None and not resume_run:
+        config, recorded = budgeted(training, config, minutes)
+        if announce is not None:
+            announce(recorded.describe())
     run = start(training, config, initialise)
     if resume_run:
         resume(run, folder / run_folder.CHECKPOINT)
@@ -314,7 +363,7 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     files.make_output_folder(folder)
     run_folder.remove_stale_temporaries(folder)
     run_folder.truncate_metrics(folder, run.step)  # a fresh run (step 0) drops a killed run's lines
-    run_folder.write_config(folder, run.config, training.dataset, downscale)
+    run_folder.write_config(folder, run.config, training.dataset, downscale, recorded)
     log = MetricsLog(folder / run_folder.METRICS)
     validation = Validation(folder / run_folder.METRICS)
     hooks = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]

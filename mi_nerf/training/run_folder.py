@@ -2,11 +2,14 @@
 
 A run folder holds:
 
-- ``config.json``: the dataset path, the downscale factor its images were trained at, and
-  the nested configuration (mi_nerf.config.as_dict); the flat one of runs written before
-  the config was nested still reads (mi_nerf.config.legacy);
-- ``metrics.jsonl``: one strict-JSON object a line, ``{"step", "loss", "psnr", "lr",
-  "samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps (``seconds``:
+- ``config.json``: the dataset path, the downscale factor its images were trained at, the
+  time budget of a ``--minutes`` run (``budget``: minutes, steps, step_seconds,
+  calibration_seconds; mi_nerf.training.budget), and the nested configuration
+  (mi_nerf.config.as_dict); the flat one of runs written before the config was nested
+  still reads (mi_nerf.config.legacy);
+- ``metrics.jsonl``: one strict-JSON object a line, ``{"step", "loss", "psnr", "lr", "rays",
+  "samples", "samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps
+  (``rays``: the step's rays, ``samples``: the samples its fields evaluated; ``seconds``:
   training time so far, validation and checkpoint writes excluded, carried across a resume;
   ``terms``: each named loss term) and ``{"step", "val_psnr"}`` at each validation
   (written by the hooks of mi_nerf.training.loop);
@@ -25,16 +28,19 @@ from mi_nerf import config as configuration
 from mi_nerf.config import TrainConfig
 from mi_nerf.data import files
 from mi_nerf.errors import UserError
+from mi_nerf.training.budget import Budget, as_record, from_record
 
 CHECKPOINT = "checkpoint.npz"
 CONFIG = "config.json"
 METRICS = "metrics.jsonl"
 
 
-def write_config(run: Path, config: TrainConfig, dataset: Path, downscale: int = 1) -> None:
-    """Write the run's config.json: the dataset path and the downscale factor its images were
-    trained at, then the nested config."""
-    files.write_json(run / CONFIG, {"dataset": str(Path(dataset).resolve()), "downscale": downscale,
+def write_config(run: Path, config: TrainConfig, dataset: Path, downscale: int = 1,
+                 budget: Budget | None = None) -> None:
+    """Write the run's config.json: the dataset path, the downscale factor its images were
+    trained at and the time budget of a budgeted run, then the nested config."""
+    recorded = {} if budget is None else {"budget": as_record(budget)}
+    files.write_json(run / CONFIG, {"dataset": str(Path(dataset).resolve()), "downscale": downscale, **recorded,
                                     **configuration.as_dict(config)})
 
 
@@ -47,6 +53,7 @@ def open_run(run: str | Path) -> tuple[TrainConfig, Path]:
         raise UserError(f"{run}: not a training run (needs {CONFIG} and {CHECKPOINT}); train one with mi-nerf train")
     dataset = stored.pop("dataset", None)
     stored.pop("downscale", None)
+    stored.pop("budget", None)
     if not isinstance(dataset, str):
         raise UserError(f"{run / CONFIG}: no 'dataset' path; is this a run folder written by mi-nerf train?")
     return configuration.from_dict(stored, str(run / CONFIG)), Path(dataset)
@@ -58,6 +65,12 @@ def trained_downscale(run: str | Path) -> int:
     if not isinstance(value, int) or value < 1:
         raise UserError(f"{Path(run) / CONFIG}: downscale must be a positive integer, got {value!r}")
     return value
+
+
+def recorded_budget(run: str | Path) -> Budget | None:
+    """The time budget a run folder's config.json records, or None for a run of fixed steps."""
+    record = files.read_json(Path(run) / CONFIG).get("budget")
+    return None if record is None else from_record(record, str(Path(run) / CONFIG))
 
 
 def append_metrics(path: Path, record: dict) -> None:

@@ -1,0 +1,50 @@
+"""The rays a training step draws: the fixed ``sampling.rays_per_step``, or instant-ngp's
+rule that keeps the samples a step evaluates near ``sampling.samples_per_step``.
+
+Culling (occupancy grid, early termination) makes the evaluated samples per ray fall as
+a run learns where the scene is empty, so a fixed ray count makes the late steps cheap
+and the early ones dear. The rule instead draws
+
+    R = clamp(bucket(round(samples_per_step / s)), min_rays_per_step, max_rays_per_step)
+
+rays, where s = (evaluated samples) / (rays), both summed over the last
+:data:`RECENT_STEPS` steps (the first step, with no history, draws rays_per_step clamped
+to the same bounds; a history without any evaluated sample draws max_rays_per_step), and
+bucket = mi_nerf.rendering.culling.bucket_size, the next of four sizes per doubling:
+Dr.Jit compiles its tensor kernels per shape, so a count that changed every step would
+recompile the field every step. R depends on computed sample counts only, never on
+time, so a run stays deterministic given its seed; a resumed run needs the history,
+which the checkpoint keeps (mi_nerf.training.checkpoint).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from mi_nerf.config import SamplingConfig
+from mi_nerf.rendering.culling import bucket_size
+
+RECENT_STEPS = 16
+"""Steps whose evaluated samples per ray the rule averages (one occupancy-grid refresh
+interval of the presets)."""
+
+
+def next_rays(sampling: SamplingConfig, recent: Sequence[tuple[int, int]]) -> int:
+    """Rays of the next step, given the (evaluated samples, rays) of the steps before it,
+    oldest first (only the last :data:`RECENT_STEPS` count); see the module docstring."""
+    if sampling.samples_per_step == 0:
+        return sampling.rays_per_step
+    window = list(recent)[-RECENT_STEPS:]
+    if not window:
+        wanted = sampling.rays_per_step
+    else:
+        samples, rays = sum(item[0] for item in window), sum(item[1] for item in window)
+        wanted = sampling.max_rays_per_step if samples == 0 else bucket_size(
+            max(1, round(sampling.samples_per_step * rays / samples)))
+    return min(max(wanted, sampling.min_rays_per_step), sampling.max_rays_per_step)
+
+
+def remember(recent: list[tuple[int, int]], samples: int, rays: int) -> list[tuple[int, int]]:
+    """The history with one more step's (evaluated samples, rays), cut to its last
+    :data:`RECENT_STEPS` entries."""
+    return [*recent, (int(samples), int(rays))][-RECENT_STEPS:]
