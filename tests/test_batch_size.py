@@ -16,30 +16,34 @@ RULE = SamplingConfig(rays_per_step=100, samples_per_step=4096, min_rays_per_ste
 
 
 def simulate(sampling, samples_per_ray):
-    """The rays of each step when step k evaluates samples_per_ray[k] samples per ray."""
+    """The rays of each step when step k evaluates samples_per_ray[k] samples per ray, and
+    those of the step after the last."""
     recent, drawn = [], []
-    for per_ray in samples_per_ray:
-        rays = batch_size.next_rays(sampling, recent)
+    for step, per_ray in enumerate(samples_per_ray):
+        rays = batch_size.next_rays(sampling, step, recent)
         drawn.append(rays)
         recent = batch_size.remember(recent, rays * per_ray, rays)
-    return drawn, batch_size.next_rays(sampling, recent)
+    return drawn, batch_size.next_rays(sampling, len(samples_per_ray), recent)
 
 
 def test_the_rule_is_exact_on_a_constructed_history():
-    drawn, after = simulate(RULE, [16] * 18 + [4] * 17 + [1000])
-    # Step 0 has no history: rays_per_step. Then 4096 / 16 = 256 rays (a bucket size). The
-    # first step at 4 samples a ray leaves 15 steps of (256 rays, 4096 samples) and one of
-    # (256, 1024) in the window: round(4096 x 4096 / 62464) = 269, whose bucket is 305.
-    # Once the window holds only 4-sample steps, 4096 / 4 = 1024.
-    assert drawn == [100] + [256] * 18 + [305, 305, 305, 363, 363, 431, 431, 512, 512, 609, 725, 725, 862, 862,
-                                          1024, 1024, 1024]
-    assert bucket_size(round(4096 * 4096 / (15 * 4096 + 1024))) == 305
-    assert after == 64  # 1000 samples a ray in the window: 4096 / ~1000 rounds below the minimum
-    assert batch_size.next_rays(RULE, [(0, 512)] * 3) == 2048  # nothing evaluated: the most rays
-    assert batch_size.next_rays(RULE, [(4096 * 100, 100)]) == 64  # 41 rays, raised to the minimum
-    assert batch_size.next_rays(RULE, [(100, 100)]) == 2048  # 4096 rays, lowered to the maximum
+    assert batch_size.RECENT_STEPS == 16
+    drawn, after = simulate(RULE, [16] * 24 + [4] * 40 + [1000] * 16)
+    # Steps 0-15: rays_per_step. Step 16: 4096 x 1600 / (1600 x 16) = 256 (a bucket size).
+    # Step 32: the window holds 8 steps of (256 rays, 4096 samples) and 8 of (256, 1024):
+    # round(4096 x 4096 / 40960) = 410, whose bucket is 431. Step 48: only 4 samples a ray
+    # in the window, 4096 / 4 = 1024, kept at step 64. Step 80: 4096 / 1000 rounds to 4,
+    # raised to the minimum 64.
+    assert drawn == [100] * 16 + [256] * 16 + [431] * 16 + [1024] * 32
+    assert bucket_size(round(4096 * 4096 / 40960)) == 431
+    assert after == 64
+    assert batch_size.next_rays(RULE, 16, [(0, 512)] * 16) == 2048  # nothing evaluated: the most rays
+    assert batch_size.next_rays(RULE, 17, [(0, 512)] * 16) == 512  # between choices: the step before's
+    assert batch_size.next_rays(RULE, 32, [(4096 * 100, 100)]) == 64  # 41 rays, raised to the minimum
+    assert batch_size.next_rays(RULE, 32, [(100, 100)]) == 2048  # 4096 rays, lowered to the maximum
+    assert batch_size.next_rays(RULE, 40, []) == 100  # resumed from a checkpoint without a history
     fixed = config.replace(config.resolve("tiny"), sampling={"samples_per_step": 0}).sampling
-    assert batch_size.next_rays(fixed, [(7, 3)] * 20) == fixed.rays_per_step  # off: today's fixed rule
+    assert batch_size.next_rays(fixed, 32, [(7, 3)] * 20) == fixed.rays_per_step  # off: today's fixed rule
     assert len(batch_size.remember([(1, 1)] * batch_size.RECENT_STEPS, 5, 2)) == batch_size.RECENT_STEPS
 
 
@@ -50,7 +54,7 @@ def test_the_rays_stay_within_their_bounds():
         steps = int(generator.integers(0, 30))
         rays = generator.integers(1, 3000, steps)
         history = [(int(count * generator.uniform(0, 200)), int(count)) for count in rays]
-        chosen = batch_size.next_rays(RULE, history)
+        chosen = batch_size.next_rays(RULE, 16 * int(generator.integers(0, 4)), history)
         assert RULE.min_rays_per_step <= chosen <= RULE.max_rays_per_step
         assert chosen in buckets | {RULE.rays_per_step, RULE.min_rays_per_step, RULE.max_rays_per_step}
 
@@ -85,29 +89,31 @@ def read_metrics(run):
 
 def test_the_metrics_log_has_the_rays_and_samples_the_rule_chose(sphere_dataset, tmp_path):
     run = tmp_path / "run"
-    assert cli.main(["train", str(sphere_dataset), "--out", str(run), *ADAPTIVE, "--iters", "12"]) == 0
+    assert cli.main(["train", str(sphere_dataset), "--out", str(run), *ADAPTIVE, "--iters", "40"]) == 0
     records = read_metrics(run)
-    assert [record["step"] for record in records] == list(range(1, 13))
+    assert [record["step"] for record in records] == list(range(1, 41))
     sampling = config.resolve("tiny", None, [item for item in ADAPTIVE[2:] if item != "--set"]).sampling
     recent = []
-    for record in records:
-        assert record["rays"] == batch_size.next_rays(sampling, recent)
+    for step, record in enumerate(records):
+        assert record["rays"] == batch_size.next_rays(sampling, step, recent)
         assert record["samples_per_ray"] == pytest.approx(record["samples"] / record["rays"])
         recent = batch_size.remember(recent, record["samples"], record["rays"])
     assert records[0]["rays"] == 256 and 0 < records[0]["samples"] <= 256 * 16  # rays missing the box: none
-    assert len({record["rays"] for record in records}) > 2, records  # the culling changed the rays
+    assert records[16]["rays"] != records[15]["rays"]  # culling changed the samples a ray, so the rays
 
 
 def test_resume_with_the_rule_on_is_bitwise_the_uninterrupted_run(sphere_dataset, tmp_path):
     whole, parts = tmp_path / "whole", tmp_path / "parts"
-    settings = [*ADAPTIVE, "--set", "logging.checkpoint_every=7"]
-    assert cli.main(["train", str(sphere_dataset), "--out", str(whole), *settings, "--iters", "14"]) == 0
-    assert cli.main(["train", str(sphere_dataset), "--out", str(parts), *settings, "--iters", "7"]) == 0
-    assert cli.main(["train", str(sphere_dataset), "--out", str(parts), "--resume", "--iters", "14"]) == 0
+    settings = [*ADAPTIVE, "--set", "logging.checkpoint_every=20"]
+    assert cli.main(["train", str(sphere_dataset), "--out", str(whole), *settings, "--iters", "40"]) == 0
+    assert cli.main(["train", str(sphere_dataset), "--out", str(parts), *settings, "--iters", "20"]) == 0
+    assert cli.main(["train", str(sphere_dataset), "--out", str(parts), "--resume", "--iters", "40"]) == 0
     uninterrupted, resumed = read_metrics(whole), read_metrics(parts)
     assert [(r["step"], r["rays"], r["samples"], r["loss"]) for r in resumed] == \
            [(r["step"], r["rays"], r["samples"], r["loss"]) for r in uninterrupted]
-    assert resumed[7]["rays"] != 256  # the first resumed step drew from the checkpoint's history
+    # The first resumed step keeps step 16's choice, and step 32 chooses from a window that
+    # spans the resume: both come from the checkpoint's history.
+    assert resumed[20]["rays"] == resumed[16]["rays"] != 256
     with np.load(whole / run_folder.CHECKPOINT) as first, np.load(parts / run_folder.CHECKPOINT) as second:
         for key in first.files:
             if key.startswith(("parameter/", "grid_", "recent_")):

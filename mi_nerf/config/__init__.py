@@ -178,10 +178,10 @@ class SamplingConfig:
     samples_per_step: the first step's)."""
     samples_per_step: int = 0
     """Samples a step should evaluate (instant-ngp's batch rule; 0 = off, every step draws
-    rays_per_step rays). After the first step each step draws
-    R = clamp(bucket(round(samples_per_step / s)), min_rays_per_step, max_rays_per_step)
-    rays, s = evaluated samples / rays summed over the last 16 steps, bucket = the next of
-    four sizes per doubling (mi_nerf.training.batch_size)."""
+    rays_per_step rays). The first 16 steps draw rays_per_step rays; then every 16 steps
+    the ray count becomes R = clamp(bucket(round(samples_per_step / s)), min_rays_per_step,
+    max_rays_per_step), s = evaluated samples / rays summed over the last 16 steps, bucket
+    = the next of four sizes per doubling (mi_nerf.training.batch_size)."""
     min_rays_per_step: int = 128
     """The fewest rays the samples_per_step rule draws in a step."""
     max_rays_per_step: int = 16384

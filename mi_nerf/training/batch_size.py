@@ -3,18 +3,20 @@ rule that keeps the samples a step evaluates near ``sampling.samples_per_step``.
 
 Culling (occupancy grid, early termination) makes the evaluated samples per ray fall as
 a run learns where the scene is empty, so a fixed ray count makes the late steps cheap
-and the early ones dear. The rule instead draws
+and the early ones dear. The rule instead re-chooses the ray count at every step k that
+is a multiple of :data:`RECENT_STEPS` (k > 0):
 
     R = clamp(bucket(round(samples_per_step / s)), min_rays_per_step, max_rays_per_step)
 
-rays, where s = (evaluated samples) / (rays), both summed over the last
-:data:`RECENT_STEPS` steps (the first step, with no history, draws rays_per_step clamped
-to the same bounds; a history without any evaluated sample draws max_rays_per_step), and
-bucket = mi_nerf.rendering.culling.bucket_size, the next of four sizes per doubling:
-Dr.Jit compiles its tensor kernels per shape, so a count that changed every step would
-recompile the field every step. R depends on computed sample counts only, never on
-time, so a run stays deterministic given its seed; a resumed run needs the history,
-which the checkpoint keeps (mi_nerf.training.checkpoint).
+where s = (evaluated samples) / (rays), both summed over the last RECENT_STEPS steps, and
+bucket = mi_nerf.rendering.culling.bucket_size, the next of four sizes per doubling; a
+window without any evaluated sample gives max_rays_per_step. Steps 0 to RECENT_STEPS - 1
+draw rays_per_step clamped to the same bounds, every other step the rays of the step
+before. Dr.Jit compiles its tensor kernels per shape, and a new ray count recompiles the
+kernels of a whole step (seconds on the CPU), hence the buckets and the interval: a run
+meets only a few counts, each compiled once. R depends on computed sample counts only,
+never on time, so a run stays deterministic given its seed; a resumed run needs the
+history, which the checkpoint keeps (mi_nerf.training.checkpoint).
 """
 
 from __future__ import annotations
@@ -25,18 +27,21 @@ from mi_nerf.config import SamplingConfig
 from mi_nerf.rendering.culling import bucket_size
 
 RECENT_STEPS = 16
-"""Steps whose evaluated samples per ray the rule averages (one occupancy-grid refresh
-interval of the presets)."""
+"""Steps between two choices of the ray count, and the steps whose evaluated samples per
+ray a choice averages (one occupancy-grid refresh interval of the presets)."""
 
 
-def next_rays(sampling: SamplingConfig, recent: Sequence[tuple[int, int]]) -> int:
-    """Rays of the next step, given the (evaluated samples, rays) of the steps before it,
-    oldest first (only the last :data:`RECENT_STEPS` count); see the module docstring."""
+def next_rays(sampling: SamplingConfig, step: int, recent: Sequence[tuple[int, int]]) -> int:
+    """Rays of 0-based step ``step``, given the (evaluated samples, rays) of the steps before
+    it, oldest first (only the last :data:`RECENT_STEPS` count; empty for a run resumed
+    from a checkpoint that has none); see the module docstring."""
     if sampling.samples_per_step == 0:
         return sampling.rays_per_step
     window = list(recent)[-RECENT_STEPS:]
     if not window:
         wanted = sampling.rays_per_step
+    elif step % RECENT_STEPS:
+        return window[-1][1]
     else:
         samples, rays = sum(item[0] for item in window), sum(item[1] for item in window)
         wanted = sampling.max_rays_per_step if samples == 0 else bucket_size(

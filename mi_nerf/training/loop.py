@@ -3,8 +3,11 @@
 - :func:`fit` repeats :func:`mi_nerf.training.step.train_step`: it draws each step's pixels
   and random numbers from (seed, step) (mi_nerf.training.randomness), sets the scheduled
   learning rate, refreshes the occupancy grid, and calls its hooks after every step:
-  logging to ``metrics.jsonl``, validation, checkpoints, time budgets and evaluations
-  (mi_nerf.studies.sweep) are all hooks.
+  logging to ``metrics.jsonl``, validation, checkpoints, a sweep's time budgets and
+  evaluations (mi_nerf.studies.sweep) are all hooks. Each step draws the rays
+  mi_nerf.training.batch_size picks (fixed, or the samples-per-step rule).
+- :func:`budgeted` turns ``train --minutes``'s budget into a step count once, from a few
+  timed throwaway steps, and stretches the schedule to it (mi_nerf.training.budget).
 - :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
   its standard hooks, fresh, resumed or initialised from another run; what the folder holds
   is mi_nerf.training.run_folder's.
@@ -176,7 +179,7 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
     try:
         while not until(run):
             started = time.perf_counter()
-            rays = batch_size.next_rays(run.config.sampling, run.recent_batches)
+            rays = batch_size.next_rays(run.config.sampling, run.step, run.recent_batches)
             with library_errors(f"training step {run.step + 1} of {rays} rays",
                                 "lower sampling.rays_per_step (or max_rays_per_step) or optimisation.memory_budget_gb",
                                 allocations_only=True):
@@ -220,7 +223,7 @@ def calibrate(training: TrainingData, config: TrainConfig, steps: int = budget.C
     started = time.perf_counter()
     run = start(training, config)
     times = StepTimes(run)
-    fit(run, [times], until=lambda run: run.step >= steps)
+    fit(run, [times], until=lambda timed_run: timed_run.step >= steps)
     timed = times.durations[budget.COMPILING_STEPS:] or times.durations
     return statistics.median(timed), time.perf_counter() - started
 
