@@ -222,9 +222,10 @@ def _run_train(arguments) -> None:
         raise UserError("--minutes decides the step count; drop --iters")
     if resume:
         stored, _ = run_folder.open_run(out)
-        if arguments.preset or arguments.config or arguments.downscale or arguments.minutes:
-            raise UserError("--resume continues the stored configuration and step count; drop --preset, --config, "
-                            "--downscale and --minutes")
+        if arguments.preset or arguments.config or arguments.downscale:
+            raise UserError("--resume continues the stored configuration; drop --preset, --config and --downscale")
+        if arguments.minutes:
+            raise UserError("--resume continues to the recorded step count; drop --minutes")
         config = configuration.resolve(None, None, overrides, base=stored)
         downscale = run_folder.trained_downscale(out)
     else:

@@ -97,7 +97,7 @@ def test_minutes_with_iters_or_resume_are_refused_without_writing(trained_run, s
     assert_refused(capsys, ["train", sphere_dataset, "--out", tmp_path / "run", "--preset", "tiny", "--iters", "5",
                             "--minutes", "1"], "--minutes decides the step count; drop --iters", tmp_path)
     assert_refused(capsys, ["train", sphere_dataset, "--out", trained_run, "--resume", "--minutes", "1"],
-                   "drop --preset, --config, --downscale and --minutes", trained_run)
+                   "--resume continues to the recorded step count; drop --minutes", trained_run)
     # A budgeted command into a folder of a run of fixed steps is another run.
     assert_refused(capsys, ["train", sphere_dataset, "--out", trained_run, "--preset", "tiny", "--set",
                             "logging.validate_every=0", "--minutes", "1"], "or time budget", trained_run)
