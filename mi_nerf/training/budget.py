@@ -11,9 +11,9 @@ schedule is a function of the step alone, so it stays deterministic given N, and
 resumed run continues to the recorded N, equal to the uninterrupted one. The time only
 decides N; scheduling on elapsed time instead would make every step's learning rate
 depend on the machine's speed and a resumed run differ from an uninterrupted one.
-Steps after the occupancy grid's warm-up evaluate fewer samples and run somewhat faster
-than the timed first ones, so a run with a fixed ray count may end before its budget;
-under ``sampling.samples_per_step`` a step's cost stays about constant.
+The budget is as good as the first steps' speed is for the rest: a machine whose load
+changes ends the run early or late, and steps after the occupancy grid's warm-up evaluate
+fewer samples and can run faster than the timed first ones.
 """
 
 from __future__ import annotations
