@@ -56,8 +56,10 @@ def steps_within(minutes: float, step_seconds: float, calibration_seconds: float
     return max(1, math.floor((60.0 * minutes - calibration_seconds) / step_seconds))
 
 
-def _scaled(count: int, steps: int, iterations: int, least: int) -> int:
-    """count x steps / iterations rounded half up in integers, at least ``least`` (0 stays 0)."""
+def _scaled(count: int, factor: tuple[int, int], least: int = 1) -> int:
+    """count x steps / iterations, ``factor`` = (steps, iterations), rounded half up in
+    integers, at least ``least`` (0 stays 0)."""
+    steps, iterations = factor
     return 0 if count == 0 else max(least, (2 * count * steps + iterations) // (2 * iterations))
 
 
@@ -70,18 +72,14 @@ def stretched(config: TrainConfig, steps: int) -> TrainConfig:
     k / f, and the run ends at the original's final rate. The distortion weight's decay
     already runs over the iterations. Kept in steps: grid_update_every (a refresh every
     few steps whatever their number) and log_every."""
-    iterations = config.optimisation.iterations
-
-    def scaled(count: int, least: int = 1) -> int:
-        return _scaled(count, steps, iterations, least)
-
-    field = {"cos_anneal_steps": scaled(config.field.cos_anneal_steps)} if config.field.kind == "sdf" else {}
+    factor = (steps, config.optimisation.iterations)
+    field = {"cos_anneal_steps": _scaled(config.field.cos_anneal_steps, factor)} if config.field.kind == "sdf" else {}
     return configuration.replace(
         config, field=field,
-        optimisation={"iterations": steps, "decay_steps": scaled(config.optimisation.decay_steps)},
-        sampling={"grid_warmup": scaled(config.sampling.grid_warmup, 0)},
-        logging={"validate_every": scaled(config.logging.validate_every),
-                 "checkpoint_every": scaled(config.logging.checkpoint_every)})
+        optimisation={"iterations": steps, "decay_steps": _scaled(config.optimisation.decay_steps, factor)},
+        sampling={"grid_warmup": _scaled(config.sampling.grid_warmup, factor, least=0)},
+        logging={"validate_every": _scaled(config.logging.validate_every, factor),
+                 "checkpoint_every": _scaled(config.logging.checkpoint_every, factor)})
 
 
 def as_record(budget: Budget) -> dict:
