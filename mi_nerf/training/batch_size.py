@@ -12,9 +12,9 @@ where s = (evaluated samples) / (rays), both summed over the last RECENT_STEPS s
 bucket = mi_nerf.rendering.culling.bucket_size, the next of four sizes per doubling; a
 window without any evaluated sample gives max_rays_per_step. Steps 0 to RECENT_STEPS - 1
 draw rays_per_step clamped to the same bounds, every other step the rays of the step
-before. Dr.Jit compiles its tensor kernels per shape, and a new ray count recompiles the
-kernels of a whole step (seconds on the CPU), hence the buckets and the interval: a run
-meets only a few counts, each compiled once. R depends on computed sample counts only,
+before. Dr.Jit bakes tensor shapes into its kernels (see bucket_size), so a new ray count
+may compile new ones; the buckets and the interval keep a run to a few counts (on `fast`
+at 64 px the first change of count cost no visible extra time). R depends on computed sample counts only,
 never on time, so a run stays deterministic given its seed; a resumed run needs the
 history, which the checkpoint keeps (mi_nerf.training.checkpoint).
 """
