@@ -23,7 +23,8 @@ def test_stretching_scales_everything_counted_in_steps():
         assert learning_rate_at(doubled.optimisation, 2 * step) == pytest.approx(
             learning_rate_at(fast.optimisation, step), rel=1e-12)
     assert learning_rate_at(doubled.optimisation, 6000) == pytest.approx(fast.optimisation.learning_rate * 0.1)
-    assert budget.stretched(config.resolve("surface"), 1000).field.cos_anneal_steps == 150
+    surface = budget.stretched(config.resolve("surface"), 1000).field
+    assert (surface.cos_anneal_steps, surface.level_every) == (150, 50)
     reference = config.resolve("seed-single")  # StepLR 0.9 every 1000 of 10000 steps
     shortened = budget.stretched(reference, 2500)
     assert shortened.optimisation.decay_steps == 250
