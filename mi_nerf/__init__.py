@@ -13,6 +13,7 @@ The package is layered; each subpackage imports only those listed before it:
 - ``evaluation``: image and depth metrics, depth-eval, mesh-eval, plots;
 - ``training``: the step, the loop and its hooks, checkpoints and run folders;
 - ``studies``: the reference's staged pipeline, experiments, sweeps and report tables;
+- ``viewer``: the web viewer of a trained run and of a training (viser);
 - ``cli``: the ``mi-nerf`` command.
 
 Importing the package points Dr.Jit at a working libLLVM (:func:`mi_nerf.backend.prepare_llvm`)

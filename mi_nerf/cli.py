@@ -551,6 +551,33 @@ def _run_mesh_eval(arguments) -> None:
     print(f"wrote {arguments.json}" + (f" and {arguments.picture}" if arguments.picture else ""))
 
 
+def _add_view(commands, parent) -> None:
+    from mi_nerf.viewer import serve
+
+    command = _command(commands, "view", _run_view, parents=[parent],
+        help="look at a trained run in a web browser",
+        description="Serve a web viewer of a trained run: its renders at the browser's camera (colour, depth, "
+                    "opacity, depth error at a dataset camera), the dataset's cameras and the scene box. "
+                    "Ctrl-C stops it.")
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    _view_address_options(command, serve)
+
+
+def _view_address_options(command, serve) -> None:
+    """--port and --host of the viewer (view, train --view)."""
+    command.add_argument("--port", type=positive_int, default=serve.DEFAULT_PORT,
+                         help=f"port of the viewer (default {serve.DEFAULT_PORT})")
+    command.add_argument("--host", default=serve.DEFAULT_HOST,
+                         help=f"address the viewer listens on (default {serve.DEFAULT_HOST}: this machine only)")
+
+
+def _run_view(arguments) -> None:
+    from mi_nerf.viewer import serve
+
+    serve.check_address(arguments.host, arguments.port)
+    serve.serve(serve.run_source(arguments.run), arguments.host, arguments.port)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.", parents=[_backend_options(False)])
@@ -564,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mesh(commands, parent)
     _add_depth_eval(commands)
     _add_mesh_eval(commands, parent)
+    _add_view(commands, parent)
     return parser
 
 

@@ -10,7 +10,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "mi_nerf"
 LAYERS = ["errors", "backend", "config", "data", "fields", "memory", "rendering", "losses", "model",
-          "geometry", "evaluation", "training", "studies", "cli"]
+          "geometry", "evaluation", "training", "studies", "viewer", "cli"]
 
 
 def module_name(path: Path) -> str:
@@ -46,7 +46,7 @@ def import_graph() -> dict[str, set[str]]:
 def test_every_top_level_entry_has_a_layer():
     entries = {path.stem for path in PACKAGE.iterdir() if path.suffix == ".py" or (path / "__init__.py").exists()}
     assert entries - {"__init__"} == set(LAYERS)
-    assert len(entries) <= 15
+    assert len(entries) <= 16
 
 
 def test_no_import_runs_back_up_a_layer():

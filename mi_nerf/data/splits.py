@@ -189,6 +189,11 @@ def load_cameras(root: str | Path, split: str) -> tuple[np.ndarray, Intrinsics]:
     return np.stack(matrices), _intrinsics(transforms, path, width, height)
 
 
+def frame_images(root: str | Path, split: str) -> list[Path]:
+    """The image file of every frame of a split, in order, without reading them."""
+    return _read_frames(Path(root), split)[4]
+
+
 def split_size(root: str | Path, split: str, downscale: int = 1) -> tuple[int, int, int]:
     """(views, width, height) of a split without loading its images: the transforms file's
     frame count and the first image's header (full resolution), with the same one-line errors

@@ -2,7 +2,8 @@
 writes). Where a colour means a number, the figure has a colour bar; every panel of a grid
 has a title.
 
-- depth-eval: :func:`depth_error_heat_map`, :func:`error_histogram`;
+- depth-eval: :func:`depth_error_heat_map` (its colours, :func:`depth_error_colours`, are also the
+  viewer's), :func:`error_histogram`;
 - the speed-against-error sweep (mi_nerf.studies.sweep): :func:`psnr_against_time`,
   :func:`pareto_plots` with :func:`pareto_front`;
 - the reference experiments (mi_nerf.studies.experiments): :func:`validation_curves`,
@@ -20,6 +21,7 @@ from mi_nerf.data import files
 
 OUTSIDE_COLOUR = (0.85, 0.85, 0.85, 1.0)  # pixels outside the mask
 INVALID_COLOUR = (1.0, 0.0, 1.0, 1.0)     # mask pixels excluded as invalid
+ERROR_COLOUR_MAP = "viridis"              # relative depth error, 0 .. scale
 
 
 def _figure(width: float, height: float):
@@ -42,20 +44,30 @@ def _bare(axis) -> None:
 # --------------------------------------------------------------------------- depth-eval
 
 
+def depth_error_colours(relative: np.ndarray, region: np.ndarray, invalid: np.ndarray, scale: float = 0.1
+                        ) -> np.ndarray:
+    """RGBA (H, W, 4) in [0, 1] of the relative error (H, W) on the mask, the colours of the
+    heat maps: viridis on [0, scale] (clipped above), grey outside ``region``, magenta where
+    ``invalid``."""
+    import matplotlib
+
+    image = matplotlib.colormaps[ERROR_COLOUR_MAP](np.clip(np.nan_to_num(relative, nan=0.0) / scale, 0.0, 1.0))
+    image[~region] = OUTSIDE_COLOUR
+    image[invalid] = INVALID_COLOUR
+    return image
+
+
 def depth_error_heat_map(path: Path, relative: np.ndarray, region: np.ndarray, invalid: np.ndarray, title: str,
                          scale: float = 0.1) -> None:
-    """A PNG of the relative error on the mask, colour-mapped on [0, scale], with a colour bar;
-    grey outside the mask, magenta for invalid pixels."""
+    """A PNG of the relative error on the mask (:func:`depth_error_colours`), with a colour bar."""
     import matplotlib
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
     from matplotlib.ticker import PercentFormatter
 
-    colour_map = matplotlib.colormaps["viridis"]
+    colour_map = matplotlib.colormaps[ERROR_COLOUR_MAP]
     norm = Normalize(0.0, scale)
-    image = colour_map(norm(np.nan_to_num(relative, nan=0.0)).clip(0.0, 1.0))
-    image[~region] = OUTSIDE_COLOUR
-    image[invalid] = INVALID_COLOUR
+    image = depth_error_colours(relative, region, invalid, scale)
     height, width = relative.shape
     inches = float(np.clip(height / 100, 3.0, 8.0))
     figure = _figure(inches * width / height + 1.6, inches + 0.8)

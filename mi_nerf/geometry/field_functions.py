@@ -86,12 +86,10 @@ def colour_function(model, chunk: int = mesh.DEFAULT_CHUNK):
 
 def render_frame_function(model, intrinsics: cameras.Intrinsics, chunk: int):
     """camera_to_world (4, 4) -> (rgb on white (H, W, 3), z-depth (H, W), opacity (H, W)),
-    through :func:`mi_nerf.rendering.images.render_view` on a one-view ray table."""
-    blank = np.zeros((1, intrinsics.height, intrinsics.width, 4), dtype=np.float32)
+    through :func:`mi_nerf.rendering.images.render_camera`."""
 
     def render_frame(camera_to_world):
-        view = splits.Split("path", blank, np.asarray(camera_to_world)[None], intrinsics, ["path"])
-        image = images.render_view(model, RayTable(view), 0, intrinsics, chunk)
+        image = images.render_camera(model, camera_to_world, intrinsics, chunk)
         return image.colour, image.z_depth, image.opacity
 
     return render_frame

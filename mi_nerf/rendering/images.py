@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Callable, Protocol
 
 import drjit as dr
 import numpy as np
@@ -51,10 +51,13 @@ class RenderedImage:
 
 
 def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics: cameras.Intrinsics,
-                chunk: int, depth: str = "expected", packed: bool = True) -> RenderedImage:
+                chunk: int, depth: str = "expected", packed: bool = True,
+                before_chunk: Callable[[], None] | None = None) -> RenderedImage:
     """Render image ``view_index`` of ``table`` deterministically (no jitter); ``depth``: the
     estimator of ``z_depth`` (module docstring). ``distance`` is always the expected one.
-    ``packed``: see :meth:`mi_nerf.model.NeRFModel.render`."""
+    ``packed``: see :meth:`mi_nerf.model.NeRFModel.render`. ``before_chunk`` is called before
+    each chunk is rendered; an exception it raises abandons the image (the viewer's way to drop
+    a frame the camera has already left)."""
     if depth not in DEPTH_ESTIMATORS:
         raise ValueError(f"unknown depth estimator {depth!r}")
     pixels = intrinsics.width * intrinsics.height
@@ -66,6 +69,8 @@ def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics
         count = min(chunk, pixels - start)
         indices = np.arange(first + start, first + start + chunk, dtype=np.uint32)
         indices[count:] = first + start + count - 1  # pad: same kernel for every chunk
+        if before_chunk is not None:
+            before_chunk()
         with dr.suspend_grad():
             batch = table.gather(indices)
             rendered = model.render(batch, packed)
@@ -82,6 +87,15 @@ def render_view(model: RayRenderer, table: RayTable, view_index: int, intrinsics
                          *(np.concatenate(parts[key]).reshape(shape).astype(np.float32)
                            for key in ("opacity", "z_depth", "distance")),
                          samples / (chunk * len(range(0, pixels, chunk))))
+
+
+def render_camera(model: RayRenderer, camera_to_world: np.ndarray, intrinsics: cameras.Intrinsics, chunk: int,
+                  depth: str = "expected", before_chunk: Callable[[], None] | None = None) -> RenderedImage:
+    """Render the view of one camera, ``camera_to_world`` (4, 4) Blender/OpenGL, with ``intrinsics``
+    (:func:`render_view` on a one-view ray table): camera paths and the viewer render this way."""
+    blank = np.zeros((1, intrinsics.height, intrinsics.width, 4), dtype=np.float32)
+    view = splits.Split("camera", blank, np.asarray(camera_to_world, dtype=np.float64)[None], intrinsics, ["camera"])
+    return render_view(model, RayTable(view), 0, intrinsics, chunk, depth, before_chunk=before_chunk)
 
 
 def render_split(model: RayRenderer, split: splits.Split, out: str | Path, chunk: int, progress: bool = True,
