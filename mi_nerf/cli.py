@@ -191,6 +191,20 @@ def _add_train(commands, parent) -> None:
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "
                               "run keeps its own)")
+    _add_train_view(command)
+
+
+def _add_train_view(command) -> None:
+    """train's --view, --view-share, --port and --host."""
+    from mi_nerf.viewer import serve, training_view
+
+    command.add_argument("--view", action="store_true",
+                         help="serve the web viewer of the training (as mi-nerf view does) from its current "
+                              "parameters; it renders between steps; Ctrl-C then writes the checkpoint and stops")
+    command.add_argument("--view-share", type=_share, default=training_view.DEFAULT_SHARE, metavar="F",
+                         help="with --view: the largest share of the training's time the viewer may render "
+                              f"(default {training_view.DEFAULT_SHARE})")
+    _view_address_options(command, serve)
 
 
 def _run_train(arguments) -> None:
@@ -217,8 +231,13 @@ def _run_train(arguments) -> None:
             print(f"{out}: continuing the run this same command started, from its checkpoint")
             resume = True
     _check_training_sizes(arguments.data, config, downscale)
+    hooks = []
+    if arguments.view:
+        from mi_nerf.viewer import training_view
+
+        hooks.append(training_view.TrainingView(out, arguments.host, arguments.port, arguments.view_share))
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
-                                      downscale=downscale)
+                                      downscale=downscale, hooks=hooks)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
@@ -305,6 +324,17 @@ def _load_for_rendering(arguments, frames: int = 0):
     chunk = arguments.chunk or memory.render_chunk(config)
     _check_rendering_sizes(arguments, config, dataset, downscale, chunk, frames)
     return model, config, dataset, downscale, chunk
+
+
+def _share(text: str) -> float:
+    """A number in (0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text}")
+    return value
 
 
 def _unit_interval(text: str) -> float:

@@ -297,12 +297,13 @@ def validation_psnr(run: TrainingRun) -> float:
 
 def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
                     initialise: str | Path | None = None, progress: bool = True,
-                    announce: Callable[[str], None] | None = None, downscale: int = 1) -> tuple[TrainingRun, dict]:
+                    announce: Callable[[str], None] | None = None, downscale: int = 1,
+                    hooks: Sequence[Hook] = ()) -> tuple[TrainingRun, dict]:
     """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
-    (metrics log, validation, checkpoints): a new run, the folder's own run resumed
-    (``resume_run``), or a new run from another run's parameters (``initialise``), on the
-    dataset's images at 1 / ``downscale`` of their resolution. ``announce`` receives the
-    one-line memory estimate. Returns the run and its last log record."""
+    (metrics log, validation, checkpoints) and then ``hooks`` (e.g. the viewer's): a new run,
+    the folder's own run resumed (``resume_run``), or a new run from another run's parameters
+    (``initialise``), on the dataset's images at 1 / ``downscale`` of their resolution.
+    ``announce`` receives the one-line memory estimate. Returns the run and its last log record."""
     folder = Path(folder)
     training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,
                                   downscale)
@@ -317,8 +318,8 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     run_folder.write_config(folder, run.config, training.dataset, downscale)
     log = MetricsLog(folder / run_folder.METRICS)
     validation = Validation(folder / run_folder.METRICS)
-    hooks = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]
+    standard = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]
     if progress:
-        hooks.append(ProgressBar(run, log, validation))
-    fit(run, hooks)
+        standard.append(ProgressBar(run, log, validation))
+    fit(run, [*standard, *hooks])
     return run, log.last
