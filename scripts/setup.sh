@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent set-up: a libLLVM >= 17 for Dr.Jit, a virtual environment in .venv (made with
 # $PYTHON, default python3, which must be >= 3.11), and mi_nerf installed into it (editable)
-# with its test extra.
+# with its test extra; Chromium for the browser test.
 # Safe to run any number of times; each step is skipped when already done.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -31,6 +31,20 @@ if ! have_llvm; then
         echo "setup: run: sudo apt-get update && sudo apt-get install -y libllvm19" >&2
         echo "setup: (or set DRJIT_LIBLLVM_PATH to a libLLVM.so of version 17 or newer)" >&2
         exit 1
+    fi
+fi
+
+# Chromium for the viewer's browser test (tests/test_viewer_browser.py drives it with playwright;
+# playwright's own browser download cannot reach the network here).
+if ! command -v chromium >/dev/null; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+        echo "setup: installing chromium (the viewer's browser test)"
+        export DEBIAN_FRONTEND=noninteractive
+        apt-get install -y -qq chromium >/dev/null 2>&1 || {
+            apt-get update -qq >/dev/null && apt-get install -y -qq chromium >/dev/null; }
+    else
+        echo "setup: chromium not found; the viewer's browser test will fail without it." >&2
+        echo "setup: run: sudo apt-get update && sudo apt-get install -y chromium" >&2
     fi
 fi
 

@@ -37,6 +37,7 @@ LEVELS = (64, 128, 256, 512, 1024, 2048)  # pixels along the frame's longer side
 REST_SECONDS = 0.15  # a camera unchanged this long is at rest: refine its frame
 THUMBNAIL_SIDE = 64  # pixels along a frustum image's longer side
 SPLIT_COLOURS = {"train": (40, 110, 230), "val": (120, 120, 120), "test": (230, 120, 20)}
+FREE = "(free)"  # the camera list's entry for a camera at no dataset camera
 SAME_POSE = 1e-3  # a tab's camera is at a dataset camera: position within this x the box's diagonal,
                   # rotation entries within this
 
@@ -197,9 +198,14 @@ class Session:
             self._thumbnails[camera.name] = thumbnail(camera.image)
         return self._thumbnails[camera.name]
 
-    def _hide_frustum_at(self, tab: Tab, camera: DatasetCamera | None) -> None:
-        """Show every frustum of ``tab`` but ``camera``'s (its image would cover the view)."""
+    def _follow_camera(self, tab: Tab, camera: DatasetCamera | None) -> None:
+        """Show that ``tab`` stands at dataset camera ``camera`` (None: at none): the camera
+        list names it (or says "(free)", so that picking the camera again jumps back), and
+        every frustum but its own is shown (its image would cover the view)."""
         name = camera.name if camera is not None else None
+        listed = name or FREE
+        if tab.panel["camera"].value != listed:
+            tab.panel["camera"].value = listed
         if name == tab.hidden:
             return
         for which, visible in ((tab.hidden, True), (name, False)):
@@ -215,8 +221,8 @@ class Session:
         tab.panel["output"] = gui.add_dropdown("output", outputs.OUTPUTS, initial_value=outputs.COLOUR)
         tab.panel["depth"] = gui.add_dropdown("depth estimator", self.source.depth_estimators,
                                               initial_value=self.source.depth_estimators[0])
-        tab.panel["camera"] = gui.add_dropdown("dataset camera", ["(free)", *names],
-                                               initial_value=self.first.name if self.first is not None else "(free)")
+        tab.panel["camera"] = gui.add_dropdown("dataset camera", [FREE, *names],
+                                               initial_value=self.first.name if self.first is not None else FREE)
         if self.source.mesh is not None:
             tab.panel["mesh"] = gui.add_checkbox("show the run's mesh", initial_value=False)
             tab.panel["mesh"].on_update(lambda _: self._show_mesh(tab))
@@ -253,7 +259,7 @@ class Session:
     def _picked_camera(self, tab: Tab) -> None:
         name = tab.panel["camera"].value
         camera = next((camera for camera in self.source.cameras if camera.name == name), None)
-        if camera is not None:
+        if camera is not None and camera is not self.at_dataset_camera(tab):
             self.jump(tab.client, camera)
 
     def jump(self, client, camera: DatasetCamera) -> None:
@@ -268,8 +274,6 @@ class Session:
             client.camera.position = position
             client.camera.wxyz = wxyz
         if tab is not None:
-            if tab.panel["camera"].value != camera.name:
-                tab.panel["camera"].value = camera.name
             self._changed(tab)
 
     def _show_mesh(self, tab: Tab) -> None:
@@ -354,7 +358,7 @@ class Session:
             if tab.generation != generation:
                 raise Superseded
 
-        self._hide_frustum_at(tab, camera)
+        self._follow_camera(tab, camera)
         truth = self._truth(camera) if camera is not None and output == outputs.DEPTH_ERROR else None
         if truth is not None:  # exactly the dataset view, at its full resolution, as depth-eval scores it
             pose, intrinsics, chunk = camera.camera_to_world, camera.intrinsics, self.source.chunk
