@@ -20,32 +20,31 @@ have_llvm() {
     return 1
 }
 
-if ! have_llvm; then
+# apt_install PACKAGE WHY: install a Debian package with apt-get when root (updating the package
+# lists only if the first try fails); returns 1 where that is not possible.
+apt_install() {
     if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
-        echo "setup: installing libllvm19 (Dr.Jit 1.5 needs libLLVM >= 17)"
+        echo "setup: installing $1 ($2)"
         export DEBIAN_FRONTEND=noninteractive
-        apt-get install -y -qq libllvm19 >/dev/null 2>&1 || {
-            apt-get update -qq >/dev/null && apt-get install -y -qq libllvm19 >/dev/null; }
+        apt-get install -y -qq "$1" >/dev/null 2>&1 || {
+            apt-get update -qq >/dev/null && apt-get install -y -qq "$1" >/dev/null; }
     else
-        echo "setup: Dr.Jit 1.5 needs libLLVM >= 17 and none was found." >&2
-        echo "setup: run: sudo apt-get update && sudo apt-get install -y libllvm19" >&2
-        echo "setup: (or set DRJIT_LIBLLVM_PATH to a libLLVM.so of version 17 or newer)" >&2
-        exit 1
+        return 1
     fi
+}
+
+if ! have_llvm && ! apt_install libllvm19 "Dr.Jit 1.5 needs libLLVM >= 17"; then
+    echo "setup: Dr.Jit 1.5 needs libLLVM >= 17 and none was found." >&2
+    echo "setup: run: sudo apt-get update && sudo apt-get install -y libllvm19" >&2
+    echo "setup: (or set DRJIT_LIBLLVM_PATH to a libLLVM.so of version 17 or newer)" >&2
+    exit 1
 fi
 
 # Chromium for the viewer's browser test (tests/test_viewer_browser.py drives it with playwright;
 # playwright's own browser download cannot reach the network here).
-if ! command -v chromium >/dev/null; then
-    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
-        echo "setup: installing chromium (the viewer's browser test)"
-        export DEBIAN_FRONTEND=noninteractive
-        apt-get install -y -qq chromium >/dev/null 2>&1 || {
-            apt-get update -qq >/dev/null && apt-get install -y -qq chromium >/dev/null; }
-    else
-        echo "setup: chromium not found; the viewer's browser test will fail without it." >&2
-        echo "setup: run: sudo apt-get update && sudo apt-get install -y chromium" >&2
-    fi
+if ! command -v chromium >/dev/null && ! apt_install chromium "the viewer's browser test"; then
+    echo "setup: chromium not found; the viewer's browser test will fail without it." >&2
+    echo "setup: run: sudo apt-get update && sudo apt-get install -y chromium" >&2
 fi
 
 python="${PYTHON:-python3}"
