@@ -196,14 +196,14 @@ def _add_train(commands, parent) -> None:
 
 def _add_train_view(command) -> None:
     """train's --view, --view-share, --port and --host."""
-    from mi_nerf.viewer import serve, training_view
+    from mi_nerf.viewer import serve
 
     command.add_argument("--view", action="store_true",
                          help="serve the web viewer of the training (as mi-nerf view does) from its current "
                               "parameters; it renders between steps; Ctrl-C then writes the checkpoint and stops")
-    command.add_argument("--view-share", type=_share, default=training_view.DEFAULT_SHARE, metavar="F",
+    command.add_argument("--view-share", type=_share, default=serve.DEFAULT_SHARE, metavar="F",
                          help="with --view: the largest share of the training's time the viewer may render "
-                              f"(default {training_view.DEFAULT_SHARE})")
+                              f"(default {serve.DEFAULT_SHARE})")
     _view_address_options(command, serve)
 
 

@@ -3,7 +3,8 @@
 The address is checked before viser starts (viser itself would quietly move to the next
 free port): a host that does not resolve, or a port already bound, is a one-line UserError.
 The default host is 127.0.0.1, reachable from this machine only; another address must be
-asked for with ``--host``.
+asked for with ``--host``. This module imports neither viser nor Dr.Jit until it serves (the
+command line reads its defaults while building its parser).
 """
 
 from __future__ import annotations
@@ -11,12 +12,16 @@ from __future__ import annotations
 import socket
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mi_nerf.errors import UserError
-from mi_nerf.viewer import session
+
+if TYPE_CHECKING:
+    from mi_nerf.viewer import session
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8080
+DEFAULT_SHARE = 0.2  # of the training's time that train --view may spend rendering
 IDLE_WAIT = 0.05  # seconds the render loop sleeps when no tab needs a frame
 
 
@@ -66,6 +71,7 @@ def run_source(run: str | Path) -> session.Source:
     from mi_nerf.data import splits
     from mi_nerf.geometry import ply
     from mi_nerf.training import checkpoint
+    from mi_nerf.viewer import session
 
     model, config, dataset = checkpoint.load_trained_model(run)
     meshes = sorted(Path(run).glob("*.ply"))
@@ -90,6 +96,8 @@ def frame_chunks(config) -> tuple[int, int]:
 
 def serve(source: session.Source, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT) -> None:
     """Serve ``source`` and render on this thread until Ctrl-C; the port is released on return."""
+    from mi_nerf.viewer import session
+
     server = open_server(host, port)
     try:
         viewer = session.Session(server, source)

@@ -24,7 +24,6 @@ from mi_nerf.data import splits
 from mi_nerf.training import checkpoint, run_folder
 from mi_nerf.viewer import serve, session
 
-DEFAULT_SHARE = 0.2
 REFRESH_SECONDS = 1.0
 
 
@@ -33,7 +32,7 @@ class TrainingView:
     the training starts) for the run trained in ``folder``."""
 
     def __init__(self, folder: str | Path, host: str = serve.DEFAULT_HOST, port: int = serve.DEFAULT_PORT,
-                 share: float = DEFAULT_SHARE, refresh_seconds: float = REFRESH_SECONDS):
+                 share: float = serve.DEFAULT_SHARE, refresh_seconds: float = REFRESH_SECONDS):
         if not 0.0 < share <= 1.0:
             raise ValueError(f"share must be in (0, 1], got {share}")
         self.folder, self.share, self.refresh_seconds = Path(folder), share, refresh_seconds
