@@ -3,7 +3,9 @@ command's refusals, and that ``train --view`` leaves the training bit for bit as
 The browser test is tests/test_viewer_browser.py."""
 
 import math
+import re
 import socket
+import time
 import types
 
 import numpy as np
@@ -93,32 +95,116 @@ def test_view_refuses_a_run_it_cannot_load_and_a_taken_port(capsys, tmp_path, tr
     assert_refused(capsys, ["view", trained_run, "--host", "300.1.2.3", "--port", free_port()], "--host 300.1.2.3")
 
 
-class _FakeTab:
-    """What Session needs of a browser tab, without a browser: a client whose scene counts frames."""
+class _FakeClient:
+    """What Session needs of a browser tab's client, without a browser: its scene counts the frames."""
 
-    def __init__(self, camera):
-        self.frames = 0
-        self.client = types.SimpleNamespace(client_id=-1, scene=types.SimpleNamespace(
-            set_background_image=lambda image, **_: setattr(self, "frames", self.frames + 1)))
-        self.camera = camera
+    def __init__(self):
+        self.client_id = -1
+        self.frames = []
+        self.scene = types.SimpleNamespace(set_background_image=lambda image, **_: self.frames.append(image.shape))
+
+
+def _fake_tab(camera, width=24, height=16, output=outputs.DEPTH):
+    """(client, session.Tab) standing at dataset ``camera`` with a ``width`` x ``height`` canvas."""
+    from mi_nerf.viewer import session
+
+    client = _FakeClient()
+    panel = {key: types.SimpleNamespace(value=value, content="") for key, value in
+             (("output", output), ("depth", "expected"), ("camera", session.FREE), ("metrics", ""), ("frame", ""))}
+    viewpoint = viewpoints.Viewpoint(camera.camera_to_world, viewpoints.vertical_fov(camera.intrinsics), width, height)
+    return client, session.Tab(client, panel, viewpoint, jumped_to=camera)
 
 
 def _open_fake_tab(view, camera):
     """A hook that, once the viewer's session exists, adds a tab standing at ``camera``."""
-    from mi_nerf.viewer import session
-
-    fake = _FakeTab(camera)
+    client, tab = _fake_tab(camera)
 
     class Opener:
         def after_step(self, run):
             if view.session is not None and not view.session.tabs:
-                panel = {key: types.SimpleNamespace(value=value, content="") for key, value in
-                         (("output", outputs.DEPTH), ("depth", "expected"), ("metrics", ""), ("frame", ""))}
-                tab = session.Tab(fake.client, panel, viewpoints.Viewpoint(
-                    camera.camera_to_world, viewpoints.vertical_fov(camera.intrinsics), 24, 16))
-                view.session.tabs[fake.client.client_id] = tab
+                view.session.tabs[client.client_id] = tab
 
-    return fake, Opener()
+    return client, Opener()
+
+
+@pytest.fixture
+def viewer_session(trained_run):
+    """A Session of ``trained_run`` on a real (unvisited) viser server, and its dataset's first test camera."""
+    from mi_nerf.viewer import session
+
+    server = serve.open_server("127.0.0.1", free_port())
+    try:
+        source = serve.run_source(trained_run)
+        yield session.Session(server, source), next(c for c in source.cameras if c.split == "test")
+    finally:
+        server.stop()
+
+
+def test_frames_refine_level_by_level_once_the_camera_rests(viewer_session):
+    from mi_nerf.viewer import session
+
+    viewer, camera = viewer_session
+    client, tab = _fake_tab(camera, 200, 100, outputs.COLOUR)
+    tab.changed_at = time.monotonic()
+    viewer.tabs[client.client_id] = tab
+    assert viewer.render_next() and client.frames == [(32, 64, 3)]  # at once: the smallest level
+    tab.changed_at = time.monotonic()
+    assert not viewer.pending()  # the camera has not rested yet
+    time.sleep(session.REST_SECONDS)
+    while viewer.render_next():
+        pass
+    assert client.frames == [(32, 64, 3), (64, 128, 3), (100, 200, 3)]  # up to the canvas, then nothing
+    assert tab.panel["frame"].content.startswith("frame: ") and "at 200x100 (level 3/3)" in tab.panel["frame"].content
+    tab.generation += 1  # the camera moves: back to the smallest level
+    assert viewer.render_next() and client.frames[-1] == (32, 64, 3)
+
+
+def test_a_frame_the_camera_leaves_is_dropped_between_chunks(viewer_session):
+    viewer, camera = viewer_session
+    client, tab = _fake_tab(camera, 200, 100, outputs.COLOUR)
+    viewer.tabs[client.client_id] = tab
+    viewer.source.frame_chunk = 256  # 8 chunks for the 64 x 32 frame
+    model, calls = viewer.source.model, []
+
+    class Moving:  # the camera moves while the first chunk renders
+        def __getattr__(self, name):
+            return getattr(model, name)
+
+        def render(self, rays, packed=True):
+            calls.append(1)
+            tab.generation += 1
+            return model.render(rays, packed)
+
+    viewer.source.model = Moving()
+    assert viewer.render_next()
+    assert client.frames == [] and len(calls) == 1 and tab.done_generation == -1
+
+
+def test_depth_error_at_a_dataset_camera_scores_its_view(viewer_session):
+    from mi_nerf.data import files
+    from mi_nerf.evaluation import metrics
+    from mi_nerf.rendering import images
+
+    viewer, camera = viewer_session
+    client, tab = _fake_tab(camera, output=outputs.DEPTH_ERROR)
+    viewer.tabs[client.client_id] = tab
+    assert viewer.render_next()
+    image = images.render_camera(viewer.source.model, camera.camera_to_world, camera.intrinsics, viewer.source.chunk)
+    truth = files.read_exr(camera.image.with_name(camera.image.stem + "_depth.exr"))
+    expected = outputs.format_metrics(metrics.view_metrics(image.z_depth, image.opacity, truth["Z"], truth["A"]))
+    assert expected in tab.panel["metrics"].content and camera.name in tab.panel["metrics"].content
+    assert client.frames == [(camera.intrinsics.height, camera.intrinsics.width, 3)]
+    tab.jumped_to = None  # moved away: no ground truth, colour instead and a hint
+    tab.generation += 1
+    assert viewer.render_next() and "pick a dataset camera" in tab.panel["metrics"].content
+
+
+def test_run_source_shows_the_runs_mesh(run_copy, capsys):
+    assert serve.run_source(run_copy).mesh is None
+    status, _, error = run_cli_captured(["mesh", run_copy, "--out", run_copy / "mesh.ply", "--resolution", "16"], capsys)
+    assert status == 0, error
+    mesh = serve.run_source(run_copy).mesh
+    assert mesh is not None and len(mesh.faces) > 0
 
 
 @pytest.mark.slow
@@ -132,9 +218,9 @@ def test_train_with_the_viewer_ends_bitwise_equal_to_train_without(sphere_datase
     loop.train_in_folder(sphere_dataset, tmp_path / "plain", config, progress=False)
     view = training_view.TrainingView(tmp_path / "viewed", port=free_port(), share=1.0, refresh_seconds=0.0)
     camera = session.dataset_cameras(sphere_dataset)[0]
-    fake, opener = _open_fake_tab(view, camera)
+    client, opener = _open_fake_tab(view, camera)
     loop.train_in_folder(sphere_dataset, tmp_path / "viewed", config, progress=False, hooks=[view, opener])
-    assert fake.frames >= 8 and view.frames == fake.frames  # it rendered between (nearly) every step
+    assert len(client.frames) >= 8 and view.frames == len(client.frames)  # it rendered between (nearly) every step
     plain, viewed = (checkpoint.read(tmp_path / name / "checkpoint.npz") for name in ("plain", "viewed"))
     assert sorted(plain) == sorted(viewed)
     for key in set(plain) - {"trained_seconds"}:  # wall time differs; parameters, moments, grid, step must not
@@ -151,3 +237,34 @@ def test_train_view_refuses_a_taken_port_before_training(capsys, sphere_dataset,
                                              "--iters", "2", "--view", "--port", taken.getsockname()[1]], capsys)
     assert status == 2 and "port is in use" in error
     assert not (tmp_path / "run" / "checkpoint.npz").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_train_view_writes_the_step_checkpoint_and_frees_the_port(sphere_dataset, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from mi_nerf.training import checkpoint
+
+    run, port = tmp_path / "run", free_port()
+    process = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "train", str(sphere_dataset), "--out", str(run),
+                                *TINY_TRAIN, "--iters", "100000", "--set", "logging.checkpoint_every=100000",
+                                "--set", "logging.log_every=5", "--view", "--port", str(port)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (run / "metrics.jsonl").exists() or not (run / "metrics.jsonl").read_text().strip():
+            assert process.poll() is None and time.monotonic() < deadline, "training did not start"
+            time.sleep(0.2)
+        process.send_signal(signal.SIGINT)
+        _, error = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130, error
+    written = re.search(r"wrote \S+checkpoint\.npz at step (\d+)", error)
+    assert written is not None, error
+    assert int(checkpoint.read(run / "checkpoint.npz")["step"]) == int(written.group(1)) > 0
+    serve.check_address("127.0.0.1", port)
