@@ -229,6 +229,22 @@ def test_train_with_the_viewer_ends_bitwise_equal_to_train_without(sphere_datase
 
 
 @pytest.mark.slow
+def test_the_viewer_renders_within_its_share_of_the_training_time(sphere_dataset, tmp_path):
+    from mi_nerf import config as configuration
+    from mi_nerf.training import loop
+    from mi_nerf.viewer import session, training_view
+
+    config = configuration.resolve("tiny", None, ["logging.validate_every=0", "optimisation.iterations=40"])
+    view = training_view.TrainingView(tmp_path / "run", port=free_port(), share=0.2, refresh_seconds=0.0)
+    client, opener = _open_fake_tab(view, session.dataset_cameras(sphere_dataset)[0])
+    loop.train_in_folder(sphere_dataset, tmp_path / "run", config, progress=False, hooks=[view, opener])
+    elapsed = time.perf_counter() - view.started
+    frame = view.session.tabs[client.client_id].last.seconds
+    assert 0 < view.frames < 39  # it wanted a frame after every step, and skipped some
+    assert view.spent <= 0.2 * elapsed + frame  # at most one frame over its share
+
+
+@pytest.mark.slow
 def test_train_view_refuses_a_taken_port_before_training(capsys, sphere_dataset, tmp_path):
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
