@@ -54,6 +54,16 @@ def run_script(relative_path: str, *arguments, timeout: float = 600) -> subproce
     return completed
 
 
+def load_script(name):
+    """The module of ``scripts/<name>``, loaded without running its main()."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name.replace("/", "_")[:-3], SCRIPTS / name)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def snapshot(*roots):
     """Path -> (sha256, mtime_ns) of every file and None of every folder under ``roots``."""
     state = {}

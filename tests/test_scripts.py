@@ -5,7 +5,7 @@ import ast
 
 import pytest
 
-from support import REPOSITORY, SCRIPTS, run_script
+from support import REPOSITORY, SCRIPTS, load_script, run_script
 
 SCRIPT_PATHS = sorted(path.relative_to(SCRIPTS).as_posix() for path in SCRIPTS.glob("*/*.py"))
 
@@ -26,16 +26,6 @@ def test_the_usage_names_the_script_and_help_runs(name, tmp_path, monkeypatch):
     assert f".venv/bin/python scripts/{name} " in docstring
     monkeypatch.chdir(tmp_path)  # the scripts do not depend on the working folder to start
     assert "usage:" in run_script(name, "--help", timeout=60).stdout
-
-
-def load_script(name):
-    """The script's module, loaded without running its main()."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name.replace("/", "_")[:-3], SCRIPTS / name)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_step_profile_finds_every_function_it_wraps_and_names_a_missing_one(monkeypatch):

@@ -1,0 +1,113 @@
+"""A screenshot of ``mi-nerf view`` in headless Chromium (Debian's ``chromium``, driven by
+playwright): the viewer is started on a free loopback port, the page opened at the run's
+first test camera, and the PNG written once its frame is refined to the page's size.
+
+    .venv/bin/python scripts/reports/viewer_screenshot.py RUN --out docs/viewer.png
+        [--width 800] [--height 500] [--output colour]
+
+The browser test (tests/test_viewer_browser.py) starts and drives the viewer with the
+functions of this script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+FINISHED = re.compile(r"frame: \d+ ms at \d+x\d+ \(level (\d+)/\1\)")  # the readout of a frame's last level
+CHROMIUM_OPTIONS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]  # software WebGL, no GPU
+
+
+def free_port() -> int:
+    """A loopback port nothing listens on now."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def chromium() -> str:
+    """The path of Debian's Chromium; SystemExit with the fix when it is missing."""
+    path = shutil.which("chromium")
+    if path is None:
+        raise SystemExit("Chromium is missing: run scripts/setup.sh as root, or apt-get install -y chromium")
+    return path
+
+
+def start_viewer(run, port: int, timeout: float = 30.0) -> tuple[subprocess.Popen, str]:
+    """``mi-nerf view RUN --port PORT`` in a new process, once it says where it listens:
+    (the process, that line)."""
+    viewer = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "view", str(run), "--port", str(port)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    started = time.monotonic()
+    for line in viewer.stdout:
+        if line.startswith("viewer at"):
+            return viewer, line
+        if time.monotonic() - started > timeout:
+            break
+    stop_viewer(viewer)
+    raise RuntimeError(f"mi-nerf view did not start in {timeout:.0f} s")
+
+
+def stop_viewer(viewer: subprocess.Popen, timeout: float = 15.0) -> int:
+    """Ctrl-C the viewer (killed if it does not end in ``timeout`` s); its exit status."""
+    if viewer.poll() is None:
+        viewer.send_signal(signal.SIGINT)
+    try:
+        return viewer.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        viewer.kill()
+        return viewer.wait()
+
+
+def pick(page, label: str, option: str) -> None:
+    """Choose ``option`` in the viewer panel's dropdown ``label``."""
+    page.get_by_label(label, exact=True).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run")
+    parser.add_argument("--out", required=True, help="the PNG to write")
+    parser.add_argument("--width", type=int, default=800)
+    parser.add_argument("--height", type=int, default=500)
+    parser.add_argument("--output", default="colour", help="the viewer's output to show")
+    parser.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the refined frame")
+    arguments = parser.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    from mi_nerf.data import files
+
+    path, port = chromium(), free_port()
+    viewer, _ = start_viewer(arguments.run, port)
+    try:
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=path, args=CHROMIUM_OPTIONS)
+            try:
+                page = browser.new_page(viewport={"width": arguments.width, "height": arguments.height})
+                page.goto(f"http://127.0.0.1:{port}")
+                page.get_by_text(FINISHED).wait_for(timeout=1000 * arguments.timeout)
+                if arguments.output != "colour":
+                    pick(page, "output", arguments.output)
+                    page.wait_for_timeout(500)
+                    page.get_by_text(FINISHED).wait_for(timeout=1000 * arguments.timeout)
+                picture = page.screenshot()
+            finally:
+                browser.close()
+    finally:
+        stop_viewer(viewer)
+    Path(arguments.out).parent.mkdir(parents=True, exist_ok=True)
+    with files.atomic_path(arguments.out) as temporary:
+        Path(temporary).write_bytes(picture)
+    print(f"wrote {arguments.out}")
+
+
+if __name__ == "__main__":
+    main()
