@@ -72,7 +72,7 @@ def picture(output: str, image: RenderedImage, near: float, far: float) -> np.nd
 
 
 def compositing_depth(image: RenderedImage) -> np.ndarray:
-    """(H, W) z-depth for viser to hide scene objects (the mesh, frustums) behind the render:
+    """(H, W) z-depth for viser to hide scene objects (the box, the frustums) behind the render:
     the rendered z-depth where the opacity is at least 1/2, MISS_DEPTH elsewhere."""
     return np.where(image.opacity >= 0.5, image.z_depth, MISS_DEPTH).astype(np.float32)
 

@@ -4,7 +4,9 @@ Every browser tab (a viser client) has its own camera and panel. The scene all t
 the run's scene box (wireframe) and the dataset's cameras as frustums with their images
 (clicking one moves the tab's camera there). Each tab's panel: the output, the depth
 estimator, a list of the dataset's cameras, the run's mesh (when there is one), a line of
-metrics at a dataset camera, and the frame-time readout.
+metrics at a dataset camera, and the frame-time readout. The frames carry their depth, so
+the box and the frustums hide behind the rendered surface; while the mesh is shown they do
+not, and the mesh is drawn over the render.
 
 Rendering (:meth:`Session.render_next`) happens on one thread, the caller's: ``mi-nerf view``'s
 main thread, or the training thread between steps (mi_nerf.viewer.training_view), so nothing
@@ -286,6 +288,7 @@ class Session:
                 "/mesh", trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=mesh.colours, process=False))
         if "mesh_handle" in tab.panel:
             tab.panel["mesh_handle"].visible = shown
+        self._changed(tab)  # the next frame goes without its depth, so the mesh is drawn over it
 
     def at_dataset_camera(self, tab: Tab) -> DatasetCamera | None:
         """The dataset camera ``tab`` was moved to, while its camera is still there (else None)."""
@@ -386,8 +389,9 @@ class Session:
                 return True
             tab.done_generation, tab.done_level = generation, level
             tab.last = Frame(output, intrinsics.width, intrinsics.height, seconds, level, model_version)
+        mesh_shown = "mesh" in tab.panel and tab.panel["mesh"].value
         tab.client.scene.set_background_image(shown, format="jpeg", jpeg_quality=90,
-                                              depth=outputs.compositing_depth(image))
+                                              depth=None if mesh_shown else outputs.compositing_depth(image))
         if metrics_line != tab.metrics_line:
             tab.panel["metrics"].content, tab.metrics_line = metrics_line, metrics_line
         tab.panel["frame"].content = (f"frame: {1000 * seconds:.0f} ms at {intrinsics.width}x{intrinsics.height} "

@@ -1,6 +1,8 @@
 """A screenshot of ``mi-nerf view`` in headless Chromium (Debian's ``chromium``, driven by
 playwright): the viewer is started on a free loopback port, the page opened at the run's
-first test camera, and the PNG written once its frame is refined to the page's size.
+first test camera, and the PNG written once its frame is refined to the page's size. It prints the seconds from
+opening the page to its first frame, the refined frame's readout, and the viewer process's
+peak memory (Linux's VmHWM).
 
     .venv/bin/python scripts/reports/viewer_screenshot.py RUN --out docs/viewer.png
         [--width 800] [--height 500] [--output colour]
@@ -21,7 +23,9 @@ import sys
 import time
 from pathlib import Path
 
+FRAME = re.compile(r"frame: \d+ ms at \d+x\d+")  # the readout of any frame
 FINISHED = re.compile(r"frame: \d+ ms at \d+x\d+ \(level (\d+)/\1\)")  # the readout of a frame's last level
+SOFTWARE_WEBGL_NOTICE = "webgl-software-rendering"  # viser's notice, closed before the screenshot
 CHROMIUM_OPTIONS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]  # software WebGL, no GPU
 
 
@@ -66,6 +70,16 @@ def stop_viewer(viewer: subprocess.Popen, timeout: float = 15.0) -> int:
         return viewer.wait()
 
 
+def peak_memory_gb(pid: int) -> float:
+    """The peak resident memory (GB) of process ``pid`` so far (Linux's VmHWM; NaN elsewhere)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return float("nan")
+    found = re.search(r"VmHWM:\s+(\d+) kB", status)
+    return int(found.group(1)) / 1e6 if found else float("nan")
+
+
 def pick(page, label: str, option: str) -> None:
     """Choose ``option`` in the viewer panel's dropdown ``label``."""
     page.get_by_label(label, exact=True).click()
@@ -92,17 +106,28 @@ def main() -> None:
             browser = playwright.chromium.launch(executable_path=path, args=CHROMIUM_OPTIONS)
             try:
                 page = browser.new_page(viewport={"width": arguments.width, "height": arguments.height})
+                opened = time.monotonic()
                 page.goto(f"http://127.0.0.1:{port}")
+                page.get_by_text(FRAME).wait_for(timeout=1000 * arguments.timeout)
+                first = time.monotonic() - opened
                 page.get_by_text(FINISHED).wait_for(timeout=1000 * arguments.timeout)
                 if arguments.output != "colour":
                     pick(page, "output", arguments.output)
                     page.wait_for_timeout(500)
                     page.get_by_text(FINISHED).wait_for(timeout=1000 * arguments.timeout)
+                notice = page.locator(f"#{SOFTWARE_WEBGL_NOTICE} .mantine-Notification-closeButton")
+                if notice.count():
+                    notice.click()
+                    page.wait_for_timeout(500)  # its closing animation
                 picture = page.screenshot()
+                readout = page.get_by_text(FINISHED).inner_text()
             finally:
                 browser.close()
+        peak = peak_memory_gb(viewer.pid)
     finally:
         stop_viewer(viewer)
+    print(f"first frame {first:.1f} s after opening the page; refined: {readout}; viewer peak memory "
+          f"{peak:.2f} GB")
     Path(arguments.out).parent.mkdir(parents=True, exist_ok=True)
     with files.atomic_path(arguments.out) as temporary:
         Path(temporary).write_bytes(picture)
