@@ -60,8 +60,12 @@ def open_server(host: str, port: int):
 
 def announce(host: str, port: int) -> None:
     """Say where the viewer is, and that 127.0.0.1 is this machine only."""
-    where = "this machine only; --host ADDRESS serves another interface" if host == DEFAULT_HOST else \
-        f"every client that can reach {host}"
+    if host == DEFAULT_HOST:
+        where = "this machine only; --host ADDRESS serves another interface"
+    elif host in ("0.0.0.0", "::"):
+        where = "every network interface of this machine: anyone who can reach it sees the run"
+    else:
+        where = f"whoever can reach {host}"
     print(f"viewer at http://{host}:{port} ({where}); Ctrl-C stops it", flush=True)
 
 
