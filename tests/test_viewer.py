@@ -145,6 +145,8 @@ def test_frames_refine_level_by_level_once_the_camera_rests(viewer_session):
 
     viewer, camera = viewer_session
     client, tab = _fake_tab(camera, 200, 100, outputs.COLOUR)
+    assert session.Session._sides(tab.viewpoint) == [64, 200]
+    assert session.Session._sides(viewpoints.Viewpoint(np.eye(4), 1.0, 800, 500)) == [64, 128, 256, 800]
     tab.changed_at = time.monotonic()
     viewer.tabs[client.client_id] = tab
     assert viewer.render_next() and client.frames == [(32, 64, 3)]  # at once: the smallest level
@@ -153,8 +155,8 @@ def test_frames_refine_level_by_level_once_the_camera_rests(viewer_session):
     time.sleep(session.REST_SECONDS)
     while viewer.render_next():
         pass
-    assert client.frames == [(32, 64, 3), (64, 128, 3), (100, 200, 3)]  # up to the canvas, then nothing
-    assert tab.panel["frame"].content.startswith("frame: ") and "at 200x100 (level 3/3)" in tab.panel["frame"].content
+    assert client.frames == [(32, 64, 3), (100, 200, 3)]  # 64 px, then (128 > 0.6 x 200) the canvas; then nothing
+    assert tab.panel["frame"].content.startswith("frame: ") and "at 200x100 (level 2/2)" in tab.panel["frame"].content
     tab.generation += 1  # the camera moves: back to the smallest level
     assert viewer.render_next() and client.frames[-1] == (32, 64, 3)
 

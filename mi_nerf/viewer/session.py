@@ -12,7 +12,8 @@ Rendering (:meth:`Session.render_next`) happens on one thread, the caller's: ``m
 main thread, or the training thread between steps (mi_nerf.viewer.training_view), so nothing
 touches Dr.Jit concurrently. The viser callbacks only record what changed. Frames are
 progressive: a camera that moves gets frames of LEVELS[0] pixels along its longer side;
-one that has rested REST_SECONDS is refined level by level up to the canvas's size. A
+one that has rested REST_SECONDS is refined level by level up to the canvas's size
+(:meth:`Session._sides`). A
 change (camera, output, estimator) makes the frame being rendered stale: it is abandoned
 before its next chunk of rays (:class:`Superseded`), so no stale frame is ever finished or
 queued.
@@ -36,6 +37,7 @@ from mi_nerf.rendering import images
 from mi_nerf.viewer import outputs, viewpoints
 
 LEVELS = (64, 128, 256, 512, 1024, 2048)  # pixels along the frame's longer side, coarse to fine
+LAST_STEP = 0.6  # the last level below the canvas is at most this share of its longer side
 REST_SECONDS = 0.15  # a camera unchanged this long is at rest: refine its frame
 THUMBNAIL_SIDE = 64  # pixels along a frustum image's longer side
 SPLIT_COLOURS = {"train": (40, 110, 230), "val": (120, 120, 120), "test": (230, 120, 20)}
@@ -327,15 +329,16 @@ class Session:
         return None
 
     @staticmethod
-    def _top_level(viewpoint: viewpoints.Viewpoint) -> int:
-        """The level whose frames reach the canvas's size (the last level is the canvas itself)."""
+    def _sides(viewpoint: viewpoints.Viewpoint) -> list[int]:
+        """The longer side (pixels) of each level's frames for ``viewpoint``: the LEVELS up to
+        LAST_STEP of the canvas's longer side, then the canvas itself (a level barely smaller
+        than the canvas would cost nearly as much as the canvas and show little more)."""
         longer = max(viewpoint.width, viewpoint.height)
-        return sum(1 for side in LEVELS if side < longer)
+        return [side for side in LEVELS if side <= LAST_STEP * longer] + [longer]
 
-    @staticmethod
-    def _side(viewpoint: viewpoints.Viewpoint, level: int) -> int:
-        return min(LEVELS[level], max(viewpoint.width, viewpoint.height)) if level < len(LEVELS) else \
-            max(viewpoint.width, viewpoint.height)
+    def _top_level(self, viewpoint: viewpoints.Viewpoint) -> int:
+        """The level whose frames have the canvas's size."""
+        return len(self._sides(viewpoint)) - 1
 
     def pending(self) -> bool:
         """Whether some tab needs a frame now."""
@@ -366,7 +369,7 @@ class Session:
         if truth is not None:  # exactly the dataset view, at its full resolution, as depth-eval scores it
             pose, intrinsics, chunk = camera.camera_to_world, camera.intrinsics, self.source.chunk
         else:
-            pose, intrinsics = viewpoint.camera_to_world, viewpoint.intrinsics(self._side(viewpoint, level))
+            pose, intrinsics = viewpoint.camera_to_world, viewpoint.intrinsics(self._sides(viewpoint)[level])
             chunk = self.source.frame_chunk
         started = time.perf_counter()
         try:

@@ -49,14 +49,15 @@ def start_viewer(run, port: int, timeout: float = 30.0) -> tuple[subprocess.Pope
     (the process, that line)."""
     viewer = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "view", str(run), "--port", str(port)],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    started = time.monotonic()
+    started, said = time.monotonic(), []
     for line in viewer.stdout:
         if line.startswith("viewer at"):
             return viewer, line
+        said.append(line)
         if time.monotonic() - started > timeout:
             break
-    stop_viewer(viewer)
-    raise RuntimeError(f"mi-nerf view did not start in {timeout:.0f} s")
+    status = stop_viewer(viewer)
+    raise RuntimeError(f"mi-nerf view did not start in {timeout:.0f} s (exit status {status}): {''.join(said[-5:])}")
 
 
 def stop_viewer(viewer: subprocess.Popen, timeout: float = 15.0) -> int:
