@@ -3,7 +3,8 @@
 One test, bounded in time: it starts the viewer on a small trained run, waits for the first
 fully refined frame, checks the screenshot shows the render (not a blank page), moves the
 camera with the mouse and checks the frame changes, switches to the depth error at a test
-camera and checks the panel's AbsRel is depth-eval's for that view, then stops the server
+camera and checks the panel's AbsRel is depth-eval's for that view (after clicking a
+camera's frustum moved the tab to that camera), then stops the server
 with Ctrl-C and checks the port is free. Without Chromium it fails (scripts/setup.sh
 installs it). The viewer is started and driven with scripts/reports/viewer_screenshot.py's
 functions."""
@@ -26,16 +27,47 @@ def _screenshot(page) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"), dtype=np.float64)[REGION] / 255.0
 
 
+def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
+    """(a dataset camera, another one whose frustum image's centre the page shows from the
+    first, away from the panel, and that page pixel)."""
+    from mi_nerf.training import run_folder
+    from mi_nerf.viewer import session, viewpoints
+
+    _, dataset = run_folder.open_run(run)
+    cameras = session.dataset_cameras(dataset)
+    box = session.splits.scene_bounds(dataset).box
+    depth = session.FRUSTUM_SCALE * float(np.linalg.norm(box[1] - box[0]))
+    width, height = VIEWPORT["width"], VIEWPORT["height"]
+    for viewer in cameras:
+        focal = 0.5 * height / np.tan(0.5 * viewpoints.vertical_fov(viewer.intrinsics))
+        for camera in cameras:
+            centre = camera.camera_to_world[:3, 3] - camera.camera_to_world[:3, 2] * depth
+            x, y, z, _ = np.linalg.inv(viewer.camera_to_world) @ np.append(centre, 1.0)
+            if camera is viewer or z >= 0:
+                continue
+            column, row = width / 2 + focal * x / -z, height / 2 - focal * y / -z
+            if 20 < column < width - 20 and 20 < row < height - 20 and (column < width - 340 or row > 200):  # not
+                # under the panel (top right)
+                return viewer.name, camera.name, (float(column), float(row))
+    pytest.fail("no dataset camera's frustum is on the page from another")
+
+
 @pytest.fixture(scope="module")
-def viewed_run(sphere_dataset, tmp_path_factory):
+def viewed_dataset(make_dataset):
+    """The sphere at 24 x 16 with 16 training cameras: enough that one's frustum is in view from another."""
+    return make_dataset("sphere", 24, 16, (16, 1, 2), spp=8)
+
+
+@pytest.fixture(scope="module")
+def viewed_run(viewed_dataset, tmp_path_factory):
     """A tiny run trained long enough (60 steps) to render the sphere's colours."""
     run = tmp_path_factory.mktemp("viewer") / "run"
-    assert run_cli(["train", sphere_dataset, "--out", run, "--preset", "tiny", *NO_VALIDATION, "--iters", "60"]) == 0
+    assert run_cli(["train", viewed_dataset, "--out", run, "--preset", "tiny", *NO_VALIDATION, "--iters", "60"]) == 0
     return run
 
 
 @pytest.mark.slow
-def test_the_viewer_in_chromium(viewed_run, sphere_dataset, tmp_path):
+def test_the_viewer_in_chromium(viewed_run, viewed_dataset, tmp_path):
     from playwright.sync_api import sync_playwright
 
     from mi_nerf.data import files
@@ -60,7 +92,7 @@ def test_the_viewer_in_chromium(viewed_run, sphere_dataset, tmp_path):
                 readout.wait_for(timeout=TIMEOUT_MS)
                 first = _screenshot(page)
                 assert first.std(axis=(0, 1)).max() > 0.03, "the render region is blank"
-                truth = files.read_png(sphere_dataset / "test" / "r_0.png")
+                truth = files.read_png(viewed_dataset / "test" / "r_0.png")
                 sphere = truth[truth[..., 3] > 0.5][:, :3].mean(axis=0)  # the sphere's mean colour
                 near = np.abs(first - sphere).max(axis=-1) < 0.08
                 assert near.mean() > 0.02, f"the sphere's colour {sphere} is not on the page"
@@ -76,6 +108,15 @@ def test_the_viewer_in_chromium(viewed_run, sphere_dataset, tmp_path):
                 moved = _screenshot(page)
                 assert np.abs(moved - first).mean() > 0.005, "the frame did not change with the camera"
 
+                notice = page.locator(f"#{driver.SOFTWARE_WEBGL_NOTICE} .mantine-Notification-closeButton")
+                if notice.count():
+                    notice.click()
+                start, name, (x, y) = _frustum_on_page(viewed_run)
+                driver.pick(page, "dataset camera", start)
+                page.wait_for_timeout(1000)  # the camera's move and the notice's closing
+                page.mouse.click(x, y)  # on that camera's frustum: the tab jumps there
+                page.wait_for_function(f"() => document.querySelector('input[value=\"{name}\"]') !== null",
+                                       timeout=TIMEOUT_MS)
                 driver.pick(page, "dataset camera", "test r_0")
                 driver.pick(page, "output", "depth error")
                 metrics = page.get_by_text(re.compile(r"AbsRel \S+"))
@@ -85,7 +126,7 @@ def test_the_viewer_in_chromium(viewed_run, sphere_dataset, tmp_path):
             finally:
                 browser.close()
         assert run_cli(["render", viewed_run, "--split", "test", "--out", tmp_path / "test"]) == 0
-        scored = depth_eval.evaluate(tmp_path / "test", sphere_dataset / "test").report["views"][0]
+        scored = depth_eval.evaluate(tmp_path / "test", viewed_dataset / "test").report["views"][0]
         assert scored["file"] == "r_0_depth.exr"
         assert shown.groups() == (f"{scored['abs_rel']:.6f}", f"{scored['delta_1.01']:.6f}")
     finally:

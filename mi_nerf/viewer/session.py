@@ -39,6 +39,7 @@ from mi_nerf.viewer import outputs, viewpoints
 LEVELS = (64, 128, 256, 512, 1024, 2048)  # pixels along the frame's longer side, coarse to fine
 LAST_STEP = 0.6  # the last level below the canvas is at most this share of its longer side
 REST_SECONDS = 0.15  # a camera unchanged this long is at rest: refine its frame
+FRUSTUM_SCALE = 0.06  # a frustum's depth, as a share of the scene box's diagonal
 THUMBNAIL_SIDE = 64  # pixels along a frustum image's longer side
 SPLIT_COLOURS = {"train": (40, 110, 230), "val": (120, 120, 120), "test": (230, 120, 20)}
 FREE = "(free)"  # the camera list's entry for a camera at no dataset camera
@@ -191,7 +192,7 @@ class Session:
             wxyz, position = viewpoints.viser_pose(camera.camera_to_world)
             frustum = tab.client.scene.add_camera_frustum(
                 f"/cameras/{camera.split}/{camera.index}", fov=viewpoints.vertical_fov(camera.intrinsics),
-                aspect=camera.intrinsics.width / camera.intrinsics.height, scale=0.06 * self.diagonal,
+                aspect=camera.intrinsics.width / camera.intrinsics.height, scale=FRUSTUM_SCALE * self.diagonal,
                 thickness=0.002 * self.diagonal, color=SPLIT_COLOURS.get(camera.split, (20, 20, 20)),
                 image=self._thumbnail(camera), wxyz=wxyz, position=position)
             frustum.on_click(lambda event, camera=camera: self.jump(event.client, camera))
