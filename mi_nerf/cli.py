@@ -207,6 +207,20 @@ def _add_train(commands, parent) -> None:
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "
                               "run keeps its own)")
+    _add_train_view(command)
+
+
+def _add_train_view(command) -> None:
+    """train's --view, --view-share, --port and --host."""
+    from mi_nerf.viewer import serve
+
+    command.add_argument("--view", action="store_true",
+                         help="serve the web viewer of the training (as mi-nerf view does) from its current "
+                              "parameters; it renders between steps; Ctrl-C then writes the checkpoint and stops")
+    command.add_argument("--view-share", type=_share, default=serve.DEFAULT_SHARE, metavar="F",
+                         help="with --view: the largest share of the training's time the viewer may render "
+                              f"(default {serve.DEFAULT_SHARE})")
+    _view_address_options(command, serve)
 
 
 def _run_train(arguments) -> None:
@@ -239,8 +253,13 @@ def _run_train(arguments) -> None:
             resume = True
             config, _ = run_folder.open_run(out)
     _check_training_sizes(arguments.data, config, downscale)
+    hooks = []
+    if arguments.view:
+        from mi_nerf.viewer import training_view
+
+        hooks.append(training_view.TrainingView(out, arguments.host, arguments.port, arguments.view_share))
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
-                                      downscale=downscale, minutes=arguments.minutes)
+                                      downscale=downscale, minutes=arguments.minutes, hooks=hooks)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
@@ -339,6 +358,17 @@ def _load_for_rendering(arguments, frames: int = 0):
     chunk = arguments.chunk or memory.render_chunk(config)
     _check_rendering_sizes(arguments, config, dataset, downscale, chunk, frames)
     return model, config, dataset, downscale, chunk
+
+
+def _share(text: str) -> float:
+    """A number in (0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text}")
+    return value
 
 
 def _unit_interval(text: str) -> float:
@@ -591,6 +621,33 @@ def _run_mesh_eval(arguments) -> None:
     print(f"wrote {arguments.json}" + (f" and {arguments.picture}" if arguments.picture else ""))
 
 
+def _add_view(commands, parent) -> None:
+    from mi_nerf.viewer import serve
+
+    command = _command(commands, "view", _run_view, parents=[parent],
+        help="look at a trained run in a web browser",
+        description="Serve a web viewer of a trained run: its renders at the browser's camera (colour, depth, "
+                    "opacity, depth error at a dataset camera), the dataset's cameras and the scene box. "
+                    "Ctrl-C stops it.")
+    command.add_argument("run", help="run folder written by mi-nerf train")
+    _view_address_options(command, serve)
+
+
+def _view_address_options(command, serve) -> None:
+    """--port and --host of the viewer (view, train --view)."""
+    command.add_argument("--port", type=positive_int, default=serve.DEFAULT_PORT,
+                         help=f"port of the viewer (default {serve.DEFAULT_PORT})")
+    command.add_argument("--host", default=serve.DEFAULT_HOST,
+                         help=f"address the viewer listens on (default {serve.DEFAULT_HOST}: this machine only)")
+
+
+def _run_view(arguments) -> None:
+    from mi_nerf.viewer import serve
+
+    serve.check_address(arguments.host, arguments.port)
+    serve.serve(serve.run_source(arguments.run), arguments.host, arguments.port)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command."""
     parser = _Parser(prog="mi-nerf", description="NeRF on Mitsuba 3 and Dr.Jit.", parents=[_backend_options(False)])
@@ -604,6 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mesh(commands, parent)
     _add_depth_eval(commands)
     _add_mesh_eval(commands, parent)
+    _add_view(commands, parent)
     return parser
 
 
