@@ -360,26 +360,26 @@ def _load_for_rendering(arguments, frames: int = 0):
     return model, config, dataset, downscale, chunk
 
 
-def _share(text: str) -> float:
-    """A number in (0, 1]."""
+def _number_within(text: str, inside, interval: str) -> float:
+    """``float(text)`` when ``inside(value)`` holds (NaN never does), else an argparse error
+    naming ``interval``."""
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text}")
+        raise argparse.ArgumentTypeError(f"expected a number in {interval}, got {text!r}") from None
+    if not inside(value):
+        raise argparse.ArgumentTypeError(f"expected a number in {interval}, got {text}")
     return value
+
+
+def _share(text: str) -> float:
+    """A number in (0, 1]."""
+    return _number_within(text, lambda value: 0 < value <= 1, "(0, 1]")
 
 
 def _unit_interval(text: str) -> float:
     """A number in [0, 1)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text}")
-    return value
+    return _number_within(text, lambda value: 0 <= value < 1, "[0, 1)")
 
 
 def _add_render(commands, parent) -> None:
