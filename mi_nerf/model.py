@@ -22,7 +22,8 @@ curvature terms (``ModelOutput.surface_terms``); its occupancy grid keeps the ce
 surface may cross (:meth:`NeRFModel.density`).
 
 Rendering without gradients (:meth:`NeRFModel.render`) takes a packed path for a
-single-field density model (mi_nerf.rendering.march) and this dense one otherwise.
+single-field model (mi_nerf.rendering.march) and this dense one otherwise; an SDF model's
+depth can also be its surface itself (:meth:`NeRFModel.surface_distance`).
 
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
 DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
@@ -293,9 +294,14 @@ class NeRFModel:
         return ModelOutput(rendered, None, count)
 
     @property
+    def final_field(self) -> RadianceField:
+        """The field the final renders use: the fine one of a coarse + fine model, else the coarse one."""
+        return self.fine if self.fine is not None else self.coarse
+
+    @property
     def has_surface(self) -> bool:
         """Whether the final field is a signed distance (an 'sdf' run), so surface depth exists."""
-        return field_hands(self.fine if self.fine is not None else self.coarse) == INTERVAL_OPACITY
+        return field_hands(self.final_field) == INTERVAL_OPACITY
 
     def surface_distance(self, rays: RayBatch):
         """Float (R): the distance along each ray (scene units) of the final field's first zero
@@ -304,7 +310,7 @@ class NeRFModel:
         ``sampling.samples_coarse`` intervals). Only for :attr:`has_surface` models."""
         if not self.has_surface:
             raise ValueError("surface depth needs a signed-distance field (field.kind = 'sdf')")
-        field = self.fine if self.fine is not None else self.coarse
+        field = self.final_field
         settings = self.config.sampling
 
         def sdf(points):

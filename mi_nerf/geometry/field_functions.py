@@ -49,13 +49,9 @@ def _evaluate_in_chunks(function, inputs: list[np.ndarray], chunk: int) -> np.nd
     return np.concatenate(parts, axis=-1).T if parts else np.zeros(0)
 
 
-def _final_field(model):
-    return model.fine if model.fine is not None else model.coarse
-
-
 def density_function(model, chunk: int = mesh.DEFAULT_CHUNK):
     """points (N, 3) scene units -> density (N,) of the final field."""
-    field = _final_field(model)
+    field = model.final_field
 
     def density(points):
         return _evaluate_in_chunks(lambda p: field.density_at(normalize_to_box(p, model.box_min, model.box_max)),
@@ -67,7 +63,7 @@ def density_function(model, chunk: int = mesh.DEFAULT_CHUNK):
 def inside_function(model, chunk: int = mesh.DEFAULT_CHUNK):
     """points (N, 3) scene units -> -f (N,) of a signed-distance model's final field (box-normalised
     units, > 0 inside): its surface is the level 0, meshed as a density at threshold 0."""
-    field = _final_field(model)
+    field = model.final_field
 
     def inside(points):
         return -_evaluate_in_chunks(lambda p: field.sdf_at(normalize_to_box(p, model.box_min, model.box_max)),
@@ -79,7 +75,7 @@ def inside_function(model, chunk: int = mesh.DEFAULT_CHUNK):
 def normal_function(model, chunk: int = mesh.DEFAULT_CHUNK):
     """points (N, 3) scene units -> (N, 3) unit outward normals of a signed-distance model: grad f
     by the field's central differences, scaled from box-normalised to scene units, normalised."""
-    field = _final_field(model)
+    field = model.final_field
     scale = 2.0 / (np.asarray(model.box_max) - np.asarray(model.box_min))  # d x_n / d x per axis
 
     def normals(points):
@@ -99,7 +95,7 @@ def occupied_function(model, chunk: int = mesh.DEFAULT_CHUNK):
 
 def colour_function(model, chunk: int = mesh.DEFAULT_CHUNK):
     """(points (N, 3), view directions (N, 3)) -> linear RGB (N, 3) of the final field."""
-    field = _final_field(model)
+    field = model.final_field
 
     def colour(points, view_directions):
         rgb = _evaluate_in_chunks(
