@@ -32,8 +32,6 @@ from mi_nerf.data import cameras, files, splits
 from mi_nerf.data.rays import RayBatch, RayTable
 from mi_nerf.errors import UserError
 
-DEPTH_ESTIMATORS = ("expected", "median", "surface")
-
 
 class RayRenderer(Protocol):
     """What image rendering needs of a model (mi_nerf.model.NeRFModel is one): ``render(batch,
@@ -48,15 +46,20 @@ class RayRenderer(Protocol):
     def surface_distance(self, rays: RayBatch): ...
 
 
+def offered_estimators(has_surface: bool) -> tuple[str, ...]:
+    """The depth estimators of a model with (``has_surface``: a signed-distance model) or
+    without a surface, its default first: surface, expected, median; or expected, median."""
+    return ("surface", "expected", "median") if has_surface else ("expected", "median")
+
+
 def estimators(model: RayRenderer) -> tuple[str, ...]:
-    """The depth estimators ``model`` offers: expected and median always, surface for a
-    signed-distance model."""
-    return DEPTH_ESTIMATORS if model.has_surface else DEPTH_ESTIMATORS[:2]
+    """The depth estimators ``model`` offers, its default first (:func:`offered_estimators`)."""
+    return offered_estimators(model.has_surface)
 
 
 def default_estimator(model: RayRenderer) -> str:
     """'surface' for a signed-distance model, else 'expected'."""
-    return "surface" if model.has_surface else "expected"
+    return estimators(model)[0]
 
 
 def chosen_estimator(model: RayRenderer, depth: str | None) -> str:

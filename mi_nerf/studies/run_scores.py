@@ -14,12 +14,10 @@ from mi_nerf.training import checkpoint, run_folder
 
 
 def run_estimators(run: Path) -> tuple[str, ...]:
-    """The depth estimators ``run`` offers (mi_nerf.rendering.images.estimators), its default
-    first: surface, expected, median for an sdf run; expected, median otherwise."""
+    """The depth estimators ``run`` offers, its default first
+    (mi_nerf.rendering.images.offered_estimators), from its config alone."""
     config, _ = run_folder.open_run(run)
-    if isinstance(config.field, SDFFieldConfig):
-        return ("surface", *images.DEPTH_ESTIMATORS[:2])
-    return images.DEPTH_ESTIMATORS[:2]
+    return images.offered_estimators(isinstance(config.field, SDFFieldConfig))
 
 
 def trained_steps(run: Path) -> int | None:

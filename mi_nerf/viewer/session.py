@@ -118,8 +118,7 @@ class Source:
     def depth_estimators(self) -> tuple[str, ...]:
         """The estimators the model offers, its default first (surface for an sdf run,
         mi_nerf.rendering.images.default_estimator)."""
-        default = images.default_estimator(self.model)
-        return (default, *(name for name in images.estimators(self.model) if name != default))
+        return images.estimators(self.model)
 
 
 @dataclass
