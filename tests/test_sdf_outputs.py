@@ -71,6 +71,18 @@ def test_an_sdf_run_scores_surface_depth_by_default_and_records_it(surface_run, 
     assert json.loads((tmp_path / "median" / "render.json").read_text())["depth"] == "median"
 
 
+def test_an_sdf_run_logs_its_learnt_sharpness_and_a_density_run_none(surface_run, trained_run):
+    records = [json.loads(line) for line in (surface_run / "metrics.jsonl").read_text().splitlines()]
+    steps = [record for record in records if "loss" in record]
+    assert [record["step"] for record in steps] == [3, 6]
+    with np.load(surface_run / "checkpoint.npz") as checkpoint:
+        variable = float(checkpoint["parameter/coarse.sharpness"][0])
+    assert steps[-1]["sharpness"] == pytest.approx(np.exp(10.0 * variable), rel=1e-5)
+    assert steps[-1]["sharpness"] != pytest.approx(np.exp(3.0), rel=1e-4)  # v was trained away from 0.3
+    density_records = [json.loads(line) for line in (trained_run / "metrics.jsonl").read_text().splitlines()]
+    assert density_records and not any("sharpness" in record for record in density_records)
+
+
 def test_surface_depth_is_refused_for_a_density_run(trained_run, tmp_path, capsys):
     assert_refused(capsys, ["eval", trained_run, "--depth", "surface", "--out", tmp_path / "scores"],
                    "surface depth needs an 'sdf' run", tmp_path)

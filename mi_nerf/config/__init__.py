@@ -319,10 +319,14 @@ class LossConfig:
     """Factor the distortion weight is multiplied by over the whole run, decaying
     exponentially: weight x distortion_decay^(step / iterations) (1 = constant). A strong
     weight early pulls the field into a surface; a weak one late lets the colour fit."""
-    eikonal_weight: float = 0.1
+    eikonal_weight: float = 0.001
     """Weight of the eikonal term of an 'sdf' field, mean (|grad f| - 1)^2 over the step's
-    evaluated samples, grad f by central differences (mi_nerf.losses.eikonal_residuals;
-    other fields have no such term)."""
+    evaluated samples, grad f by the field's finite differences (mi_nerf.losses.eikonal_residuals;
+    other fields have no such term). Beside the colour term's mean squared error (NeuS weighs
+    0.1 against an L1 colour loss, whose gradient is 1 / (2 e) times larger at an error e)
+    0.1 holds the surface blurred: on blocks at 100 px, 1000 steps, the test PSNR went
+    24.7 / 27.5 / 29.0 / 30.1 / 30.0 dB for 0.1 / 0.02 / 0.005 / 0.001 / 0.0003
+    (docs/measurements.md, "The eikonal weight")."""
     curvature_weight: float = 0.0
     """Weight of Neuralangelo's curvature term of an 'sdf' field, mean |laplacian f| over
     the step's evaluated samples, from the same finite differences

@@ -53,7 +53,7 @@ PRESETS: dict[str, Preset] = {
          "sampling": dict(rays_per_step=512, samples_coarse=64, samples_fine=0, grid_resolution=64,
                           grid_warmup=100, grid_update_every=16, termination_threshold=1e-3),
          "optimisation": decay_over_run(2000, 1e-2),
-         "loss": dict(eikonal_weight=0.1),
+         "loss": dict(eikonal_weight=0.001),
          "logging": validate_and_save_every(500)}),
     "cpu": Preset(
         "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "

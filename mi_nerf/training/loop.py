@@ -262,6 +262,10 @@ class MetricsLog:
                      "lr": run.learning_rate(run.step - 1), "rays": stats.rays, "samples": sum(stats.samples),
                      "samples_per_ray": stats.samples_per_ray,
                      "seconds": run.trained_seconds, "terms": terms}
+        if run.model.has_surface:
+            # NeuS's learnt s (1 / s is the width of the surface's logistic), after this step's update.
+            run.model.load_parameters(run.optimizer)
+            self.last["sharpness"] = float(run.model.final_field.sharpness.array[0])
         run_folder.append_metrics(self.path, self.last)
 
 

@@ -11,7 +11,8 @@ A run folder holds:
   "samples", "samples_per_ray", "seconds", "terms"}`` every ``logging.log_every`` steps
   (``rays``: the step's rays, ``samples``: the samples its fields evaluated; ``seconds``:
   training time so far, validation and checkpoint writes excluded, carried across a resume;
-  ``terms``: each named loss term) and ``{"step", "val_psnr"}`` at each validation
+  ``terms``: each named loss term; an 'sdf' run adds ``sharpness``, NeuS's learnt s in 1 /
+  box-normalised unit) and ``{"step", "val_psnr"}`` at each validation
   (written by the hooks of mi_nerf.training.loop);
 - ``checkpoint.npz``: parameters, Adam's state, the occupancy grid and the step
   (mi_nerf.training.checkpoint).
