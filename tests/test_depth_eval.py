@@ -11,8 +11,8 @@ from mi_nerf.evaluation import metrics
 
 from support import run_cli_captured
 
-METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "mask_iou",
-           "opacity_in_mask", "opacity_outside"]
+METRICS = ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta_1.01", "delta_1.05", "delta_1.25", "abs_rel_interior",
+           "delta_1.01_interior", "mask_iou", "opacity_in_mask", "opacity_outside"]
 COUNTS = ["mask_pixels", "valid_pixels", "invalid_prediction", "invalid_ground_truth", "invalid_alpha"]
 
 
@@ -62,6 +62,33 @@ def test_hand_computed_two_by_two():
     assert result["mae"] == pytest.approx(2 / 3, abs=1e-12)
     assert result["delta_1.25"] == pytest.approx(1 / 3, abs=1e-12)
     assert result["mask_iou"] == pytest.approx(3 / 4)  # the prediction claims the fourth pixel too
+
+
+def test_interior_metrics_leave_out_the_pixels_within_two_of_the_silhouette():
+    # A 7 x 9 mask on a 9 x 11 image, touching the image's right border: its interior is the
+    # pixels 2 or more from a mask edge (rows 3-5, columns 4-10; the image border is no edge).
+    g = np.zeros((9, 11))
+    a = np.zeros((9, 11))
+    a[1:8, 2:11], g[1:8, 2:11] = 1.0, 2.0
+    interior = np.zeros((9, 11), bool)
+    interior[3:6, 4:11] = True
+    assert np.array_equal(metrics.interior_of(a > 0.5), interior)
+    p = np.where(a > 0, 2.0, 0.0)
+    p[~interior & (a > 0)] = 3.0             # the silhouette band: 50% off
+    p[3, 4] = 2.01                           # one interior pixel 0.5% off, still within 1%
+    p[4, 5] = np.nan                         # one invalid interior pixel: counted, excluded
+    result = metrics.view_metrics(p, a, g, a)
+    inner = interior.sum() - 1
+    assert result["abs_rel_interior"] == pytest.approx(0.005 / inner, abs=1e-12)
+    assert result["delta_1.01_interior"] == 1.0
+    band = (a > 0).sum() - interior.sum()
+    assert result["abs_rel"] == pytest.approx((0.5 * band + 0.005) / (band + inner), abs=1e-12)
+    assert result["delta_1.01"] == pytest.approx(inner / (band + inner), abs=1e-12)
+    # a mask too thin for an interior: NaN there, the mask's own metrics still finite
+    thin = np.zeros((9, 11))
+    thin[4, :] = 1.0
+    result = metrics.view_metrics(np.where(thin > 0, 2.0, 0.0), thin, np.where(thin > 0, 2.0, 0.0), thin)
+    assert math.isnan(result["abs_rel_interior"]) and result["abs_rel"] == 0.0
 
 
 def test_invalid_predictions_are_counted_and_excluded():

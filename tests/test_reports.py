@@ -25,11 +25,13 @@ def test_depth_table(tmp_path):
         for depth in estimators:
             scores = row[depth]
             assert np.isfinite(scores["psnr"]) and 0 <= scores["opacity_in_mask"] <= 1 and "delta_1.01" in scores
+            assert "abs_rel_interior" in scores and "delta_1.01_interior" in scores
             rendered = out / f"sphere-{row['preset']}" / f"test-{depth}" / "render.json"
             assert json.loads(rendered.read_text())["depth"] == depth
     table = (out / "table.md").read_text()
     assert table.count("| sphere | tiny |") == 3 and table.count("| sphere | surface |") == 4
     assert "| sphere | surface | surface |" in table  # the default table names each row's estimator
+    assert table.count("| AbsRel inside | δ<1.01 inside |") == 4  # one header a table
     # A rerun trains and renders nothing again.
     stamps = [(out / name / "checkpoint.npz").stat().st_mtime_ns for name in ("sphere-tiny", "sphere-surface")]
     run_script("reports/depth_table.py", *arguments)
@@ -50,6 +52,7 @@ def test_geometry_table(tmp_path):
     assert rows[0]["steps"] == 60 and rows[0]["depth"] == "expected" and np.isfinite(rows[0]["views"]["psnr"])
     assert (out / "sphere-tiny" / "mesh.ply").exists() and (out / "sphere-tiny" / "mesh.png").exists()
     assert "| sphere | tiny |" in (out / "table.md").read_text()
+    assert "| AbsRel inside | δ<1.01 inside |" in (out / "table.md").read_text()
     # A mesh.json scored before mesh-eval culled is scored again on a rerun; a culled one is kept.
     report_path = out / "sphere-tiny" / "mesh.json"
     stale = json.loads(report_path.read_text())

@@ -25,8 +25,8 @@ import numpy as np
 from mi_nerf.data import files
 from mi_nerf.evaluation import plots
 from mi_nerf.errors import UserError
-from mi_nerf.evaluation.metrics import (COUNT_KEYS, METRIC_KEYS, OPACITY_KEYS, Sums, check_mask_mode, relative_error_map,
-                             view_sums)
+from mi_nerf.evaluation.metrics import (COUNT_KEYS, INTERIOR_MARGIN, METRIC_KEYS, OPACITY_KEYS, Sums, check_mask_mode,
+                                        relative_error_map, view_sums)
 
 CHANNELS = ("Z", "A")
 FILE_PATTERN = re.compile(r"r_(\d+)_depth\.exr")
@@ -119,6 +119,12 @@ class Evaluation:
     above: int = 0   # ... at or above its last edge
 
 
+def _finite_mean(values: list[float]) -> float:
+    """The mean of the finite ``values``, NaN when there is none."""
+    finite = [value for value in values if math.isfinite(value)]
+    return float(np.mean(finite)) if finite else math.nan
+
+
 def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt") -> Evaluation:
     """Score every view; reads each pair once and keeps only per-view numbers in memory."""
     check_mask_mode(mask)
@@ -138,11 +144,10 @@ def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt")
         above += int(np.count_nonzero(relative >= HISTOGRAM_EDGES[-1]))
     empty = [view["file"] for view in views if view["valid_pixels"] == 0]
     scored = [view for view in views if view["valid_pixels"] > 0]
-    mean = {key: float(np.mean([view[key] for view in scored])) if scored else math.nan for key in METRIC_KEYS}
+    mean = {key: _finite_mean([view[key] for view in scored]) for key in METRIC_KEYS}  # interior: views that have one
     mean["mask_iou"] = float(np.mean([view["mask_iou"] for view in views]))
     for key in OPACITY_KEYS:  # over the views that have such pixels
-        values = [view[key] for view in views if math.isfinite(view[key])]
-        mean[key] = float(np.mean(values)) if values else math.nan
+        mean[key] = _finite_mean([view[key] for view in views])
     mean.update({key: int(sum(view[key] for view in views)) for key in COUNT_KEYS})
     mean.update(views=len(views), views_scored=len(scored))
     pooled = total.metrics()
@@ -166,7 +171,8 @@ def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt")
 
 _COLUMNS = (("AbsRel", "abs_rel", "{:.4f}"), ("SqRel", "sq_rel", "{:.4f}"), ("RMSE", "rmse", "{:.4f}"),
             ("RMSElog", "rmse_log", "{:.4f}"), ("MAE", "mae", "{:.4f}"), ("d<1.01", "delta_1.01", "{:.3f}"),
-            ("d<1.05", "delta_1.05", "{:.3f}"), ("d<1.25", "delta_1.25", "{:.3f}"), ("IoU", "mask_iou", "{:.3f}"),
+            ("d<1.05", "delta_1.05", "{:.3f}"), ("d<1.25", "delta_1.25", "{:.3f}"),
+            ("AbsRel i", "abs_rel_interior", "{:.4f}"), ("d1.01 i", "delta_1.01_interior", "{:.3f}"), ("IoU", "mask_iou", "{:.3f}"),
             ("A mask", "opacity_in_mask", "{:.3f}"), ("A off", "opacity_outside", "{:.3f}"))
 
 
@@ -186,7 +192,7 @@ def format_table(report: dict, full_limit: int = 20, worst: int = 5) -> str:
     names = {view["file"]: view["file"].removesuffix("_depth.exr") for view in views}
     width = max([len(name) for name in names.values()] + [16])
     where = "ground-truth mask" if report["mask"] == "gt" else "ground-truth mask and predicted A > 0.5"
-    lines = [f"depth of {len(views)} view(s) on the {where}",
+    lines = [f"depth of {len(views)} view(s) on the {where} (i: its interior, {INTERIOR_MARGIN} px inside its edge)",
              " ".join([f"{'view':<{width}}", f"{'valid px':>9}", *(f"{label:>8}" for label, _, _ in _COLUMNS),
                        "invalid p/g"])]
     shown = views

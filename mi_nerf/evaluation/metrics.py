@@ -24,6 +24,11 @@ true z-depth:
 - Translucency: ``opacity_in_mask`` = mean predicted ``A`` over G (1 for an opaque
   surface; a fog that fills the silhouette reads lower), ``opacity_outside`` = mean
   predicted ``A`` off G (floaters); NaN without such pixels. A non-finite ``A`` counts as 0.
+- The *interior*: the mask's pixels at least ``INTERIOR_MARGIN`` = 2 pixels from its edge
+  (G eroded by a 5 x 5 square; the image border does not count as an edge).
+  ``abs_rel_interior`` and ``delta_1.01_interior`` are AbsRel and delta_1.01 on the valid
+  pixels there: the surface's error without the silhouette, where a grazing ray moves its
+  hit far for a small error in the surface (NaN without such pixels).
 - A view without valid pixels (empty mask, or every mask pixel invalid) gets NaN depth
   metrics.
 
@@ -64,7 +69,9 @@ def ssim(prediction: np.ndarray, target: np.ndarray) -> float:
 
 DELTA_THRESHOLDS = (1.01, 1.05, 1.25)
 DELTA_KEYS = tuple(f"delta_{threshold}" for threshold in DELTA_THRESHOLDS)
-METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "mae", *DELTA_KEYS)
+INTERIOR_KEYS = ("abs_rel_interior", "delta_1.01_interior")
+METRIC_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "mae", *DELTA_KEYS, *INTERIOR_KEYS)
+INTERIOR_MARGIN = 2
 OPACITY_KEYS = ("opacity_in_mask", "opacity_outside")
 COUNT_KEYS = ("mask_pixels", "valid_pixels", "invalid_prediction", "invalid_ground_truth", "invalid_alpha")
 MASK_MODES = ("gt", "both")
@@ -81,6 +88,9 @@ class Sums:
     squared_log: float = 0.0
     absolute: float = 0.0
     deltas: tuple[int, ...] = (0,) * len(DELTA_THRESHOLDS)
+    interior_valid: int = 0
+    interior_abs_rel: float = 0.0
+    interior_within: int = 0
     intersection: int = 0
     union: int = 0
     mask_pixels: int = 0
@@ -109,6 +119,9 @@ class Sums:
             result = {"abs_rel": self.abs_rel / n, "sq_rel": self.sq_rel / n, "rmse": math.sqrt(self.squared / n),
                       "rmse_log": math.sqrt(self.squared_log / n), "mae": self.absolute / n}
             result.update({key: count / n for key, count in zip(DELTA_KEYS, self.deltas)})
+            inner = self.interior_valid
+            result["abs_rel_interior"] = self.interior_abs_rel / inner if inner else math.nan
+            result["delta_1.01_interior"] = self.interior_within / inner if inner else math.nan
         result["mask_iou"] = self.intersection / self.union if self.union else 1.0
         result["opacity_in_mask"] = self.opacity_inside / self.hit_pixels if self.hit_pixels else math.nan
         result["opacity_outside"] = self.opacity_outside / self.miss_pixels if self.miss_pixels else math.nan
@@ -121,6 +134,7 @@ class Sums:
 class _Masks:
     region: np.ndarray        # pixels scored (before validity): GT hit [and predicted hit]
     valid: np.ndarray         # region pixels with finite, positive p and g
+    interior: np.ndarray      # valid pixels at least INTERIOR_MARGIN pixels inside the GT hit mask
     invalid: np.ndarray       # region pixels excluded for a bad p or g
     predicted_hit: np.ndarray
     true_hit: np.ndarray
@@ -143,9 +157,19 @@ def _masks(pred_z, pred_a, gt_z, gt_a, mask: str) -> _Masks:
     bad_prediction = region & ~(np.isfinite(pred_z) & (pred_z > 0))
     bad_truth = region & ~(np.isfinite(gt_z) & (gt_z > 0))
     invalid = bad_prediction | bad_truth
-    return _Masks(region, region & ~invalid, invalid, predicted_hit, true_hit,
+    valid = region & ~invalid
+    return _Masks(region, valid, valid & interior_of(true_hit), invalid, predicted_hit, true_hit,
                   int(bad_prediction.sum()), int(bad_truth.sum()),
                   int((~np.isfinite(pred_a) | ~np.isfinite(gt_a)).sum()))
+
+
+def interior_of(hit: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of the (H, W) bool ``hit`` mask whose (2 m + 1)^2 square
+    neighbourhood, m = INTERIOR_MARGIN, lies in it; outside the image counts as in it."""
+    from scipy import ndimage
+
+    size = 2 * INTERIOR_MARGIN + 1
+    return ndimage.binary_erosion(hit, structure=np.ones((size, size), bool), border_value=1)
 
 
 def _as_arrays(*arrays):
@@ -162,11 +186,14 @@ def view_sums(pred_z, pred_a, gt_z, gt_a, mask: str = "gt") -> Sums:
     p, g = pred_z[masks.valid], gt_z[masks.valid]
     error = p - g
     ratio = np.maximum(p / g, g / p)
+    inner_p, inner_g = pred_z[masks.interior], gt_z[masks.interior]
     opacity = np.where(np.isfinite(pred_a), pred_a, 0.0)
     return Sums(valid=int(p.size), abs_rel=float(np.sum(np.abs(error) / g)), sq_rel=float(np.sum(error**2 / g)),
                 squared=float(np.sum(error**2)), squared_log=float(np.sum((np.log(p) - np.log(g)) ** 2)),
                 absolute=float(np.sum(np.abs(error))),
                 deltas=tuple(int(np.count_nonzero(ratio < t)) for t in DELTA_THRESHOLDS),
+                interior_valid=int(inner_p.size), interior_abs_rel=float(np.sum(np.abs(inner_p - inner_g) / inner_g)),
+                interior_within=int(np.count_nonzero(np.maximum(inner_p / inner_g, inner_g / inner_p) < DELTA_THRESHOLDS[0])),
                 intersection=int((masks.predicted_hit & masks.true_hit).sum()),
                 union=int((masks.predicted_hit | masks.true_hit).sum()),
                 mask_pixels=int(masks.region.sum()), invalid_prediction=masks.invalid_prediction,

@@ -21,8 +21,11 @@ from mi_nerf.studies.run_scores import run_estimators, score_run, trained_steps
 from mi_nerf import config as configuration
 
 COLUMNS = (("PSNR", "psnr", "{:.2f}"), ("SSIM", "ssim", "{:.3f}"), ("AbsRel", "abs_rel", "{:.2%}"),
-           ("δ<1.01", "delta_1.01", "{:.1%}"), ("A in mask", "opacity_in_mask", "{:.3f}"),
+           ("δ<1.01", "delta_1.01", "{:.1%}"), ("AbsRel inside", "abs_rel_interior", "{:.2%}"),
+           ("δ<1.01 inside", "delta_1.01_interior", "{:.1%}"), ("A in mask", "opacity_in_mask", "{:.3f}"),
            ("A outside", "opacity_outside", "{:.3f}"))
+"""The columns (label, metrics.json key, format); 'inside' is the mask 2 pixels in from its
+edge (mi_nerf.evaluation.metrics), '-' for scores written before it existed."""
 
 
 def row(scene: str, preset: str, run: Path, dataset: Path) -> dict:

@@ -48,13 +48,19 @@ def row(scene: str, preset: str, run: Path, dataset: Path, resolution: int, eval
             "steps": trained_steps(run), "depth": estimator, "views": views["mean"], **report}
 
 
+def _optional(metrics: dict, key: str, template: str) -> str:
+    """``metrics[key]`` formatted, '-' when absent (scores written before the key existed) or null."""
+    value = metrics.get(key)
+    return "-" if value is None else template.format(value)
+
+
 def markdown(rows: list[dict]) -> str:
-    """The table: PSNR, SSIM, depth AbsRel, delta < 1.01 and opacity in the mask (the run's
-    default estimator); Chamfer-L1 (% of the diagonal), F-score at 1% with its precision and
+    """The table: PSNR, SSIM, depth AbsRel and delta < 1.01 on the mask and inside it (2 pixels
+    in from its edge), opacity in the mask (the run's default estimator); Chamfer-L1 (% of the diagonal), F-score at 1% with its precision and
     recall, F-score at 0.5%, normal consistency, the scored (seen) share of the mesh samples,
     faces, extraction seconds, training seconds and steps."""
-    header = ("| scene | preset | PSNR | SSIM | AbsRel | δ<1.01 | A in mask | Chamfer-L1 | F@1% (P / R) | F@0.5% "
-              "| normal consistency | seen | faces | mesh s | training s | steps |")
+    header = ("| scene | preset | PSNR | SSIM | AbsRel | δ<1.01 | AbsRel inside | δ<1.01 inside | A in mask | Chamfer-L1 "
+              "| F@1% (P / R) | F@0.5% | normal consistency | seen | faces | mesh s | training s | steps |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for entry in rows:
         over, views = entry["distance_over_diagonal"], entry["views"]
@@ -62,7 +68,8 @@ def markdown(rows: list[dict]) -> str:
         extraction = entry["extraction"]
         seconds = "-" if entry["seconds"] is None else f"{entry['seconds']:.0f}"
         lines.append(f"| {entry['scene']} | {entry['preset']} | {views['psnr']:.2f} | {views['ssim']:.3f} | "
-                     f"{views['abs_rel']:.2%} | {views['delta_1.01']:.1%} | {views['opacity_in_mask']:.3f} | "
+                     f"{views['abs_rel']:.2%} | {views['delta_1.01']:.1%} | {_optional(views, 'abs_rel_interior', '{:.2%}')} | "
+                     f"{_optional(views, 'delta_1.01_interior', '{:.1%}')} | {views['opacity_in_mask']:.3f} | "
                      f"{over['chamfer_l1']:.2%} | {at_1['f_score']:.3f} ({at_1['precision']:.3f} / "
                      f"{at_1['recall']:.3f}) | {at_half['f_score']:.3f} | {entry['normal_consistency']:.3f} | "
                      f"{entry['mesh_samples_scored'] / entry['mesh_samples']:.0%} | {extraction['faces']:,} | "
