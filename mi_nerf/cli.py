@@ -217,10 +217,10 @@ def _add_train_view(command) -> None:
     command.add_argument("--view", action="store_true",
                          help="serve the web viewer of the training (as mi-nerf view does) from its current "
                               "parameters; it renders between steps; Ctrl-C then writes the checkpoint and stops")
-    command.add_argument("--view-share", type=_share, default=serve.DEFAULT_SHARE, metavar="F",
+    command.add_argument("--view-share", type=_share, metavar="F",
                          help="with --view: the largest share of the training's time the viewer may render "
                               f"(default {serve.DEFAULT_SHARE})")
-    _view_address_options(command, serve)
+    _view_address_options(command, serve, with_defaults=False)  # None: refused without --view
 
 
 def _run_train(arguments) -> None:
@@ -234,6 +234,10 @@ def _run_train(arguments) -> None:
     resume = arguments.resume
     if arguments.minutes and arguments.iters:
         raise UserError("--minutes decides the step count; drop --iters")
+    viewer_options = [option for option, value in (("--port", arguments.port), ("--host", arguments.host),
+                                                   ("--view-share", arguments.view_share)) if value is not None]
+    if viewer_options and not arguments.view:
+        raise UserError(f"{viewer_options[0]} sets up the viewer of --view; add --view, or drop {viewer_options[0]}")
     if resume:
         stored, _ = run_folder.open_run(out)
         if arguments.preset or arguments.config or arguments.downscale:
@@ -255,9 +259,12 @@ def _run_train(arguments) -> None:
     _check_training_sizes(arguments.data, config, downscale)
     hooks = []
     if arguments.view:
-        from mi_nerf.viewer import training_view
+        from mi_nerf.viewer import serve, training_view
 
-        hooks.append(training_view.TrainingView(out, arguments.host, arguments.port, arguments.view_share))
+        given = {"host": arguments.host, "port": arguments.port, "share": arguments.view_share}
+        defaults = {"host": serve.DEFAULT_HOST, "port": serve.DEFAULT_PORT, "share": serve.DEFAULT_SHARE}
+        chosen = {name: defaults[name] if value is None else value for name, value in given.items()}
+        hooks.append(training_view.TrainingView(out, chosen["host"], chosen["port"], chosen["share"]))
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
                                       downscale=downscale, minutes=arguments.minutes, hooks=hooks)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
@@ -633,11 +640,12 @@ def _add_view(commands, parent) -> None:
     _view_address_options(command, serve)
 
 
-def _view_address_options(command, serve) -> None:
-    """--port and --host of the viewer (view, train --view)."""
-    command.add_argument("--port", type=positive_int, default=serve.DEFAULT_PORT,
+def _view_address_options(command, serve, with_defaults: bool = True) -> None:
+    """--port and --host of the viewer (view, train --view); without ``with_defaults`` they
+    are None when not given (the caller applies serve's defaults)."""
+    command.add_argument("--port", type=positive_int, default=serve.DEFAULT_PORT if with_defaults else None,
                          help=f"port of the viewer (default {serve.DEFAULT_PORT})")
-    command.add_argument("--host", default=serve.DEFAULT_HOST,
+    command.add_argument("--host", default=serve.DEFAULT_HOST if with_defaults else None,
                          help=f"address the viewer listens on (default {serve.DEFAULT_HOST}: this machine only)")
 
 

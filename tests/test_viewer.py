@@ -257,6 +257,13 @@ def test_train_view_refuses_a_taken_port_before_training(capsys, sphere_dataset,
     assert not (tmp_path / "run" / "checkpoint.npz").exists()
 
 
+@pytest.mark.parametrize("option", [["--port", "8123"], ["--host", "0.0.0.0"], ["--view-share", "0.5"]])
+def test_train_refuses_viewer_options_without_view(capsys, sphere_dataset, tmp_path, option):
+    assert_refused(capsys, ["train", sphere_dataset, "--out", tmp_path / "run", *TINY_TRAIN, *option],
+                   f"{option[0]} sets up the viewer of --view", tmp_path)
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.slow
 def test_ctrl_c_during_train_view_writes_the_step_checkpoint_and_frees_the_port(sphere_dataset, tmp_path):
     import signal
