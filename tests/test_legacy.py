@@ -58,6 +58,11 @@ def test_a_legacy_run_renders_and_resumes(legacy_run, tmp_path):
 # Parameters of deterministic runs made at commit 6bb976a, before the modules moved into
 # subpackages (the tiny preset; a shrunken fast preset at one thread, since the hash grid's
 # gradient is a scatter-add whose order varies between threads), on the same 16 px data.
+# They were bitwise equal on the machine that made them. Dr.Jit compiles for the CPU it runs
+# on, and another vector width sums its reductions in another order: on an AVX-512 EPYC the
+# parameters differed from them by rounding only, at most 1.2e-7 (absolute, hash table) and
+# 6e-8 (MLP weights). A change to the training itself moves them by orders of magnitude more.
+PARAMETER_TOLERANCE = {"atol": 1e-5, "rtol": 1e-4}
 BEFORE_LAYERS = Path(__file__).parent / "data" / "before-layers"
 BEFORE_LAYERS_RUNS = {
     "mlp": ("tiny", 2, ["optimisation.iterations=20", "sampling.samples_fine=8"]),
@@ -90,4 +95,4 @@ def test_a_deterministic_run_trains_to_the_parameters_of_before_the_move(name, t
     with np.load(BEFORE_LAYERS / f"{name}.npz") as before, np.load(tmp_path / "run" / run_folder.CHECKPOINT) as now:
         assert sorted(before.files) == sorted(key for key in now.files if key.startswith("parameter/"))
         for key in before.files:
-            np.testing.assert_array_equal(now[key], before[key], err_msg=key)
+            np.testing.assert_allclose(now[key], before[key], err_msg=key, **PARAMETER_TOLERANCE)
