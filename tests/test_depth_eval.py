@@ -91,6 +91,16 @@ def test_interior_metrics_leave_out_the_pixels_within_two_of_the_silhouette():
     assert math.isnan(result["abs_rel_interior"]) and result["abs_rel"] == 0.0
 
 
+def test_nan_mean_leaves_out_missing_metrics_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert metrics.nan_mean([math.nan, 1.0, 3.0]) == 2.0
+        assert math.isnan(metrics.nan_mean([math.nan, math.nan])) and math.isnan(metrics.nan_mean([]))
+        assert metrics.nan_mean([math.inf, 1.0]) == math.inf  # an infinite PSNR (identical images) is kept
+
+
 def test_invalid_predictions_are_counted_and_excluded():
     g = np.full((2, 3), 2.0)
     a = np.ones((2, 3))

@@ -26,7 +26,7 @@ from mi_nerf.data import files
 from mi_nerf.evaluation import plots
 from mi_nerf.errors import UserError
 from mi_nerf.evaluation.metrics import (COUNT_KEYS, INTERIOR_MARGIN, METRIC_KEYS, OPACITY_KEYS, Sums, check_mask_mode,
-                                        relative_error_map, view_sums)
+                                        nan_mean, relative_error_map, view_sums)
 
 CHANNELS = ("Z", "A")
 FILE_PATTERN = re.compile(r"r_(\d+)_depth\.exr")
@@ -119,12 +119,6 @@ class Evaluation:
     above: int = 0   # ... at or above its last edge
 
 
-def _finite_mean(values: list[float]) -> float:
-    """The mean of the finite ``values``, NaN when there is none."""
-    finite = [value for value in values if math.isfinite(value)]
-    return float(np.mean(finite)) if finite else math.nan
-
-
 def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt") -> Evaluation:
     """Score every view; reads each pair once and keeps only per-view numbers in memory."""
     check_mask_mode(mask)
@@ -144,10 +138,10 @@ def evaluate(prediction: str | Path, ground_truth: str | Path, mask: str = "gt")
         above += int(np.count_nonzero(relative >= HISTOGRAM_EDGES[-1]))
     empty = [view["file"] for view in views if view["valid_pixels"] == 0]
     scored = [view for view in views if view["valid_pixels"] > 0]
-    mean = {key: _finite_mean([view[key] for view in scored]) for key in METRIC_KEYS}  # interior: views that have one
+    mean = {key: nan_mean([view[key] for view in scored]) for key in METRIC_KEYS}  # interior: views that have one
     mean["mask_iou"] = float(np.mean([view["mask_iou"] for view in views]))
     for key in OPACITY_KEYS:  # over the views that have such pixels
-        mean[key] = _finite_mean([view[key] for view in views])
+        mean[key] = nan_mean([view[key] for view in views])
     mean.update({key: int(sum(view[key] for view in views)) for key in COUNT_KEYS})
     mean.update(views=len(views), views_scored=len(scored))
     pooled = total.metrics()

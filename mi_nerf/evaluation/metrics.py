@@ -51,6 +51,13 @@ def psnr(prediction: np.ndarray, target: np.ndarray) -> float:
     return math.inf if mse == 0.0 else -10.0 * math.log10(mse)
 
 
+def nan_mean(values) -> float:
+    """The mean of ``values`` leaving out NaN (a metric a view does not have), NaN when
+    every value is NaN or there is none; without numpy's empty-slice warning."""
+    kept = [float(value) for value in values if not math.isnan(value)]
+    return float(np.mean(kept)) if kept else math.nan
+
+
 def psnr_from_mse(mse: float) -> float:
     """-10 log10(mse), inf for 0."""
     return math.inf if mse <= 0.0 else -10.0 * math.log10(mse)

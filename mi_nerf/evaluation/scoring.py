@@ -5,8 +5,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
-
 from mi_nerf.data import files, splits
 from mi_nerf.errors import fault_point
 from mi_nerf.data.rays import RayTable
@@ -74,7 +72,7 @@ def summarise(views: list[dict]) -> dict:
     """Mean of every float metric over views (NaN entries are left out of the mean); integer
     counts (valid_pixels, invalid_prediction, ...) are summed."""
     keys = [key for key, value in views[0].items() if isinstance(value, float)]
-    mean = {key: float(np.nanmean([view[key] for view in views])) for key in keys}
+    mean = {key: metrics.nan_mean([view[key] for view in views]) for key in keys}
     counts = [key for key, value in views[0].items() if isinstance(value, int) and not isinstance(value, bool)]
     mean.update({key: int(sum(view[key] for view in views)) for key in counts})
     return mean
