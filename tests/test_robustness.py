@@ -125,6 +125,16 @@ def test_train_refuses_an_output_folder_that_cannot_be_written(sphere_dataset, t
     assert blocker.read_text() == "not a folder"
 
 
+def test_a_second_training_of_a_run_folder_is_refused_while_the_first_holds_it(sphere_dataset, run_copy, capsys):
+    import fcntl
+
+    with open(run_copy / run_folder.LOCK, "a") as held:  # what a training in progress holds
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert_refused(capsys, ["train", sphere_dataset, "--out", run_copy, "--resume", "--iters", "6"],
+                       "another process is training this run folder", run_copy)
+    assert run_cli(["train", sphere_dataset, "--out", run_copy, "--resume", "--iters", "6"]) == 0  # released
+
+
 def test_resume_needs_a_run(sphere_dataset, tmp_path, capsys, trained_run):
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -368,13 +368,14 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     if announce is not None:
         announce(run.plan.describe())
     files.make_output_folder(folder)
-    run_folder.remove_stale_temporaries(folder)
-    run_folder.truncate_metrics(folder, run.step)  # a fresh run (step 0) drops a killed run's lines
-    run_folder.write_config(folder, run.config, training.dataset, downscale, recorded)
-    log = MetricsLog(folder / run_folder.METRICS)
-    validation = Validation(folder / run_folder.METRICS)
-    standard = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]
-    if progress:
-        standard.append(ProgressBar(run, log, validation))
-    fit(run, [*standard, *hooks])
+    with run_folder.training_lock(folder):
+        run_folder.remove_stale_temporaries(folder)
+        run_folder.truncate_metrics(folder, run.step)  # a fresh run (step 0) drops a killed run's lines
+        run_folder.write_config(folder, run.config, training.dataset, downscale, recorded)
+        log = MetricsLog(folder / run_folder.METRICS)
+        validation = Validation(folder / run_folder.METRICS)
+        standard = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]
+        if progress:
+            standard.append(ProgressBar(run, log, validation))
+        fit(run, [*standard, *hooks])
     return run, log.last

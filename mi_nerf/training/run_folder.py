@@ -18,10 +18,13 @@ A run folder holds:
   (mi_nerf.training.checkpoint).
 
 Each is written atomically (mi_nerf.data.files.atomic_path), through a temporary beside it.
+A training holds an exclusive lock on ``.training.lock`` in the folder (:func:`training_lock`),
+so a second training of the same folder is refused instead of writing over the first.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -98,6 +101,29 @@ def truncate_metrics(run: Path, step: int) -> None:
     if (run / METRICS).exists():
         kept = [record for record in read_metrics(run) if record.get("step", 0) <= step]
         files.write_text(run / METRICS, "".join(json.dumps(record) + "\n" for record in kept))
+
+
+LOCK = ".training.lock"
+
+
+@contextlib.contextmanager
+def training_lock(run: Path):
+    """Hold an exclusive lock (``fcntl.flock``) on the run folder's :data:`LOCK` file while the
+    block runs; the kernel releases it when the process ends, however it ends. Another
+    process (or another open of the file) already holding it: a UserError, nothing touched."""
+    import fcntl
+
+    try:
+        handle = open(run / LOCK, "a")
+    except OSError as error:
+        raise UserError(f"{run / LOCK}: cannot open the run folder's lock ({error.strerror or error})") from None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UserError(f"{run}: another process is training this run folder; wait for it to finish, "
+                            "or choose another --out") from None
+        yield
 
 
 def remove_stale_temporaries(run: Path) -> None:
