@@ -128,10 +128,13 @@ def test_train_refuses_an_output_folder_that_cannot_be_written(sphere_dataset, t
 def test_a_second_training_of_a_run_folder_is_refused_while_the_first_holds_it(sphere_dataset, run_copy, capsys):
     import fcntl
 
-    with open(run_copy / run_folder.LOCK, "a") as held:  # what a training in progress holds
+    held = os.open(run_copy, os.O_RDONLY)  # what a training in progress holds
+    try:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         assert_refused(capsys, ["train", sphere_dataset, "--out", run_copy, "--resume", "--iters", "6"],
                        "another process is training this run folder", run_copy)
+    finally:
+        os.close(held)
     assert run_cli(["train", sphere_dataset, "--out", run_copy, "--resume", "--iters", "6"]) == 0  # released
 
 

@@ -18,14 +18,15 @@ A run folder holds:
   (mi_nerf.training.checkpoint).
 
 Each is written atomically (mi_nerf.data.files.atomic_path), through a temporary beside it.
-A training holds an exclusive lock on ``.training.lock`` in the folder (:func:`training_lock`),
-so a second training of the same folder is refused instead of writing over the first.
+A training holds an exclusive lock on the folder itself (:func:`training_lock`), so a second
+training of the same folder is refused instead of writing over the first.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 from pathlib import Path
 
 from mi_nerf import config as configuration
@@ -103,27 +104,27 @@ def truncate_metrics(run: Path, step: int) -> None:
         files.write_text(run / METRICS, "".join(json.dumps(record) + "\n" for record in kept))
 
 
-LOCK = ".training.lock"
-
-
 @contextlib.contextmanager
 def training_lock(run: Path):
-    """Hold an exclusive lock (``fcntl.flock``) on the run folder's :data:`LOCK` file while the
-    block runs; the kernel releases it when the process ends, however it ends. Another
-    process (or another open of the file) already holding it: a UserError, nothing touched."""
+    """Hold an exclusive lock (``fcntl.flock``) on the run folder itself while the block runs;
+    the kernel releases it when the process ends, however it ends, and no file is left behind.
+    Another process (or another open of the folder) already holding it: a UserError, nothing
+    touched."""
     import fcntl
 
     try:
-        handle = open(run / LOCK, "a")
+        descriptor = os.open(run, os.O_RDONLY)
     except OSError as error:
-        raise UserError(f"{run / LOCK}: cannot open the run folder's lock ({error.strerror or error})") from None
-    with handle:
+        raise UserError(f"{run}: cannot open the run folder to lock it ({error.strerror or error})") from None
+    try:
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise UserError(f"{run}: another process is training this run folder; wait for it to finish, "
                             "or choose another --out") from None
         yield
+    finally:
+        os.close(descriptor)
 
 
 def remove_stale_temporaries(run: Path) -> None:
