@@ -261,10 +261,10 @@ def _run_train(arguments) -> None:
     if arguments.view:
         from mi_nerf.viewer import serve, training_view
 
-        given = {"host": arguments.host, "port": arguments.port, "share": arguments.view_share}
-        defaults = {"host": serve.DEFAULT_HOST, "port": serve.DEFAULT_PORT, "share": serve.DEFAULT_SHARE}
-        chosen = {name: defaults[name] if value is None else value for name, value in given.items()}
-        hooks.append(training_view.TrainingView(out, chosen["host"], chosen["port"], chosen["share"]))
+        hooks.append(training_view.TrainingView(
+            out, serve.DEFAULT_HOST if arguments.host is None else arguments.host,
+            serve.DEFAULT_PORT if arguments.port is None else arguments.port,
+            serve.DEFAULT_SHARE if arguments.view_share is None else arguments.view_share))
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
                                       downscale=downscale, minutes=arguments.minutes, hooks=hooks)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "

@@ -141,7 +141,6 @@ class Sums:
 class _Masks:
     region: np.ndarray        # pixels scored (before validity): GT hit [and predicted hit]
     valid: np.ndarray         # region pixels with finite, positive p and g
-    interior: np.ndarray      # valid pixels at least INTERIOR_MARGIN pixels inside the GT hit mask
     invalid: np.ndarray       # region pixels excluded for a bad p or g
     predicted_hit: np.ndarray
     true_hit: np.ndarray
@@ -164,8 +163,7 @@ def _masks(pred_z, pred_a, gt_z, gt_a, mask: str) -> _Masks:
     bad_prediction = region & ~(np.isfinite(pred_z) & (pred_z > 0))
     bad_truth = region & ~(np.isfinite(gt_z) & (gt_z > 0))
     invalid = bad_prediction | bad_truth
-    valid = region & ~invalid
-    return _Masks(region, valid, valid & interior_of(true_hit), invalid, predicted_hit, true_hit,
+    return _Masks(region, region & ~invalid, invalid, predicted_hit, true_hit,
                   int(bad_prediction.sum()), int(bad_truth.sum()),
                   int((~np.isfinite(pred_a) | ~np.isfinite(gt_a)).sum()))
 
@@ -193,14 +191,15 @@ def view_sums(pred_z, pred_a, gt_z, gt_a, mask: str = "gt") -> Sums:
     p, g = pred_z[masks.valid], gt_z[masks.valid]
     error = p - g
     ratio = np.maximum(p / g, g / p)
-    inner_p, inner_g = pred_z[masks.interior], gt_z[masks.interior]
+    inside = interior_of(masks.true_hit)[masks.valid]  # of the valid pixels, those of the interior
+    relative = np.abs(error) / g
     opacity = np.where(np.isfinite(pred_a), pred_a, 0.0)
-    return Sums(valid=int(p.size), abs_rel=float(np.sum(np.abs(error) / g)), sq_rel=float(np.sum(error**2 / g)),
+    return Sums(valid=int(p.size), abs_rel=float(np.sum(relative)), sq_rel=float(np.sum(error**2 / g)),
                 squared=float(np.sum(error**2)), squared_log=float(np.sum((np.log(p) - np.log(g)) ** 2)),
                 absolute=float(np.sum(np.abs(error))),
                 deltas=tuple(int(np.count_nonzero(ratio < t)) for t in DELTA_THRESHOLDS),
-                interior_valid=int(inner_p.size), interior_abs_rel=float(np.sum(np.abs(inner_p - inner_g) / inner_g)),
-                interior_within=int(np.count_nonzero(np.maximum(inner_p / inner_g, inner_g / inner_p) < DELTA_THRESHOLDS[0])),
+                interior_valid=int(np.count_nonzero(inside)), interior_abs_rel=float(np.sum(relative[inside])),
+                interior_within=int(np.count_nonzero(ratio[inside] < DELTA_THRESHOLDS[0])),
                 intersection=int((masks.predicted_hit & masks.true_hit).sum()),
                 union=int((masks.predicted_hit | masks.true_hit).sum()),
                 mask_pixels=int(masks.region.sum()), invalid_prediction=masks.invalid_prediction,
