@@ -324,9 +324,10 @@ class LossConfig:
     evaluated samples, grad f by the field's finite differences (mi_nerf.losses.eikonal_residuals;
     other fields have no such term). Beside the colour term's mean squared error (NeuS weighs
     0.1 against an L1 colour loss, whose gradient is 1 / (2 e) times larger at an error e)
-    0.1 holds the surface blurred: on blocks at 100 px, 1000 steps, the test PSNR went
-    24.7 / 27.5 / 29.0 / 30.1 / 30.0 dB for 0.1 / 0.02 / 0.005 / 0.001 / 0.0003
-    (docs/measurements.md, "The eikonal weight")."""
+    0.1 holds the surface blurred: on blocks at 100 px, 1000 steps, 0.1 / 0.02 / 0.005 / 0.001
+    / 0.0003 gave 24.7 / 27.5 / 29.0 / 30.1 / 30.0 dB test PSNR, depth AbsRel 1.75 / 1.07 /
+    0.90 / 0.78 / 0.86%, 60.9 / 74.3 / 79.3 / 79.8 / 79.7% of the mask within 1% and opacity
+    0.953 / 0.964 / 0.976 / 0.975 / 0.978 in it (docs/measurements.md, "The eikonal weight")."""
     curvature_weight: float = 0.0
     """Weight of Neuralangelo's curvature term of an 'sdf' field, mean |laplacian f| over
     the step's evaluated samples, from the same finite differences
