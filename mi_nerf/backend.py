@@ -28,10 +28,11 @@ if TYPE_CHECKING:  # for type checkers: the Dr.Jit array types of either backend
     Float = drjit.llvm.ad.Float | drjit.cuda.ad.Float
     UInt32 = drjit.llvm.ad.UInt32 | drjit.cuda.ad.UInt32
     Bool = drjit.llvm.ad.Bool | drjit.cuda.ad.Bool
+    Float64 = drjit.llvm.ad.Float64 | drjit.cuda.ad.Float64
     Array3f = drjit.llvm.ad.Array3f | drjit.cuda.ad.Array3f
     TensorXf = drjit.llvm.ad.TensorXf | drjit.cuda.ad.TensorXf
 
-ARRAY_TYPES = ("Float", "UInt32", "Bool", "Array3f", "TensorXf")
+ARRAY_TYPES = ("Float", "Float64", "UInt32", "Bool", "Array3f", "TensorXf")
 
 
 def __getattr__(name: str):

@@ -21,9 +21,14 @@ way. The SDF field's gradients at the evaluated samples also give the eikonal an
 curvature terms (``ModelOutput.surface_terms``); its occupancy grid keeps the cells the
 surface may cross (:meth:`NeRFModel.density`).
 
-Rendering without gradients (:meth:`NeRFModel.render`) takes a packed path for a
-single-field model (mi_nerf.rendering.march) and this dense one otherwise; an SDF model's
-depth can also be its surface itself (:meth:`NeRFModel.surface_distance`).
+Layouts: a coarse + fine model composites every pass in a dense (R, S) layout, zeros at the
+culled samples (the fine pass's importance sampling needs the coarse pass's (R, S) weights).
+A single-field model trains packed (``sampling.packed``, mi_nerf.rendering.packed): only its
+kept samples, in flat per-ray runs, enter the field, the compositing and the distortion
+loss, with the same loss and gradients to float rounding. Rendering without gradients
+(:meth:`NeRFModel.render`) takes the packed march (mi_nerf.rendering.march) for a
+single-field model and the dense path otherwise; an SDF model's depth can also be its
+surface itself (:meth:`NeRFModel.surface_distance`).
 
 With ``samples_fine = 0`` this is the reference's SingleNeRF; with ``samples_fine > 0`` its
 DoubleNeRF. :meth:`NeRFModel.get_loss_dict` names the loss terms (nerfstudio's
@@ -39,7 +44,7 @@ import drjit as dr
 import numpy as np
 
 from mi_nerf import backend, losses, memory
-from mi_nerf.rendering import culling, march, compositing, sampling, zero_crossing
+from mi_nerf.rendering import culling, march, compositing, packed, sampling, zero_crossing
 from mi_nerf.fields.base_field import DENSITY, INTERVAL_OPACITY, RadianceField, field_hands
 from mi_nerf.config import HashFieldConfig, LossConfig, SDFFieldConfig, TrainConfig
 from mi_nerf.data.splits import SceneBounds
@@ -66,6 +71,10 @@ class ModelOutput(NamedTuple):
     """SDF fields: 'eikonal' and 'curvature', Float (1) each, the mean of
     mi_nerf.losses' residuals over every sample the fields were evaluated at; None for
     density fields."""
+    packed: packed.PackedIntervals | None = None
+    """A packed pass (a single-field model's training, ``sampling.packed``): its intervals and
+    weights, for the distortion loss; None on the dense path (``final_edges`` and the
+    weights of ``final`` hold them there)."""
 
     @property
     def final(self) -> compositing.RenderedRays:
@@ -84,10 +93,6 @@ class FieldSamples(NamedTuple):
     """TensorXf (2, N), the eikonal and curvature residuals of an SDF field (0 at samples not
     evaluated); None for a density field."""
 
-    def plus(self, other: FieldSamples) -> FieldSamples:
-        """The sum of two sets of samples of disjoint columns (each 0 where the other is not)."""
-        residuals = None if self.residuals is None else self.residuals + other.residuals
-        return FieldSamples(self.values + other.values, self.colour + other.colour, residuals)
 
 
 def make_field(config: TrainConfig, seed: int) -> RadianceField:
@@ -186,80 +191,145 @@ class NeRFModel:
             return compositing.composite_rays(samples.values, samples.colour, edges, rays.z_scale)
         return compositing.composite_thickness(samples.values, samples.colour, edges, rays.z_scale)
 
-    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, in_segments: bool = False,
-                  step: int | None = None) -> tuple[compositing.RenderedRays, int, object]:
-        """Composite ``field`` over the intervals ``edges``; returns (rays, samples evaluated,
-        residual sums: TensorXf (2,) of the eikonal and curvature residuals over them, or None).
-
-        Without a grid, ``stop`` or ``in_segments`` every sample is evaluated. Otherwise only
-        the samples of non-empty intervals in occupied grid cells (with a grid) whose midpoint
-        lies before the ray's ``stop`` distance (Float (R), early termination from an earlier
-        pass) are, and with ``in_segments`` only those of rays not yet opaque
-        (:meth:`_evaluate_in_segments`); the others count as empty space (tau 0). ``step``:
-        the training step (the SDF field's cos-annealing), None when rendering.
-        """
+    def _candidates(self, rays: RayBatch, edges, stop=None):
+        """The R S candidate samples of the intervals ``edges`` (R, S + 1): ((points (3, R S),
+        directions (3, R S), lengths (1, R S)) TensorXf, scene units; midpoints TensorXf (R, S);
+        Bool (R S) keep: the non-empty intervals in occupied grid cells (with a grid) whose
+        midpoint lies before the ray's ``stop`` distance (Float (R), early termination from an
+        earlier pass, or None))."""
         samples = edges.shape[1] - 1
         midpoints = sampling.interval_midpoints(edges)
         points = sampling.sample_positions(rays.origins, rays.directions, midpoints)
         directions = sampling.sample_directions(rays.directions, samples)
-        lengths = dr.reshape(backend.TensorXf, dr.detach(sampling.interval_lengths(edges).array), (1, dr.width(midpoints.array)))
+        lengths = dr.reshape(backend.TensorXf, dr.detach(sampling.interval_lengths(edges).array),
+                             (1, dr.width(midpoints.array)))
+        keep = lengths.array > 0
+        if self.grid is not None:
+            keep &= self.grid.query(points)
+        if stop is not None:
+            keep &= midpoints.array <= dr.repeat(stop, samples)
+        return (points, directions, lengths), midpoints, keep
+
+    def _evaluate(self, field: RadianceField, rays: RayBatch, edges, stop=None, in_segments: bool = False,
+                  step: int | None = None) -> tuple[compositing.RenderedRays, int, object]:
+        """Composite ``field`` over the intervals ``edges`` in the dense (R, S) layout; returns
+        (rays, samples evaluated, residual sums: TensorXf (2,) of the eikonal and curvature
+        residuals over them, or None).
+
+        Without a grid, ``stop`` or ``in_segments`` every sample is evaluated. Otherwise only
+        the kept samples of :meth:`_candidates` are, and with ``in_segments`` only those of
+        rays not yet opaque (:meth:`_in_segments`); the others count as empty space (tau 0).
+        ``step``: the training step (the SDF field's cos-annealing), None when rendering.
+        """
+        columns, midpoints, keep = self._candidates(rays, edges, stop)
         if self.grid is None and stop is None and not in_segments:
-            field_samples, kept = self.field_samples(field, points, directions, lengths, step), dr.width(midpoints.array)
+            field_samples, kept = self.field_samples(field, *columns, step), dr.width(midpoints.array)
+        elif in_segments:
+            index, kept, found, evaluated = self._in_segments(field, columns, keep, step, edges.shape[1] - 1)
+            field_samples = self._expand(field, found, evaluated)
         else:
-            keep = lengths.array > 0
-            if self.grid is not None:
-                keep &= self.grid.query(points)
-            if stop is not None:
-                keep &= midpoints.array <= dr.repeat(stop, samples)
-            if in_segments:
-                field_samples, kept = self._evaluate_in_segments(field, points, directions, lengths, keep, step, samples)
-            else:
-                field_samples, kept = self._evaluate_kept(field, points, directions, lengths, keep, step)
+            index, _, kept = culling.compact(keep)
+            found = None if kept == 0 else self.field_samples(field, *_selected(columns, index), step)
+            field_samples = self._expand(field, found, keep)
         residual_sums = None if field_samples.residuals is None else dr.sum(field_samples.residuals, axis=1)
         return self._composite(field, field_samples, edges, rays), kept, residual_sums
 
-    def _evaluate_kept(self, field: RadianceField, points, directions, lengths, keep, step: int | None):
-        """(:class:`FieldSamples` of N columns, kept count): ``field`` run on the columns of
-        ``keep`` (Bool (N)) only, zeros elsewhere (mi_nerf.rendering.culling)."""
-        index, inverse, kept = culling.compact(keep)
-        if kept == 0:
-            count = dr.width(keep)
+    @staticmethod
+    def _expand(field: RadianceField, found: FieldSamples | None, keep) -> FieldSamples:
+        """:class:`FieldSamples` of N columns from those of the samples ``keep`` (Bool (N)) in
+        order (None: there are none), zeros elsewhere (mi_nerf.rendering.culling)."""
+        count = dr.width(keep)
+        if found is None:
             residuals = None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, count))
             return FieldSamples(dr.zeros(backend.TensorXf, (1, count)), dr.zeros(backend.TensorXf, (3, count)),
-                                residuals), 0
-        found = self.field_samples(field, culling.select_columns(points, index), culling.select_columns(directions, index),
-                              culling.select_columns(lengths, index), step)
-        values = culling.expand_columns(dr.reshape(backend.TensorXf, found.values, (1, dr.width(index))), inverse, keep)
-        residuals = None if found.residuals is None else culling.expand_columns(found.residuals, inverse, keep)
-        return FieldSamples(values, culling.expand_columns(found.colour, inverse, keep), residuals), kept
+                                residuals)
+        inverse = dr.prefix_sum(backend.UInt32(keep))
+        values = dr.reshape(backend.TensorXf, found.values, (1, dr.width(found.values.array)))
+        return FieldSamples(*(None if tensor is None else culling.expand_columns(tensor, inverse, keep)
+                              for tensor in (values, found.colour, found.residuals)))
 
-    def _evaluate_in_segments(self, field: RadianceField, points, directions, lengths, keep, step: int | None,
-                              samples: int):
+    def _evaluate_packed(self, field: RadianceField, rays: RayBatch, edges, in_segments: bool, step: int | None):
+        """Composite ``field`` over the kept samples of ``edges`` (R, S + 1), packed
+        (mi_nerf.rendering.packed): :meth:`_candidates`' kept samples, with ``in_segments``
+        only those of rays not yet opaque (:meth:`_in_segments`). Returns (rendered rays,
+        packed intervals, samples evaluated, residual sums as :meth:`_evaluate`)."""
+        samples = edges.shape[1] - 1
+        columns, _, keep = self._candidates(rays, edges)
+        if in_segments:
+            index, kept, found, keep = self._in_segments(field, columns, keep, step, samples)
+        else:
+            index, _, kept = culling.compact(keep)
+            found = None if kept == 0 else self.field_samples(field, *_selected(columns, index), step)
+        if kept == 0:  # no sample anywhere: one padding entry, every ray empty
+            index = dr.zeros(backend.UInt32, 1)
+            found = FieldSamples(dr.zeros(backend.TensorXf, (1, 1)), dr.zeros(backend.TensorXf, (3, 1)),
+                                 None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, 1)))
+        segments = packed.segments_of(index, kept, keep, samples)
+        thickness = found.values.array
+        if field_hands(field) == DENSITY:
+            thickness = thickness * culling.select_columns(columns[2], index).array
+        near = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray)
+        far = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray + 1)
+        rendered, intervals = packed.composite(thickness, backend.as_array3f(found.colour), near, far, segments,
+                                               rays.z_scale)
+        residual_sums = None
+        if found.residuals is not None:
+            valid = backend.TensorXf(dr.concat([dr.select(segments.valid, 1.0, 0.0)] * 2), (2, segments.size))
+            residual_sums = dr.sum(found.residuals * valid, axis=1)
+        return rendered, intervals, kept, residual_sums
+
+    def _in_segments(self, field: RadianceField, columns, keep, step: int | None, samples: int):
         """Early termination in a single pass (instant-ngp, nerfacc): evaluate each ray's kept
-        samples in order, in segments of ``sampling.segment_samples``, then twice, four times
-        as many (each segment costs a fixed amount of tracing, so they grow), each segment only
-        on the rays whose transmittance before it, exp(-sum tau) over the samples evaluated
-        so far, is still at least ``sampling.termination_threshold``; the live rays' samples
-        are compacted, so the field runs only on them. A skipped sample would have had weight
-        below the threshold. ``samples``: S per ray. Returns (:class:`FieldSamples` of N
-        columns, kept count)."""
+        samples (Bool (R S) ``keep``) in order, in segments of ``sampling.segment_samples``, then
+        twice, four times as many (each segment costs a fixed amount of tracing, so they grow),
+        each segment only on the rays whose transmittance before it, exp(-sum tau) over the
+        samples evaluated so far, is still at least ``sampling.termination_threshold``; the
+        live rays' samples are compacted, so the field runs only on them. A skipped sample
+        would have had weight below the threshold. The segments' outputs are then put in ray
+        order (a gather, whose adjoint has one entry per index). ``columns``: the (points,
+        directions, lengths) of the R S candidates (:meth:`_candidates`); ``samples``: S.
+        Returns (index UInt32 (P): the evaluated samples' flat ids in order, padded; their
+        count; their :class:`FieldSamples` (P columns), None if there are none; Bool (R S):
+        the evaluated samples)."""
         ray_count = dr.width(keep) // samples
         limit = -math.log(self.config.sampling.termination_threshold)
         density = field_hands(field) == DENSITY
         # Each sample's rank among its ray's kept samples.
         rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))
         optical_depth = dr.zeros(backend.Float, ray_count)
-        total, kept_total = None, 0
+        evaluated = dr.zeros(backend.Bool, dr.width(keep))
+        parts = []
         for first, end in march.segment_bounds(samples, self.config.sampling.segment_samples):
-            alive = dr.repeat(optical_depth < limit, samples)
-            part, kept = self._evaluate_kept(field, points, directions, lengths, keep & alive & (rank >= first) & (rank < end),
-                                             step)
+            chosen = keep & dr.repeat(optical_depth < limit, samples) & (rank >= first) & (rank < end)
+            index, _, kept = culling.compact(chosen)
             if kept == 0:  # every live ray has run out of kept samples (or none is live)
                 break
-            total, kept_total = part if total is None else total.plus(part), kept_total + kept
-            thickness = dr.detach(part.values.array) * lengths.array if density else dr.detach(part.values.array)
-            optical_depth += dr.block_sum(thickness, samples)
-        return part if total is None else total, kept_total
+            found = self.field_samples(field, *_selected(columns, index), step)
+            parts.append((index, kept, found))
+            evaluated |= chosen
+            segments = packed.segments_of(index, kept, chosen, samples)
+            thickness = dr.detach(found.values.array)
+            if density:
+                thickness = thickness * culling.select_columns(columns[2], index).array
+            optical_depth += packed.ray_sums(dr.select(segments.valid, thickness, 0.0), segments)
+        if len(parts) <= 1:
+            return (None, 0, None, evaluated) if not parts else (*parts[0], evaluated)
+        index, _, kept = culling.compact(evaluated)
+        position = dr.prefix_sum(backend.UInt32(evaluated))
+        order = dr.zeros(backend.UInt32, dr.width(index))
+        base = 0
+        for part_index, part_kept, _ in parts:
+            local = dr.arange(backend.UInt32, dr.width(part_index))
+            dr.scatter(order, local + base, dr.gather(backend.UInt32, position, part_index), local < part_kept)
+            base += dr.width(part_index)
+        real = dr.arange(backend.UInt32, dr.width(index)) < kept
+        columns_of_parts = ([dr.reshape(backend.TensorXf, part.values, (1, dr.width(part_index)))
+                             for part_index, _, part in parts],
+                            [part.colour for _, _, part in parts], [part.residuals for _, _, part in parts])
+        found = FieldSamples(*(None if tensors[0] is None else culling.select_columns(dr.concat(tensors, axis=1), order,
+                                                                                      real)
+                               for tensors in columns_of_parts))
+        return index, kept, found, evaluated
 
     def __call__(self, rays: RayBatch, rng=None, step: int | None = None) -> ModelOutput:
         """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None;
@@ -269,6 +339,11 @@ class NeRFModel:
                                                  self.near, self.far)
         edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
         terminate = sampling_config.termination_threshold > 0
+        if self.fine is None and sampling_config.packed:
+            coarse, intervals, coarse_count, coarse_sums = self._evaluate_packed(self.coarse, rays, edges, terminate,
+                                                                                 step)
+            return ModelOutput(coarse, None, coarse_count, 0, None, surface_terms(coarse_sums, None, coarse_count),
+                               intervals)
         coarse, coarse_count, coarse_sums = self._evaluate(self.coarse, rays, edges,
                                                            in_segments=terminate and self.fine is None, step=step)
         if self.fine is None:
@@ -346,7 +421,8 @@ class NeRFModel:
         if weights["opacity"] > 0:
             terms["opacity"] = losses.opacity_mse(output.final.opacity, batch.alpha)
         if weights["distortion"] > 0:
-            terms["distortion"] = losses.distortion(output.final.weights, output.final_edges, self.diagonal)
+            terms["distortion"] = (packed.distortion(output.packed, self.diagonal) if output.packed is not None
+                                   else losses.distortion(output.final.weights, output.final_edges, self.diagonal))
         for name, value in (output.surface_terms or {}).items():
             if weights[name] > 0:
                 terms[name] = value
@@ -356,6 +432,11 @@ class NeRFModel:
     def diagonal(self) -> float:
         """Length of the scene box's diagonal (scene units)."""
         return float(np.linalg.norm(np.subtract(self.box_max, self.box_min)))
+
+
+def _selected(columns, index) -> list:
+    """The columns ``index`` (UInt32 (P)) of each (C, N) tensor of ``columns``."""
+    return [culling.select_columns(tensor, index) for tensor in columns]
 
 
 def loss_weights(config: LossConfig, progress: float = 0.0) -> dict[str, float]:

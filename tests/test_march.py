@@ -1,5 +1,7 @@
 """Packed rendering (mi_nerf.rendering.march) against the dense path's full evaluation on analytic fields."""
 
+import copy
+import dataclasses
 import json
 
 import drjit as dr
@@ -20,6 +22,9 @@ OUTPUTS = ("colour", "opacity", "distance", "median_distance", "z_depth")
 
 
 def dense(model, batch):
+    """The dense (R, S) path's rendering of ``batch`` by ``model``, per-sample weights included."""
+    model = copy.copy(model)
+    model.config = dataclasses.replace(model.config, sampling=dataclasses.replace(model.config.sampling, packed=False))
     with dr.suspend_grad():
         return model(batch, rng=None)
 

@@ -230,6 +230,11 @@ class SamplingConfig:
     model skips the fine samples behind the point where the coarse pass reaches it; a
     single-field model marches its samples in segments of segment_samples and stops
     evaluating a ray once its transmittance is below the threshold."""
+    packed: bool = True
+    """Train a single-field model on its kept samples only, in flat per-ray runs
+    (mi_nerf.rendering.packed); false: composite the dense (R, S) layout, zeros at the culled
+    samples, as a coarse + fine model always does. Both give the same loss and gradients
+    to float rounding."""
     segment_samples: int = 8
     """Kept samples per ray in the first segment of a single-pass march (each next segment
     twice the last): training's with termination_threshold, rendering's with render_threshold."""

@@ -234,10 +234,20 @@ def median_crossing(weights, near_edges, lengths, count: int, start_transmittanc
         Float (R), scene units; 0 for a ray whose crossing is not in the run.
     """
     before = start_transmittance - dr.block_prefix_sum(weights, count, exclusive=True)
+    return dr.block_sum(crossing_distances(before, weights, near_edges, lengths), count)
+
+
+def crossing_distances(before, weights, near_edges, lengths):
+    """Per interval, where the transmittance crosses 1/2 inside it (:func:`median_distance`'s
+    formula), 0 for an interval it does not cross in; a ray's sum over its intervals is its median.
+
+    Args: Float (N) each: ``before`` the transmittance T_k at the near edge, ``weights`` w_k,
+    ``near_edges`` e_k and ``lengths`` delta_k in scene units. Returns Float (N).
+    """
     after = dr.maximum(before - weights, 0.0)
     crossing = (before >= 0.5) & (after < 0.5)
     fraction = dr.select(after > 0, dr.log(2.0 * before) / dr.log(before / dr.maximum(after, 1e-30)), 0.0)
-    return dr.block_sum(dr.select(crossing, dr.fma(fraction, lengths, near_edges), 0.0), count)
+    return dr.select(crossing, dr.fma(fraction, lengths, near_edges), 0.0)
 
 
 def over_background(colour, opacity, background):

@@ -55,8 +55,9 @@ def compact(mask):
     return index, inverse, kept
 
 
-def select_columns(tensor, index):
-    """Columns ``index`` (UInt32 of width M) of a (C, N) tensor: TensorXf (C, M)."""
+def select_columns(tensor, index, active=None):
+    """Columns ``index`` (UInt32 of width M) of a (C, N) tensor: TensorXf (C, M); with
+    ``active`` (Bool (M)), 0 in the columns where it is False."""
     rows, columns = tensor.shape
     kept = dr.width(index)
     flat = dr.arange(backend.UInt32, rows * kept)
@@ -64,8 +65,10 @@ def select_columns(tensor, index):
     # so the kernel compiles once instead of at every step.
     kept_opaque = dr.opaque(backend.UInt32, kept)
     row = flat // kept_opaque
-    source = row * columns + dr.gather(backend.UInt32, index, flat - row * kept_opaque)
-    return backend.TensorXf(dr.gather(type(tensor.array), tensor.array, source), (rows, kept))
+    column = flat - row * kept_opaque
+    source = row * columns + dr.gather(backend.UInt32, index, column)
+    mask = True if active is None else dr.gather(backend.Bool, active, column)
+    return backend.TensorXf(dr.gather(type(tensor.array), tensor.array, source, mask), (rows, kept))
 
 
 def expand_columns(values, inverse, mask):

@@ -1,0 +1,215 @@
+"""Volume rendering of packed samples: only the kept samples, in flat arrays with per-ray offsets.
+
+The layout is nerfacc's: the K kept samples of R rays sit in one flat array, ray by ray and in
+order along each ray (ray r's at positions offset_r .. offset_r + count_r - 1), followed by
+padding up to P = :func:`mi_nerf.rendering.culling.bucket_size` (K) entries so that kernels
+compile for few widths. Every per-ray quantity is a sum over a ray's entries, and the
+transmittance an exclusive sum of the thickness before an entry, so compositing needs two
+operations, both differentiable and both built from one global prefix sum in float64:
+
+    ray sum:        S_r = sum_(j in r) x_j                 = X[end_r] - X[offset_r]
+    exclusive scan: E_j = sum_(k in r(j), k < j) x_k      = X[j] - X[offset_r(j)]
+
+with X the exclusive prefix sum of x over the whole array (X[j] = sum_(k < j) x_k). Float64
+keeps the difference of two large prefix sums exact to ~1e-9 for the K <= 10^7 samples of a
+step. Their adjoints are gathers too (dx_j = g_r(j) for the sum; the suffix sum of g over the
+entries after j in its ray for the scan), so no scatter-add is involved: gradients are
+bitwise reproducible. Compositing (:func:`composite`) is then the dense path's formulas
+(mi_nerf.rendering.compositing) on these sums:
+
+    T_j = exp(-E_j(tau)),  w_j = T_j (1 - exp(-tau_j)),
+    C_r = sum w c + (1 - a_r),  a_r = sum w,  D_r = sum w t / a_r,
+
+and mip-NeRF 360's distortion loss (:func:`distortion`) in its O(K) form.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import drjit as dr
+
+from mi_nerf import backend
+from mi_nerf.rendering import compositing
+
+
+class RaySegments(NamedTuple):
+    """Where each ray's entries are in a packed array of P entries (K of them real)."""
+
+    ray: backend.UInt32
+    """UInt32 (P): the ray of each entry (padding: any ray; never read)."""
+    valid: backend.Bool
+    """Bool (P): the entry is one of the K real ones."""
+    offset: backend.UInt32
+    """UInt32 (R): position of each ray's first entry."""
+    count: backend.UInt32
+    """UInt32 (R): entries of each ray (0 for a ray with none)."""
+
+    @property
+    def size(self) -> int:
+        """P, the packed array's width."""
+        return dr.width(self.ray)
+
+
+def segments_of(index, kept: int, mask, samples: int) -> RaySegments:
+    """The :class:`RaySegments` of the samples of a dense (R, S) layout chosen by ``mask``
+    (Bool (R S), the samples of a ray contiguous), packed in order: ``index`` (UInt32 (P)) their
+    flat ids ray S + sample in increasing order, padded after the ``kept`` real ones
+    (:func:`mi_nerf.rendering.culling.compact`). Example: S = 2, mask (T, F, T, T), index
+    (0, 2, 3, 3), kept 3 -> ray (0, 1, 1, 1), valid (T, T, T, F), offset (0, 1), count (1, 2)."""
+    valid = dr.arange(backend.UInt32, dr.width(index)) < dr.opaque(backend.UInt32, kept)
+    count = dr.block_sum(backend.UInt32(mask), samples)
+    return RaySegments(index // samples, valid, dr.prefix_sum(count), count)
+
+
+def _prefix(values):
+    """Float64 (P + 1): the exclusive prefix sum X of Float ``values`` (P), with the total last."""
+    wide = backend.Float64(values)
+    return dr.prefix_sum(dr.concat([wide, dr.zeros(backend.Float64, 1)]))
+
+
+def _ray_sums(values, segments: RaySegments):
+    """Float (R), sum of each ray's entries of ``values`` (Float (P)), not differentiated."""
+    total = _prefix(values)
+    end = segments.offset + segments.count
+    return backend.Float(dr.gather(backend.Float64, total, end) - dr.gather(backend.Float64, total, segments.offset))
+
+
+def _exclusive_scans(values, segments: RaySegments):
+    """Float (P), per entry the sum of the earlier entries of its ray (0 at padding)."""
+    total = _prefix(values)
+    position = dr.arange(backend.UInt32, segments.size)
+    start = dr.gather(backend.UInt32, segments.offset, segments.ray, segments.valid)
+    before = dr.gather(backend.Float64, total, position) - dr.gather(backend.Float64, total, start)
+    return dr.select(segments.valid, backend.Float(before), 0.0)
+
+
+def _suffix_scans(values, segments: RaySegments):
+    """Float (P), per entry the sum of the later entries of its ray (0 at padding): the adjoint
+    of :func:`_exclusive_scans`."""
+    total = _prefix(values)
+    position = dr.arange(backend.UInt32, segments.size)
+    end = dr.gather(backend.UInt32, segments.offset + segments.count, segments.ray, segments.valid)
+    after = dr.gather(backend.Float64, total, end) - dr.gather(backend.Float64, total, position + 1)
+    return dr.select(segments.valid, backend.Float(after), 0.0)
+
+
+class _RaySums(dr.CustomOp):
+    """Per-ray sums; adjoint: each entry gets its ray's gradient."""
+
+    def eval(self, values, segments):
+        self.segments = segments
+        return _ray_sums(values, segments)
+
+    def backward(self):
+        segments = self.segments
+        self.set_grad_in("values", dr.gather(backend.Float, self.grad_out(), segments.ray, segments.valid))
+
+    def forward(self):
+        self.set_grad_out(_ray_sums(self.grad_in("values"), self.segments))
+
+    def name(self):
+        return "packed.ray_sums"
+
+
+class _ExclusiveScans(dr.CustomOp):
+    """Per-entry sums of the earlier entries of its ray; adjoint: the sums of the later ones."""
+
+    def eval(self, values, segments):
+        self.segments = segments
+        return _exclusive_scans(values, segments)
+
+    def backward(self):
+        self.set_grad_in("values", _suffix_scans(self.grad_out(), self.segments))
+
+    def forward(self):
+        self.set_grad_out(_exclusive_scans(self.grad_in("values"), self.segments))
+
+    def name(self):
+        return "packed.exclusive_scans"
+
+
+def ray_sums(values, segments: RaySegments):
+    """Float (R): S_r = sum of ray r's entries of ``values`` (Float (P)), 0 for a ray without
+    entries; differentiable. Example: values (1, 2, 4, 8), segments of :func:`segments_of`'s
+    example -> (1, 6)."""
+    if not dr.grad_enabled(values):
+        return _ray_sums(values, segments)
+    return dr.custom(_RaySums, values, segments)
+
+
+def exclusive_scans(values, segments: RaySegments):
+    """Float (P): E_j = sum of the entries of j's ray before j (0 at each ray's first entry
+    and at padding); differentiable. Example: values (1, 2, 4, 8), segments of
+    :func:`segments_of`'s example -> (0, 0, 2, 0)."""
+    if not dr.grad_enabled(values):
+        return _exclusive_scans(values, segments)
+    return dr.custom(_ExclusiveScans, values, segments)
+
+
+class PackedIntervals(NamedTuple):
+    """The P packed intervals of a pass (training) and their compositing weights."""
+
+    segments: RaySegments
+    near: backend.Float
+    """Float (P): near edge of each interval, scene units."""
+    far: backend.Float
+    """Float (P): far edge, scene units."""
+    weights: backend.Float
+    """Float (P): w_j, differentiable (0 at padding)."""
+
+
+def composite(thickness, colour, near, far, segments: RaySegments, z_scale=None):
+    """Render R rays from P packed intervals: (:class:`~mi_nerf.rendering.compositing.RenderedRays`
+    on white, with ``weights`` None, and the :class:`PackedIntervals`).
+
+    Args:
+        thickness: Float (P), tau_j >= 0 of each interval (sigma delta of a density field).
+        colour: Array3f (P), linear RGB of each sample.
+        near, far: Float (P), the interval edges, scene units (detached here).
+        segments: the packing (:func:`segments_of`).
+        z_scale: Float (R) or None, as :func:`mi_nerf.rendering.compositing.composite_thickness`.
+
+    The result equals the dense path's on the same intervals to float rounding (tested).
+    """
+    near, far = dr.detach(near), dr.detach(far)
+    thickness = dr.select(segments.valid, thickness, 0.0)
+    weights = dr.exp(-exclusive_scans(thickness, segments)) * (1.0 - dr.exp(-thickness))
+    opacity = ray_sums(weights, segments)
+    midpoint = 0.5 * (near + far)
+    distance = compositing.mean_distance(ray_sums(weights * midpoint, segments), opacity)
+    weighted = [ray_sums(weights * colour[axis], segments) for axis in range(3)]
+    uncovered = 1.0 - opacity
+    colours = backend.as_columns(backend.Array3f(*(channel + uncovered for channel in weighted)))
+    rendered = compositing.RenderedRays(
+        colour=colours, opacity=opacity, distance=distance,
+        median_distance=_median_distance(dr.detach(weights), near, far, segments),
+        z_depth=None if z_scale is None else distance * z_scale, weights=None)
+    return rendered, PackedIntervals(segments, near, far, weights)
+
+
+def _median_distance(weights, near, far, segments: RaySegments):
+    """Float (R): where each ray's transmittance crosses 1/2
+    (:func:`mi_nerf.rendering.compositing.crossing_distances`), 0 where it does not."""
+    before = 1.0 - exclusive_scans(weights, segments)
+    return ray_sums(compositing.crossing_distances(before, weights, near, far - near), segments)
+
+
+def distortion(intervals: PackedIntervals, scale: float):
+    """mip-NeRF 360's distortion loss of packed intervals, averaged over the R rays
+    (:func:`mi_nerf.losses.distortion`'s formula, its prefix sums the per-ray exclusive scans):
+
+        L = (1 / R) sum_r [2 sum_i w_i (m_i W_i - V_i) + 1/3 sum_i w_i^2 (s_(i+1) - s_i)],
+        W_i = sum_(j < i) w_j,  V_i = sum_(j < i) w_j m_j  (j, i in ray r),
+
+    with s = edges / ``scale``. Returns Float (1)."""
+    segments = intervals.segments
+    inverse = 1.0 / scale
+    near, far = intervals.near * inverse, intervals.far * inverse
+    midpoint = 0.5 * (near + far)
+    weights = intervals.weights
+    before = exclusive_scans(weights, segments)
+    weighted_before = exclusive_scans(weights * midpoint, segments)
+    pairs = 2.0 * weights * (midpoint * before - weighted_before)
+    own = (1.0 / 3.0) * dr.square(weights) * (far - near)
+    return dr.sum(dr.select(segments.valid, pairs + own, 0.0)) / dr.width(segments.offset)
