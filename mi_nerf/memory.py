@@ -21,7 +21,12 @@ and the renderer about RENDER_FLOATS more (positions, directions, intervals, alp
 transmittance, weights, colours and their adjoints). A coarse + fine model evaluates Nc
 coarse and Nc + Nf fine samples per ray. Peak step bytes = 4 x ACTIVATION_FACTOR x rays x
 sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers the
-backward pass's transient adjoints and Dr.Jit's own copies. A render chunk has no AD graph
+backward pass's transient adjoints and Dr.Jit's own copies. A packed step (a single-field
+model, mi_nerf.rendering.packed) keeps only its evaluated samples' activations, in compacted
+tensors, and no (R, S) layout: PACKED_ACTIVATION_FACTOR instead (every sample evaluated,
+the step peaked at 0.37-0.48x the dense step's growth: `surface` 0.30 against 0.78 GB,
+`fast` 0.20 against 0.37 GB at 1024 rays; 1.21 and 0.64 GB packed at 4096 rays; the
+estimate is then 1.0-1.3x the measured growth). A render chunk has no AD graph
 but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
 (widest layer + RENDER_FLOATS) floats per sample of the larger pass; a single-field model
 renders packed (mi_nerf.rendering.march), about PACKED_FLOATS per interval (its layout's bound: an
@@ -57,6 +62,7 @@ from mi_nerf.errors import UserError
 GB = 1e9
 BYTES_PER_FLOAT = 4
 ACTIVATION_FACTOR = 1.5
+PACKED_ACTIVATION_FACTOR = 0.7  # a packed training step (module docstring)
 RENDER_FLOATS = 24
 FORWARD_FACTOR = 8.0  # a render chunk keeps several evaluated layer outputs of both passes alive
 PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position)
@@ -123,10 +129,17 @@ def samples_per_pass(config: TrainConfig) -> list[int]:
     return [coarse, coarse + config.sampling.samples_fine] if config.double else [coarse]
 
 
+def trains_packed(config: TrainConfig) -> bool:
+    """Whether a training step is packed (a single-field model with ``sampling.packed``,
+    mi_nerf.rendering.packed)."""
+    return config.sampling.packed and not config.double
+
+
 def step_bytes_per_ray(config: TrainConfig) -> float:
-    """Estimated peak bytes of a training step per ray of the batch."""
+    """Estimated peak bytes of a training step per ray of the batch, every sample evaluated."""
     per_sample = field_floats(config.field) + RENDER_FLOATS
-    return BYTES_PER_FLOAT * ACTIVATION_FACTOR * per_sample * sum(samples_per_pass(config))
+    factor = PACKED_ACTIVATION_FACTOR if trains_packed(config) else ACTIVATION_FACTOR
+    return BYTES_PER_FLOAT * factor * per_sample * sum(samples_per_pass(config))
 
 
 def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:

@@ -65,8 +65,8 @@ def test_dr_eval_traverses_a_record_dataclass():
     assert batch.z_scale.state == dr.VarState.Unevaluated
     dr.eval(batch)
     assert all(value.state == dr.VarState.Evaluated for value in (batch.origins.x, batch.z_scale, batch.alpha))
-    with pytest.raises(AttributeError, match="no attribute 'Float64'"):
-        backend.Float64
+    with pytest.raises(AttributeError, match="no attribute 'Float16'"):
+        backend.Float16
 
 
 def test_vectors_and_columns_convert_both_ways():

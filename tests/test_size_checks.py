@@ -126,8 +126,8 @@ def test_estimates_are_within_2x_of_the_measured_growth(sphere_dataset, kind):
 
 @pytest.mark.slow
 def test_the_surface_step_estimate_is_within_2x_of_the_measured_growth(sphere_dataset):
-    """An sdf step runs its geometry at seven points a sample (measured 0.85 GB against 0.81 GB
-    estimated at 1024 rays on the 100 px sphere)."""
+    """An sdf step runs its geometry at seven points a sample, packed (measured 0.30 GB against
+    0.38 GB estimated at 1024 rays on the 24 px sphere; dense 0.78 GB against 0.81 GB)."""
     from memory_probe import step_config
 
     estimated = memory.step_bytes_per_ray(step_config(1024)) * 1024

@@ -8,13 +8,20 @@ It runs a few warm-up steps, then ``--steps`` profiled steps, and prints per ste
 - each host GEMM (mi_nerf.fields.blas) by role and shape, from the op's own timers: forward
   (``W X``), dX (``W^T G``), dW (``G X^T``); GFLOP/s against the 310 GFLOP/s FMA ceiling;
 - the GEMMs left on Dr.Jit (``BatchedGemm`` kernels: the thin heads' products, or all of
-  them with ``--route drjit``);
+  them with ``--route drjit``), by the stage that launched them (the density MLP, the colour
+  MLP, the backward pass);
 - every other Dr.Jit kernel from ``drjit.kernel_history()``, attributed to the stage that
-  launched it: ray batch, sampling, encoding, field forward (bias + activation, fused),
-  compositing, loss, backward (the adjoints of all of those, fused by Dr.Jit; the ones that
-  hold a scatter-add are counted apart, as bias-gradient atomics), Adam;
+  launched it: ray batch, sampling (the interval pass, the grid query and the compaction,
+  dense or packed), encoding (the hash grid's gathers), density MLP and colour MLP (a hash
+  field's two halves; bias + activation, fused), compositing (dense or packed), the
+  distortion loss (packed), backward (the adjoints of all of those, fused by Dr.Jit; the ones
+  that hold a scatter-add, the hash table's and the biases' gradients, are counted apart),
+  Adam;
 - host syncs (the wait in each host GEMM beyond the kernels it launched), kernel
-  compilation (codegen + LLVM time, 0 once cached) and the rest (Python, tracing, AD).
+  compilation (codegen + LLVM time, 0 once cached) and the rest (Python, tracing, AD);
+- the occupancy grid's refresh, timed apart (three refreshes, median) and amortised over
+  ``sampling.grid_update_every`` steps; a profiled step that happened to refresh it does
+  not move the medians.
 
 Stages are marked by evaluating the outputs of the sampling, encoding, field, compositing
 and loss functions (wrapped for the profiled steps only), and kernels run with
@@ -65,9 +72,9 @@ class StageRecorder:
         for kernel in dr.kernel_history():
             label = self.stage
             if kernel["type"] == dr.KernelType.BatchedGemm:
-                label = "Dr.Jit GEMMs (BatchedGemm kernels: thin heads, or all with --route drjit)"
+                label = f"{'backward' if self.in_backward else self.stage}: Dr.Jit GEMMs"
             elif self.in_backward and "ir" in kernel and "reduce_add" in kernel["ir"].getvalue():
-                label = "backward: scatter-add (bias gradients, atomics)"
+                label = "backward: scatter-adds (hash table and bias gradients, atomics)"
             kernel = {key: value for key, value in kernel.items() if key != "ir"}
             self.kernels.append((label, kernel))
             seconds += kernel.get("execution_time", 0.0) / 1000.0
@@ -96,7 +103,14 @@ STAGE_FUNCTIONS = [
     ("mi_nerf.model", "normalize_to_box", "encoding"),
     ("mi_nerf.fields.mlp_field", "positional_encoding", "encoding"),
     ("mi_nerf.fields.hash_field", "positional_encoding", "encoding"),
+    ("mi_nerf.fields.hash_field", "grid_features", "encoding: hash grid (gathers)"),
+    ("mi_nerf.fields.hash_field", "HashGridField.density_and_features", "density MLP"),
+    ("mi_nerf.fields.hash_field", "HashGridField.colour_from", "colour MLP"),
     ("mi_nerf.rendering.compositing", "composite_rays", "compositing"),
+    ("mi_nerf.rendering.compositing", "composite_thickness", "compositing"),
+    ("mi_nerf.rendering.packed", "segments_of", "sampling"),
+    ("mi_nerf.rendering.packed", "composite", "compositing"),
+    ("mi_nerf.rendering.packed", "distortion", "loss: distortion"),
 ]
 
 
@@ -107,7 +121,9 @@ class MissingFunction(RuntimeError):
 def library_function(owner, name: str):
     """``owner.name``, a library function (or method of a library object) that the profile
     wraps; MissingFunction, naming both, where there is no such function (renamed or moved)."""
-    function = getattr(owner, name, None)
+    function = owner
+    for part in name.split("."):  # "Class.method" names a method of a class of the module
+        function = getattr(function, part, None)
     if not callable(function):
         where = owner.__name__ if isinstance(owner, types.ModuleType) else \
             f"{type(owner).__module__}.{type(owner).__qualname__}"
@@ -124,9 +140,14 @@ def stage_functions():
     from mi_nerf import losses
 
     library_function(losses, "colour_mse")
-    return [(module, name, library_function(module, name), stage)
-            for module, name, stage in ((importlib.import_module(path), name, stage)
-                                        for path, name, stage in STAGE_FUNCTIONS)]
+    functions = []
+    for path, name, stage in STAGE_FUNCTIONS:
+        module = importlib.import_module(path)
+        function = library_function(module, name)
+        *classes, attribute = name.split(".")
+        owner = getattr(module, classes[0]) if classes else module
+        functions.append((owner, attribute, function, stage))
+    return functions
 
 
 @contextlib.contextmanager
@@ -243,11 +264,31 @@ def median_summary(summaries: list[dict]) -> dict:
               for key in ("wall_s", "kernels", "host_gemm_s", "host_sync_s", "compile_s", "other_s")}
     result["stages"] = {name: median([summary["stages"].get(name, 0.0) for summary in summaries]) for name in stage_names}
     result["gemms"] = {}
-    for key in gemm_keys:
+    for key in gemm_keys:  # a product in fewer than half the steps (the grid's refresh) has median 0
         entries = [summary["gemms"][key] for summary in summaries if key in summary["gemms"]]
-        result["gemms"][key] = {"calls": entries[0]["calls"], "gflop": entries[0]["gflop"],
-                                "seconds": median([entry["seconds"] for entry in entries])}
+        seconds = median([summary["gemms"][key]["seconds"] if key in summary["gemms"] else 0.0
+                          for summary in summaries])
+        if seconds > 0:
+            result["gemms"][key] = {"calls": entries[0]["calls"], "gflop": entries[0]["gflop"], "seconds": seconds}
     return result
+
+
+def grid_refresh_seconds(run, repeats: int = 3) -> float:
+    """Median seconds of one occupancy-grid refresh of ``run`` (0 without a grid), as the
+    training loop makes it every ``sampling.grid_update_every`` steps."""
+    from mi_nerf.training import randomness
+
+    grid = run.model.grid
+    if grid is None:
+        return 0.0
+    state = grid.state()
+    times = []
+    for repeat in range(repeats):
+        start = time.perf_counter()
+        grid.update(run.sync_model().density, randomness.grid(run.config.seed, run.step + repeat))
+        times.append(time.perf_counter() - start)
+    grid.load_state(state)
+    return statistics.median(times)
 
 
 def report(profile: dict, plain_step_s: float, samples: int) -> dict:
@@ -324,9 +365,14 @@ def main() -> None:
         # first compiles those kernels, and is left out.
         profile = median_summary(profile_steps(run, arguments.steps + 1)[1:])
         samples = sum(run.last.samples)
+        refresh = grid_refresh_seconds(run)
     print(f"preset {arguments.preset} {' '.join(arguments.set)}; Dr.Jit threads {dr.thread_count()}; "
           f"route {arguments.route}; {blas.info()['blas']}")
     record = report(profile, statistics.median(plain), samples)
+    every = config.sampling.grid_update_every
+    print(f"occupancy-grid refresh (outside the profiled steps): {1000 * refresh:.1f} ms every {every} steps, "
+          f"{1000 * refresh / every:.1f} ms a step")
+    record["grid_refresh_ms"] = round(1000 * refresh, 2)
     print(json.dumps({"preset": arguments.preset, "overrides": arguments.set, "threads": dr.thread_count(),
                       "route": arguments.route, **record}))
 
