@@ -311,7 +311,7 @@ class NeRFModel:
             thickness = dr.detach(found.values.array)
             if density:
                 thickness = thickness * culling.select_columns(columns[2], index).array
-            optical_depth += packed.ray_sums(dr.select(segments.valid, thickness, 0.0), segments)
+            optical_depth += packed.ray_sums([dr.select(segments.valid, thickness, 0.0)], segments)[0]
         if len(parts) <= 1:
             return (None, 0, None, evaluated) if not parts else (*parts[0], evaluated)
         index, _, kept = culling.compact(evaluated)

@@ -25,7 +25,7 @@ def test_segments_sums_and_scans_by_hand():
     assert segments.offset.numpy().tolist() == [0, 1] and segments.count.numpy().tolist() == [1, 2]
     values = Float([1.0, 2.0, 4.0, 8.0])  # 8 is padding: never counted
     dr.enable_grad(values)
-    sums, scans = packed.ray_sums(values, segments), packed.exclusive_scans(values, segments)
+    (sums,), (scans,) = packed.ray_sums([values], segments), packed.exclusive_scans([values], segments)
     assert sums.numpy().tolist() == [1.0, 6.0]
     assert scans.numpy().tolist() == [0.0, 0.0, 2.0, 0.0]
     # d/dx of 3 S_0 + 5 S_1 + sum_j c_j E_j with c = (1, 2, 3, 4): E_2 = x_1, so x_1 gets 5 + 3.
@@ -50,11 +50,14 @@ def test_sums_and_scans_and_their_gradients_match_numpy_on_random_packings():
     values_np = generator.normal(size=kept + 5).astype(np.float32)
     weights_sum = generator.normal(size=mask.shape[0]).astype(np.float32)
     weights_scan = generator.normal(size=kept + 5).astype(np.float32)
-    values = Float(values_np)
-    dr.enable_grad(values)
-    loss = dr.sum(packed.ray_sums(values, segments) * Float(weights_sum)) + dr.sum(
-        packed.exclusive_scans(values, segments) * Float(weights_scan))
-    dr.backward(loss)
+    values, second = Float(values_np), Float(3.0 * values_np)
+    dr.enable_grad(values, second)
+    sums, sums_second = packed.ray_sums([values, second], segments)  # two channels, one scan
+    scans, scans_second = packed.exclusive_scans([values, second], segments)
+    loss = dr.sum(sums * Float(weights_sum)) + dr.sum(scans * Float(weights_scan))
+    np.testing.assert_allclose(sums_second.numpy(), 3.0 * sums.numpy(), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(scans_second.numpy(), 3.0 * scans.numpy(), rtol=1e-6, atol=1e-5)
+    dr.backward(loss + dr.sum(sums_second) + dr.sum(scans_second))
     ray = np.repeat(np.arange(mask.shape[0]), mask.sum(axis=1))
     expected_loss, expected_grad = 0.0, np.zeros(kept + 5)
     for j in range(kept):
@@ -63,6 +66,8 @@ def test_sums_and_scans_and_their_gradients_match_numpy_on_random_packings():
         expected_loss += weights_sum[ray[j]] * values_np[j] + weights_scan[j] * values_np[earlier].sum()
         expected_grad[j] = weights_sum[ray[j]] + weights_scan[later].sum()
     assert loss.numpy()[0] == pytest.approx(expected_loss, rel=1e-5, abs=1e-4)
+    later_count = [((ray == ray[j]) & (np.arange(kept) > j)).sum() for j in range(kept)]
+    np.testing.assert_allclose(second.grad.numpy()[:kept], 1.0 + np.array(later_count), rtol=1e-6)
     np.testing.assert_allclose(values.grad.numpy(), expected_grad, rtol=1e-5, atol=1e-5)
 
 

@@ -62,51 +62,59 @@ def segments_of(index, kept: int, mask, samples: int) -> RaySegments:
     return RaySegments(index // samples, valid, dr.prefix_sum(count), count)
 
 
-def _prefix(values):
-    """Float64 (P + 1): the exclusive prefix sum X of Float ``values`` (P), with the total last."""
-    wide = backend.Float64(values)
-    return dr.prefix_sum(dr.concat([wide, dr.zeros(backend.Float64, 1)]))
+def _prefix(channels):
+    """Float64 (C P + 1): the exclusive prefix sum X of the C Float (P) ``channels`` laid end
+    to end, with the total last. A difference X[c P + b] - X[c P + a] (a <= b <= P) is the sum
+    of channel c's entries a .. b - 1: one scan serves every channel."""
+    wide = [backend.Float64(values) for values in channels]
+    return dr.prefix_sum(dr.concat([*wide, dr.zeros(backend.Float64, 1)]))
 
 
-def _ray_sums(values, segments: RaySegments):
-    """Float (R), sum of each ray's entries of ``values`` (Float (P)), not differentiated."""
-    total = _prefix(values)
+def _ray_sums(channels, segments: RaySegments) -> list:
+    """Per channel (Float (P)), Float (R): the sum of each ray's entries; not differentiated."""
+    total, size = _prefix(channels), segments.size
     end = segments.offset + segments.count
-    return backend.Float(dr.gather(backend.Float64, total, end) - dr.gather(backend.Float64, total, segments.offset))
+    return [backend.Float(dr.gather(backend.Float64, total, end + channel * size)
+                          - dr.gather(backend.Float64, total, segments.offset + channel * size))
+            for channel in range(len(channels))]
 
 
-def _exclusive_scans(values, segments: RaySegments):
-    """Float (P), per entry the sum of the earlier entries of its ray (0 at padding)."""
-    total = _prefix(values)
-    position = dr.arange(backend.UInt32, segments.size)
+def _exclusive_scans(channels, segments: RaySegments) -> list:
+    """Per channel (Float (P)), Float (P): per entry the sum of the earlier entries of its ray
+    (0 at padding)."""
+    total, size = _prefix(channels), segments.size
+    position = dr.arange(backend.UInt32, size)
     start = dr.gather(backend.UInt32, segments.offset, segments.ray, segments.valid)
-    before = dr.gather(backend.Float64, total, position) - dr.gather(backend.Float64, total, start)
-    return dr.select(segments.valid, backend.Float(before), 0.0)
+    return [dr.select(segments.valid, backend.Float(dr.gather(backend.Float64, total, position + channel * size)
+                                                    - dr.gather(backend.Float64, total, start + channel * size)), 0.0)
+            for channel in range(len(channels))]
 
 
-def _suffix_scans(values, segments: RaySegments):
-    """Float (P), per entry the sum of the later entries of its ray (0 at padding): the adjoint
-    of :func:`_exclusive_scans`."""
-    total = _prefix(values)
-    position = dr.arange(backend.UInt32, segments.size)
+def _suffix_scans(channels, segments: RaySegments) -> list:
+    """Per channel (Float (P)), Float (P): per entry the sum of the later entries of its ray (0
+    at padding): the adjoint of :func:`_exclusive_scans`."""
+    total, size = _prefix(channels), segments.size
+    after = dr.arange(backend.UInt32, size) + 1
     end = dr.gather(backend.UInt32, segments.offset + segments.count, segments.ray, segments.valid)
-    after = dr.gather(backend.Float64, total, end) - dr.gather(backend.Float64, total, position + 1)
-    return dr.select(segments.valid, backend.Float(after), 0.0)
+    return [dr.select(segments.valid, backend.Float(dr.gather(backend.Float64, total, end + channel * size)
+                                                    - dr.gather(backend.Float64, total, after + channel * size)), 0.0)
+            for channel in range(len(channels))]
 
 
 class _RaySums(dr.CustomOp):
-    """Per-ray sums; adjoint: each entry gets its ray's gradient."""
+    """Per-ray sums of several channels; adjoint: each entry gets its ray's gradient."""
 
-    def eval(self, values, segments):
+    def eval(self, channels, segments):
         self.segments = segments
-        return _ray_sums(values, segments)
+        return _ray_sums(channels, segments)
 
     def backward(self):
         segments = self.segments
-        self.set_grad_in("values", dr.gather(backend.Float, self.grad_out(), segments.ray, segments.valid))
+        self.set_grad_in("channels", [dr.gather(backend.Float, gradient, segments.ray, segments.valid)
+                                      for gradient in self.grad_out()])
 
     def forward(self):
-        self.set_grad_out(_ray_sums(self.grad_in("values"), self.segments))
+        self.set_grad_out(_ray_sums(self.grad_in("channels"), self.segments))
 
     def name(self):
         return "packed.ray_sums"
@@ -115,36 +123,38 @@ class _RaySums(dr.CustomOp):
 class _ExclusiveScans(dr.CustomOp):
     """Per-entry sums of the earlier entries of its ray; adjoint: the sums of the later ones."""
 
-    def eval(self, values, segments):
+    def eval(self, channels, segments):
         self.segments = segments
-        return _exclusive_scans(values, segments)
+        return _exclusive_scans(channels, segments)
 
     def backward(self):
-        self.set_grad_in("values", _suffix_scans(self.grad_out(), self.segments))
+        self.set_grad_in("channels", _suffix_scans(self.grad_out(), self.segments))
 
     def forward(self):
-        self.set_grad_out(_exclusive_scans(self.grad_in("values"), self.segments))
+        self.set_grad_out(_exclusive_scans(self.grad_in("channels"), self.segments))
 
     def name(self):
         return "packed.exclusive_scans"
 
 
-def ray_sums(values, segments: RaySegments):
-    """Float (R): S_r = sum of ray r's entries of ``values`` (Float (P)), 0 for a ray without
-    entries; differentiable. Example: values (1, 2, 4, 8), segments of :func:`segments_of`'s
-    example -> (1, 6)."""
-    if not dr.grad_enabled(values):
-        return _ray_sums(values, segments)
-    return dr.custom(_RaySums, values, segments)
+def ray_sums(channels, segments: RaySegments) -> list:
+    """Per channel of ``channels`` (a list of Float (P)), Float (R): S_r = the sum of ray r's
+    entries, 0 for a ray without entries; differentiable; one prefix sum for all channels.
+    Example: [(1, 2, 4, 8)] with :func:`segments_of`'s example -> [(1, 6)]."""
+    channels = list(channels)
+    if not any(dr.grad_enabled(values) for values in channels):
+        return _ray_sums(channels, segments)
+    return dr.custom(_RaySums, channels, segments)
 
 
-def exclusive_scans(values, segments: RaySegments):
-    """Float (P): E_j = sum of the entries of j's ray before j (0 at each ray's first entry
-    and at padding); differentiable. Example: values (1, 2, 4, 8), segments of
-    :func:`segments_of`'s example -> (0, 0, 2, 0)."""
-    if not dr.grad_enabled(values):
-        return _exclusive_scans(values, segments)
-    return dr.custom(_ExclusiveScans, values, segments)
+def exclusive_scans(channels, segments: RaySegments) -> list:
+    """Per channel of ``channels`` (a list of Float (P)), Float (P): E_j = the sum of the
+    entries of j's ray before j (0 at each ray's first entry and at padding); differentiable.
+    Example: [(1, 2, 4, 8)] with :func:`segments_of`'s example -> [(0, 0, 2, 0)]."""
+    channels = list(channels)
+    if not any(dr.grad_enabled(values) for values in channels):
+        return _exclusive_scans(channels, segments)
+    return dr.custom(_ExclusiveScans, channels, segments)
 
 
 class PackedIntervals(NamedTuple):
@@ -174,11 +184,11 @@ def composite(thickness, colour, near, far, segments: RaySegments, z_scale=None)
     """
     near, far = dr.detach(near), dr.detach(far)
     thickness = dr.select(segments.valid, thickness, 0.0)
-    weights = dr.exp(-exclusive_scans(thickness, segments)) * (1.0 - dr.exp(-thickness))
-    opacity = ray_sums(weights, segments)
+    weights = dr.exp(-exclusive_scans([thickness], segments)[0]) * (1.0 - dr.exp(-thickness))
     midpoint = 0.5 * (near + far)
-    distance = compositing.mean_distance(ray_sums(weights * midpoint, segments), opacity)
-    weighted = [ray_sums(weights * colour[axis], segments) for axis in range(3)]
+    opacity, weighted_t, *weighted = ray_sums([weights, weights * midpoint, *(weights * colour[axis]
+                                                                             for axis in range(3))], segments)
+    distance = compositing.mean_distance(weighted_t, opacity)
     uncovered = 1.0 - opacity
     colours = backend.as_columns(backend.Array3f(*(channel + uncovered for channel in weighted)))
     rendered = compositing.RenderedRays(
@@ -191,8 +201,8 @@ def composite(thickness, colour, near, far, segments: RaySegments, z_scale=None)
 def _median_distance(weights, near, far, segments: RaySegments):
     """Float (R): where each ray's transmittance crosses 1/2
     (:func:`mi_nerf.rendering.compositing.crossing_distances`), 0 where it does not."""
-    before = 1.0 - exclusive_scans(weights, segments)
-    return ray_sums(compositing.crossing_distances(before, weights, near, far - near), segments)
+    before = 1.0 - exclusive_scans([weights], segments)[0]
+    return ray_sums([compositing.crossing_distances(before, weights, near, far - near)], segments)[0]
 
 
 def distortion(intervals: PackedIntervals, scale: float):
@@ -208,8 +218,7 @@ def distortion(intervals: PackedIntervals, scale: float):
     near, far = intervals.near * inverse, intervals.far * inverse
     midpoint = 0.5 * (near + far)
     weights = intervals.weights
-    before = exclusive_scans(weights, segments)
-    weighted_before = exclusive_scans(weights * midpoint, segments)
+    before, weighted_before = exclusive_scans([weights, weights * midpoint], segments)
     pairs = 2.0 * weights * (midpoint * before - weighted_before)
     own = (1.0 / 3.0) * dr.square(weights) * (far - near)
     return dr.sum(dr.select(segments.valid, pairs + own, 0.0)) / dr.width(segments.offset)

@@ -36,6 +36,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "classic+grid+sized": ("cpu", ["sampling.grid_resolution=64", "sampling.grid_warmup=200",
                                    "sampling.termination_threshold=1e-4", "sampling.size_to_scene=true"]),
     "fast": ("fast", []),
+    "fast-dense": ("fast", ["sampling.packed=false"]),
+    "fast+samples": ("fast", ["sampling.samples_per_step=32768"]),
     "fast+sized": ("fast", ["sampling.size_to_scene=true"]),
     "fast+terminate": ("fast", ["sampling.termination_threshold=1e-4"]),
     "fast+sized+terminate": ("fast", ["sampling.size_to_scene=true", "sampling.termination_threshold=1e-4"]),
