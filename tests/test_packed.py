@@ -224,3 +224,23 @@ def test_an_empty_tensor_layout_is_never_built_for_a_packed_pass():
     output = hash_model()(rays_at_sphere(count=16), rng=None)
     assert output.final.weights is None and output.final_edges is None
     assert isinstance(output.packed.weights, Float) and isinstance(output.final.colour, TensorXf)
+
+
+def test_packed_speed_script_times_both_layouts_side_by_side(sphere_dataset):
+    """scripts/bench/packed_speed.py end to end on a tiny run: one record per layout, the
+    warm-up and the rest timed apart."""
+    import json
+
+    from support import run_script
+
+    completed = run_script("bench/packed_speed.py", sphere_dataset, "--steps", "6", "--threads", "1",
+                           "--set", "field.levels=4", "--set", "field.table_size_log2=10",
+                           "--set", "sampling.samples_coarse=16", "--set", "sampling.rays_per_step=64",
+                           "--set", "sampling.grid_warmup=4")
+    record = json.loads(completed.stdout.splitlines()[-1])
+    assert record["warmup_steps"] == 4
+    for layout in ("dense", "packed"):
+        phases = record[layout]
+        assert phases["warm-up"]["seconds"] > 0 and phases["after"]["seconds"] > 0
+        assert phases["total_seconds"] == pytest.approx(phases["warm-up"]["seconds"] + phases["after"]["seconds"],
+                                                        abs=0.02)
