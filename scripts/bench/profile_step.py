@@ -17,6 +17,8 @@ It runs a few warm-up steps, then ``--steps`` profiled steps, and prints per ste
   distortion loss (packed), backward (the adjoints of all of those, fused by Dr.Jit; the ones
   that hold a scatter-add, the hash table's and the biases' gradients, are counted apart),
   Adam;
+- the kernels each stage launched (a launch costs tracing and code generation even when the
+  kernel is cached);
 - host syncs (the wait in each host GEMM beyond the kernels it launched), kernel
   compilation (codegen + LLVM time, 0 once cached) and the rest (Python, tracing, AD);
 - the occupancy grid's refresh, timed apart (three refreshes, median) and amortised over
@@ -223,10 +225,12 @@ def profile_steps(run, steps: int):
 def summarise(recorder: StageRecorder, records, wall: float) -> dict:
     """Seconds by group, GEMM rows by (role, shape), compile time and the rest."""
     stages: dict = defaultdict(float)
+    launches: dict = defaultdict(int)
     compile_seconds, kernel_seconds, kernels = 0.0, 0.0, 0
     for label, kernel in recorder.kernels:
         seconds = kernel.get("execution_time", 0.0) / 1000.0
         stages[label] += seconds
+        launches[label] += 1
         kernel_seconds += seconds
         kernels += 1
         compile_seconds += (kernel.get("codegen_time", 0.0) + kernel.get("backend_time", 0.0)) / 1000.0
@@ -245,6 +249,7 @@ def summarise(recorder: StageRecorder, records, wall: float) -> dict:
         "wall_s": wall,
         "kernels": kernels,
         "stages": dict(stages),
+        "launches": dict(launches),
         "gemms": {key: dict(value) for key, value in gemms.items()},
         "host_gemm_s": host_gemm_seconds,
         "host_sync_s": host_sync,
@@ -263,6 +268,8 @@ def median_summary(summaries: list[dict]) -> dict:
     result = {key: median([summary[key] for summary in summaries])
               for key in ("wall_s", "kernels", "host_gemm_s", "host_sync_s", "compile_s", "other_s")}
     result["stages"] = {name: median([summary["stages"].get(name, 0.0) for summary in summaries]) for name in stage_names}
+    result["launches"] = {name: median([summary["launches"].get(name, 0) for summary in summaries])
+                          for name in stage_names}
     result["gemms"] = {}
     for key in gemm_keys:  # a product in fewer than half the steps (the grid's refresh) has median 0
         entries = [summary["gemms"][key] for summary in summaries if key in summary["gemms"]]
@@ -309,18 +316,21 @@ def report(profile: dict, plain_step_s: float, samples: int) -> dict:
         print(f"  {'all host GEMMs':44s} {'':5s} {1000 * profile['host_gemm_s']:8.1f} "
               f"{total_flop / profile['host_gemm_s']:8.1f} {100 * total_flop / profile['host_gemm_s'] / CEILING:7.0f}% "
               f"{100 * profile['host_gemm_s'] / wall:6.1f}%")
-    print(f"{'everything else':44s} {'':5s} {'ms':>8s} {'':8s} {'':8s} {'% step':>7s}")
+    print(f"{'everything else':44s} {'':5s} {'ms':>8s} {'kernels':>8s} {'':8s} {'% step':>7s}")
     rest = dict(profile["stages"])
     rest["host syncs (beyond the kernels they launch)"] = profile["host_sync_s"]
     rest["kernel compilation"] = profile["compile_s"]
     rest["other (Python, tracing, AD bookkeeping)"] = profile["other_s"]
+    launches = profile["launches"]
     for name, seconds in sorted(rest.items(), key=lambda item: -item[1]):
-        print(f"  {name:56s} {1000 * seconds:8.1f} {'':17s} {100 * seconds / wall:6.1f}%")
+        count = f"{launches[name]:8.0f}" if name in launches else f"{'':8s}"
+        print(f"  {name:56s} {1000 * seconds:8.1f} {count} {'':8s} {100 * seconds / wall:6.1f}%")
     return {"plain_step_ms": round(1000 * plain_step_s, 2), "profiled_step_ms": round(1000 * wall, 2),
             "samples_per_step": samples, "samples_per_s": round(samples / plain_step_s),
             "host_gemm_ms": round(1000 * profile["host_gemm_s"], 2),
             "host_gemm_gflops": round(total_flop / profile["host_gemm_s"], 1) if profile["host_gemm_s"] else None,
-            "gemms": gemm_rows, "rest_ms": {name: round(1000 * seconds, 3) for name, seconds in rest.items()}}
+            "gemms": gemm_rows, "rest_ms": {name: round(1000 * seconds, 3) for name, seconds in rest.items()},
+            "kernels_by_stage": launches}
 
 
 def main() -> None:
