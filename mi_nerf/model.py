@@ -339,7 +339,7 @@ class NeRFModel:
                                                  self.near, self.far)
         edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
         terminate = sampling_config.termination_threshold > 0
-        if self.fine is None and sampling_config.packed:
+        if memory.trains_packed(self.config):
             coarse, intervals, coarse_count, coarse_sums = self._evaluate_packed(self.coarse, rays, edges, terminate,
                                                                                  step)
             return ModelOutput(coarse, None, coarse_count, 0, None, surface_terms(coarse_sums, None, coarse_count),
