@@ -270,8 +270,12 @@ class NeRFModel:
             thickness = thickness * culling.select_columns(columns[2], index).array
         near = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray)
         far = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray + 1)
-        rendered, intervals = packed.composite(thickness, backend.as_array3f(found.colour), near, far, segments,
-                                               rays.z_scale)
+        colour = backend.as_array3f(found.colour)
+        # Evaluated once here: left lazy, each of the compositing's scans recomputed the
+        # field's last layers (an sdf field's opacity from its seven points: a `surface`
+        # step took 270 ms packed against 159 ms dense).
+        dr.eval(thickness, colour, found.residuals)
+        rendered, intervals = packed.composite(thickness, colour, near, far, segments, rays.z_scale)
         residual_sums = None
         if found.residuals is not None:
             valid = backend.TensorXf(dr.concat([dr.select(segments.valid, 1.0, 0.0)] * 2), (2, segments.size))

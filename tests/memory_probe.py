@@ -7,7 +7,8 @@ peak (VmHWM, mi_nerf.memory.peak_resident_gb) less the resident memory just befo
 - lattice: a mesh of an analytic sphere on a SIZE^3 lattice;
 - load: DATASET's train split at 1 / DOWNSCALE;
 - step: three training steps of the `surface` preset on SIZE rays of DATASET, every sample
-  evaluated (no grid, no early termination).
+  evaluated (no grid, no early termination), in the preset's dense layout;
+- packed-step: the same, packed (mi_nerf.rendering.packed).
 """
 
 import os
@@ -34,7 +35,8 @@ def warm_up(kind: str, dataset: str = "") -> None:
         files.read_png(f"{dataset}/train/r_0.png")
         files.read_exr(f"{dataset}/train/r_0_depth.exr")
     else:
-        probe(kind, {"generate": 8, "surface": 100, "batch": 16, "lattice": 8, "step": 32}[kind], dataset)
+        probe(kind, {"generate": 8, "surface": 100, "batch": 16, "lattice": 8, "step": 32, "packed-step": 32}[kind],
+              dataset)
 
 
 def probe(kind: str, size: int, dataset: str = "", downscale: int = 1) -> None:
@@ -62,20 +64,23 @@ def probe(kind: str, size: int, dataset: str = "", downscale: int = 1) -> None:
         from mi_nerf.data import splits
 
         splits.load_split(dataset, "train", downscale=downscale)
-    elif kind == "step":
+    elif kind in ("step", "packed-step"):
         from mi_nerf.training import loop
 
-        loop.fit(loop.start(loop.load_training_data(dataset), step_config(size)), [], until=lambda run: run.step >= 3)
+        config = step_config(size, packed=kind == "packed-step")
+        loop.fit(loop.start(loop.load_training_data(dataset), config), [], until=lambda run: run.step >= 3)
     else:
         raise SystemExit(f"unknown probe {kind!r}")
 
 
-def step_config(rays: int):
-    """The `surface` preset on ``rays`` rays a step, every sample evaluated, no validation."""
+def step_config(rays: int, packed: bool = False):
+    """The `surface` preset on ``rays`` rays a step, every sample evaluated, no validation;
+    ``packed``: trained packed instead of in the preset's dense layout."""
     from mi_nerf import config
 
     return config.resolve("surface", None, [f"sampling.rays_per_step={rays}", "sampling.termination_threshold=0",
-                                            "sampling.grid_resolution=0", "logging.validate_every=0"])
+                                            "sampling.grid_resolution=0", "logging.validate_every=0",
+                                            f"sampling.packed={str(packed).lower()}"])
 
 
 if __name__ == "__main__":

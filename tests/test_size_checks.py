@@ -125,13 +125,14 @@ def test_estimates_are_within_2x_of_the_measured_growth(sphere_dataset, kind):
 
 
 @pytest.mark.slow
-def test_the_surface_step_estimate_is_within_2x_of_the_measured_growth(sphere_dataset):
-    """An sdf step runs its geometry at seven points a sample, packed (measured 0.30 GB against
-    0.38 GB estimated at 1024 rays on the 24 px sphere; dense 0.78 GB against 0.81 GB)."""
+@pytest.mark.parametrize("kind", ["step", "packed-step"])
+def test_the_surface_step_estimate_is_within_2x_of_the_measured_growth(sphere_dataset, kind):
+    """An sdf step runs its geometry at seven points a sample (measured at 1024 rays on the
+    24 px sphere: dense 0.78 GB against 0.81 GB estimated, packed 0.30 GB against 0.38 GB)."""
     from memory_probe import step_config
 
-    estimated = memory.step_bytes_per_ray(step_config(1024)) * 1024
-    growth = measured_growth("step", 1024, sphere_dataset)
+    estimated = memory.step_bytes_per_ray(step_config(1024, packed=kind == "packed-step")) * 1024
+    growth = measured_growth(kind, 1024, sphere_dataset)
     assert 0.5 <= estimated / growth <= 2.0, (estimated, growth)
 
 

@@ -51,7 +51,7 @@ PRESETS: dict[str, Preset] = {
         {"field": dict(kind="sdf", levels=8, table_size_log2=15, finest_resolution=128, hidden_width=64,
                        colour_width=64, direction_frequencies=4, cos_anneal_steps=300, differences="central"),
          "sampling": dict(rays_per_step=512, samples_coarse=64, samples_fine=0, grid_resolution=64,
-                          grid_warmup=100, grid_update_every=16, termination_threshold=1e-3),
+                          grid_warmup=100, grid_update_every=16, termination_threshold=1e-3, packed=False),
          "optimisation": decay_over_run(2000, 1e-2),
          "loss": dict(eikonal_weight=0.001, curvature_weight=1e-5),
          "logging": validate_and_save_every(500)}),
