@@ -113,7 +113,7 @@ def hash_model(*overrides):
 
 
 def surface_model(*overrides):
-    """A small randomly initialised sdf model (the surface preset shrunk), early termination on."""
+    """A small randomly initialised sdf model (the surface preset shrunk)."""
     settings = config.resolve("surface", None, ["field.levels=4", "field.table_size_log2=10", "field.finest_resolution=32",
                                                 "field.hidden_width=16", "field.colour_width=16",
                                                 "sampling.samples_coarse=24", "field.cos_anneal_steps=0",
@@ -151,7 +151,7 @@ def with_background(batch):
 @pytest.mark.parametrize("make_model, overrides", [
     (hash_model, ()), (hash_model, ("sampling.grid_resolution=16",)),
     (hash_model, ("sampling.grid_resolution=16", "sampling.termination_threshold=0.01")),
-    (surface_model, ()),
+    (surface_model, ("sampling.termination_threshold=1e-3",)),
 ], ids=["hash", "hash-grid", "hash-grid-terminate", "sdf-grid-terminate"])
 def test_a_packed_step_gives_the_dense_steps_loss_and_gradients(make_model, overrides):
     # Wide rays: some miss the box, some have no kept sample, most cross the grid's sphere.

@@ -235,7 +235,7 @@ class SamplingConfig:
     (mi_nerf.rendering.packed); false: composite the dense (R, S) layout, zeros at the culled
     samples, as a coarse + fine model always does. Both give the same loss and gradients
     to float rounding. With termination_threshold > 0 the dense layout measured faster
-    (a `surface` step 1.24x), so the `surface` preset turns this off."""
+    (a `surface` step 1.24x)."""
     segment_samples: int = 8
     """Kept samples per ray in the first segment of a single-pass march (each next segment
     twice the last): training's with termination_threshold, rendering's with render_threshold."""

@@ -46,12 +46,12 @@ PRESETS: dict[str, Preset] = {
          "logging": validate_and_save_every(500)}),
     "surface": Preset(
         "a surface: the 'sdf' field (NeuS on an 8-level hash grid, sphere initialisation, eikonal and curvature "
-        "terms by central differences), 64 samples per ray culled by a 64^3 occupancy grid with early "
-        "termination, 512 rays, random backgrounds; depth is the zero crossing, meshes the zero level set",
+        "terms by central differences), 64 samples per ray culled by a 64^3 occupancy grid, trained packed, "
+        "512 rays, random backgrounds; depth is the zero crossing, meshes the zero level set",
         {"field": dict(kind="sdf", levels=8, table_size_log2=15, finest_resolution=128, hidden_width=64,
                        colour_width=64, direction_frequencies=4, cos_anneal_steps=300, differences="central"),
          "sampling": dict(rays_per_step=512, samples_coarse=64, samples_fine=0, grid_resolution=64,
-                          grid_warmup=100, grid_update_every=16, termination_threshold=1e-3, packed=False),
+                          grid_warmup=100, grid_update_every=16),
          "optimisation": decay_over_run(2000, 1e-2),
          "loss": dict(eikonal_weight=0.001, curvature_weight=1e-5),
          "logging": validate_and_save_every(500)}),
