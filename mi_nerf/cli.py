@@ -297,8 +297,10 @@ def _check_training_sizes(dataset, config, downscale: int) -> None:
     views, width, height = splits.split_size(dataset, "train", downscale)
     memory.check(memory.training_estimate(config, views, width, height, downscale))
     pixels = views * (width // downscale) * (height // downscale)
-    rays = config.sampling.rays_per_step
-    memory.warn_if_pointless(rays, pixels, f"sampling.rays_per_step={rays} is more than the {pixels} training "
+    # With the samples-per-step rule a step may draw up to max_rays_per_step rays.
+    key = "max_rays_per_step" if config.sampling.samples_per_step > 0 else "rays_per_step"
+    rays = getattr(config.sampling, key)
+    memory.warn_if_pointless(rays, pixels, f"sampling.{key}={rays} is more than the {pixels} training "
                                            "pixels: each step draws every pixel many times over; lower it to at "
                                            f"most {pixels}")
 

@@ -63,6 +63,17 @@ def test_train_warns_about_a_step_larger_than_the_dataset(sphere_dataset, tmp_pa
                         "draws every pixel many times over; lower it to at most 1152"]
 
 
+def test_train_warns_about_a_ray_ceiling_larger_than_the_dataset_under_the_samples_rule(sphere_dataset, tmp_path,
+                                                                                        capsys):
+    """With sampling.samples_per_step a step may draw up to max_rays_per_step rays (default 16384)."""
+    status, _, error = run_cli_captured(["train", sphere_dataset, "--out", tmp_path / "run", *TINY_TRAIN,
+                                         "--iters", "1", "--set", "sampling.samples_per_step=4096"], capsys)
+    assert status == 0, error
+    warnings = [line for line in error.splitlines() if line.startswith("warning:")]
+    assert warnings == ["warning: sampling.max_rays_per_step=16384 is more than the 1152 training pixels: each step "
+                        "draws every pixel many times over; lower it to at most 1152"]
+
+
 @pytest.mark.parametrize("arguments, message", [
     (["render", "--path", "orbit", "--frames", HUGE], f"rendering {HUGE} path frames"),
     (["render", "--downscale", "1000"], "cannot be downscaled by 1000"),
