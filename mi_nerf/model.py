@@ -228,22 +228,24 @@ class NeRFModel:
             index, kept, found, evaluated = self._in_segments(field, columns, keep, step, edges.shape[1] - 1)
             field_samples = self._expand(field, found, evaluated)
         else:
-            index, _, kept = culling.compact(keep)
+            index, inverse, kept = culling.compact(keep)
             found = None if kept == 0 else self.field_samples(field, *_selected(columns, index), step)
-            field_samples = self._expand(field, found, keep)
+            field_samples = self._expand(field, found, keep, inverse)
         residual_sums = None if field_samples.residuals is None else dr.sum(field_samples.residuals, axis=1)
         return self._composite(field, field_samples, edges, rays), kept, residual_sums
 
     @staticmethod
-    def _expand(field: RadianceField, found: FieldSamples | None, keep) -> FieldSamples:
+    def _expand(field: RadianceField, found: FieldSamples | None, keep, inverse=None) -> FieldSamples:
         """:class:`FieldSamples` of N columns from those of the samples ``keep`` (Bool (N)) in
-        order (None: there are none), zeros elsewhere (mi_nerf.rendering.culling)."""
+        order (None: there are none), zeros elsewhere (mi_nerf.rendering.culling); ``inverse``:
+        :func:`~mi_nerf.rendering.culling.compact`'s of ``keep``, when it was compacted."""
         count = dr.width(keep)
         if found is None:
             residuals = None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, count))
             return FieldSamples(dr.zeros(backend.TensorXf, (1, count)), dr.zeros(backend.TensorXf, (3, count)),
                                 residuals)
-        inverse = dr.prefix_sum(backend.UInt32(keep))
+        if inverse is None:
+            inverse = dr.prefix_sum(backend.UInt32(keep))
         values = dr.reshape(backend.TensorXf, found.values, (1, dr.width(found.values.array)))
         return FieldSamples(*(None if tensor is None else culling.expand_columns(tensor, inverse, keep)
                               for tensor in (values, found.colour, found.residuals)))
@@ -265,9 +267,7 @@ class NeRFModel:
             found = FieldSamples(dr.zeros(backend.TensorXf, (1, 1)), dr.zeros(backend.TensorXf, (3, 1)),
                                  None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, 1)))
         segments = packed.segments_of(index, kept, keep, samples)
-        thickness = found.values.array
-        if field_hands(field) == DENSITY:
-            thickness = thickness * culling.select_columns(columns[2], index).array
+        thickness = _thickness(field, found.values, columns[2], index)
         near = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray)
         far = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray + 1)
         colour = backend.as_array3f(found.colour)
@@ -297,7 +297,6 @@ class NeRFModel:
         the evaluated samples)."""
         ray_count = dr.width(keep) // samples
         limit = -math.log(self.config.sampling.termination_threshold)
-        density = field_hands(field) == DENSITY
         # Each sample's rank among its ray's kept samples.
         rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))
         optical_depth = dr.zeros(backend.Float, ray_count)
@@ -312,9 +311,7 @@ class NeRFModel:
             parts.append((index, kept, found))
             evaluated |= chosen
             segments = packed.segments_of(index, kept, chosen, samples)
-            thickness = dr.detach(found.values.array)
-            if density:
-                thickness = thickness * culling.select_columns(columns[2], index).array
+            thickness = _thickness(field, dr.detach(found.values), columns[2], index)
             optical_depth += packed.ray_sums([dr.select(segments.valid, thickness, 0.0)], segments)[0]
         if len(parts) <= 1:
             return (None, 0, None, evaluated) if not parts else (*parts[0], evaluated)
@@ -324,9 +321,10 @@ class NeRFModel:
         base = 0
         for part_index, part_kept, _ in parts:
             local = dr.arange(backend.UInt32, dr.width(part_index))
-            dr.scatter(order, local + base, dr.gather(backend.UInt32, position, part_index), local < part_kept)
+            dr.scatter(order, local + dr.opaque(backend.UInt32, base), dr.gather(backend.UInt32, position, part_index),
+                       local < dr.opaque(backend.UInt32, part_kept))
             base += dr.width(part_index)
-        real = dr.arange(backend.UInt32, dr.width(index)) < kept
+        real = dr.arange(backend.UInt32, dr.width(index)) < dr.opaque(backend.UInt32, kept)
         columns_of_parts = ([dr.reshape(backend.TensorXf, part.values, (1, dr.width(part_index)))
                              for part_index, _, part in parts],
                             [part.colour for _, _, part in parts], [part.residuals for _, _, part in parts])
@@ -436,6 +434,15 @@ class NeRFModel:
     def diagonal(self) -> float:
         """Length of the scene box's diagonal (scene units)."""
         return float(np.linalg.norm(np.subtract(self.box_max, self.box_min)))
+
+
+def _thickness(field: RadianceField, values, lengths, index):
+    """Float (P): tau of P compacted samples from the field's ``values`` at them: sigma delta
+    for a density field, with delta the columns ``index`` of ``lengths`` (1, R S); an SDF
+    field's values are tau already."""
+    if field_hands(field) == DENSITY:
+        return values.array * culling.select_columns(lengths, index).array
+    return values.array
 
 
 def _selected(columns, index) -> list:

@@ -54,23 +54,17 @@ def test_train_refuses_sizes_that_cannot_fit(sphere_dataset, tmp_path, capsys, l
     assert not (tmp_path / "run").exists()
 
 
-def test_train_warns_about_a_step_larger_than_the_dataset(sphere_dataset, tmp_path, capsys):
+@pytest.mark.parametrize("option, key, rays", [
+    ("sampling.rays_per_step=4000", "rays_per_step", 4000),
+    # With the samples-per-step rule a step may draw up to max_rays_per_step rays (default 16384).
+    ("sampling.samples_per_step=4096", "max_rays_per_step", 16384),
+], ids=["rays-per-step", "ray-ceiling-of-the-samples-rule"])
+def test_train_warns_about_a_step_larger_than_the_dataset(sphere_dataset, tmp_path, capsys, option, key, rays):
     status, _, error = run_cli_captured(["train", sphere_dataset, "--out", tmp_path / "run", *TINY_TRAIN,
-                                         "--iters", "1", "--set", "sampling.rays_per_step=4000"], capsys)
+                                         "--iters", "1", "--set", option], capsys)
     assert status == 0, error
     warnings = [line for line in error.splitlines() if line.startswith("warning:")]
-    assert warnings == ["warning: sampling.rays_per_step=4000 is more than the 1152 training pixels: each step "
-                        "draws every pixel many times over; lower it to at most 1152"]
-
-
-def test_train_warns_about_a_ray_ceiling_larger_than_the_dataset_under_the_samples_rule(sphere_dataset, tmp_path,
-                                                                                        capsys):
-    """With sampling.samples_per_step a step may draw up to max_rays_per_step rays (default 16384)."""
-    status, _, error = run_cli_captured(["train", sphere_dataset, "--out", tmp_path / "run", *TINY_TRAIN,
-                                         "--iters", "1", "--set", "sampling.samples_per_step=4096"], capsys)
-    assert status == 0, error
-    warnings = [line for line in error.splitlines() if line.startswith("warning:")]
-    assert warnings == ["warning: sampling.max_rays_per_step=16384 is more than the 1152 training pixels: each step "
+    assert warnings == [f"warning: sampling.{key}={rays} is more than the 1152 training pixels: each step "
                         "draws every pixel many times over; lower it to at most 1152"]
 
 

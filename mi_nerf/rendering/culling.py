@@ -66,7 +66,8 @@ def select_columns(tensor, index, active=None):
     kept_opaque = dr.opaque(backend.UInt32, kept)
     row = flat // kept_opaque
     column = flat - row * kept_opaque
-    source = row * columns + dr.gather(backend.UInt32, index, column)
+    # Opaque too: the columns of a concatenation of compacted parts change every step.
+    source = row * dr.opaque(backend.UInt32, columns) + dr.gather(backend.UInt32, index, column)
     mask = True if active is None else dr.gather(backend.Bool, active, column)
     return backend.TensorXf(dr.gather(type(tensor.array), tensor.array, source, mask), (rows, kept))
 

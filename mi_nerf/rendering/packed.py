@@ -50,6 +50,13 @@ class RaySegments(NamedTuple):
         """P, the packed array's width."""
         return dr.width(self.ray)
 
+    @property
+    def stride(self):
+        """P as an opaque UInt32, the offset of one channel's entries from the last's in
+        :func:`_prefix`: P changes from step to step, and as a literal it would compile the
+        scans' kernels anew for each value."""
+        return dr.opaque(backend.UInt32, self.size)
+
 
 def segments_of(index, kept: int, mask, samples: int) -> RaySegments:
     """The :class:`RaySegments` of the samples of a dense (R, S) layout chosen by ``mask``
@@ -72,7 +79,7 @@ def _prefix(channels):
 
 def _ray_sums(channels, segments: RaySegments) -> list:
     """Per channel (Float (P)), Float (R): the sum of each ray's entries; not differentiated."""
-    total, size = _prefix(channels), segments.size
+    total, size = _prefix(channels), segments.stride
     end = segments.offset + segments.count
     return [backend.Float(dr.gather(backend.Float64, total, end + channel * size)
                           - dr.gather(backend.Float64, total, segments.offset + channel * size))
@@ -82,8 +89,8 @@ def _ray_sums(channels, segments: RaySegments) -> list:
 def _exclusive_scans(channels, segments: RaySegments) -> list:
     """Per channel (Float (P)), Float (P): per entry the sum of the earlier entries of its ray
     (0 at padding)."""
-    total, size = _prefix(channels), segments.size
-    position = dr.arange(backend.UInt32, size)
+    total, size = _prefix(channels), segments.stride
+    position = dr.arange(backend.UInt32, segments.size)
     start = dr.gather(backend.UInt32, segments.offset, segments.ray, segments.valid)
     return [dr.select(segments.valid, backend.Float(dr.gather(backend.Float64, total, position + channel * size)
                                                     - dr.gather(backend.Float64, total, start + channel * size)), 0.0)
@@ -93,8 +100,8 @@ def _exclusive_scans(channels, segments: RaySegments) -> list:
 def _suffix_scans(channels, segments: RaySegments) -> list:
     """Per channel (Float (P)), Float (P): per entry the sum of the later entries of its ray (0
     at padding): the adjoint of :func:`_exclusive_scans`."""
-    total, size = _prefix(channels), segments.size
-    after = dr.arange(backend.UInt32, size) + 1
+    total, size = _prefix(channels), segments.stride
+    after = dr.arange(backend.UInt32, segments.size) + 1
     end = dr.gather(backend.UInt32, segments.offset + segments.count, segments.ray, segments.valid)
     return [dr.select(segments.valid, backend.Float(dr.gather(backend.Float64, total, end + channel * size)
                                                     - dr.gather(backend.Float64, total, after + channel * size)), 0.0)
