@@ -102,3 +102,16 @@ def test_minutes_with_iters_or_resume_are_refused_without_writing(trained_run, s
     # A budgeted command into a folder of a run of fixed steps is another run.
     assert_refused(capsys, ["train", sphere_dataset, "--out", trained_run, "--preset", "tiny", "--set",
                             "logging.validate_every=0", "--minutes", "1"], "or time budget", trained_run)
+
+
+def test_resuming_a_budgeted_run_with_iters_drops_its_budget(sphere_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert run_cli(["train", sphere_dataset, "--out", run, *DECAYING, "--minutes", "0.05"]) == 0
+    steps = json.loads((run / run_folder.CONFIG).read_text())["budget"]["steps"]
+    capsys.readouterr()
+    assert run_cli(["train", sphere_dataset, "--out", run, "--resume", "--iters", str(steps + 3)]) == 0
+    assert "continues past its time budget" in capsys.readouterr().out
+    stored = json.loads((run / run_folder.CONFIG).read_text())
+    assert "budget" not in stored and stored["optimisation"]["iterations"] == steps + 3
+    assert run_folder.recorded_budget(run) is None
+    assert [record["step"] for record in run_folder.read_metrics(run) if "loss" in record][-1] == steps + 3

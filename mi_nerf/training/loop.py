@@ -350,7 +350,8 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
     (metrics log, validation, checkpoints) and then ``hooks`` (e.g. the viewer's): a new run,
     the folder's own run resumed (``resume_run``: to its recorded step count, a budgeted run's
-    too), or a new run from another run's parameters (``initialise``), on the dataset's images
+    too, unless ``optimisation.iterations`` now differs from it: then the
+    budget's record is dropped), or a new run from another run's parameters (``initialise``), on the dataset's images
     at 1 / ``downscale`` of their resolution. ``minutes``: a new run's time budget, turned into
     its step count (:func:`budgeted`, recorded in config.json). ``announce`` receives the
     one-line memory estimate (and the budget's line). Returns the run and its last log record."""
@@ -358,6 +359,12 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,
                                   downscale)
     recorded = run_folder.recorded_budget(folder) if resume_run else None
+    if recorded is not None and recorded.steps != config.optimisation.iterations:
+        # --resume --iters N moved the end: a run of N fixed steps now, no longer its budget's.
+        recorded = None
+        if announce is not None:
+            announce(f"{folder}: continues past its time budget to {config.optimisation.iterations} steps; "
+                     f"{run_folder.CONFIG} no longer records the budget")
     if minutes is not None and not resume_run:
         config, recorded = budgeted(training, config, minutes)
         if announce is not None:
