@@ -290,7 +290,8 @@ class NeRFModel:
         samples evaluated so far, is still at least ``sampling.termination_threshold``; the
         live rays' samples are compacted, so the field runs only on them. A skipped sample
         would have had weight below the threshold. The segments' outputs are then put in ray
-        order (a gather, whose adjoint has one entry per index). ``columns``: the (points,
+        order (:func:`~mi_nerf.rendering.culling.place_columns`, a permuting scatter whose
+        adjoint is a gather). ``columns``: the (points,
         directions, lengths) of the R S candidates (:meth:`_candidates`); ``samples``: S.
         Returns (index UInt32 (P): the evaluated samples' flat ids in order, padded; their
         count; their :class:`FieldSamples` (P columns), None if there are none; Bool (R S):
@@ -316,21 +317,16 @@ class NeRFModel:
         if len(parts) <= 1:
             return (None, 0, None, evaluated) if not parts else (*parts[0], evaluated)
         index, _, kept = culling.compact(evaluated)
+        # Each evaluated sample's column in ray order is its rank among the evaluated ones.
         position = dr.prefix_sum(backend.UInt32(evaluated))
-        order = dr.zeros(backend.UInt32, dr.width(index))
-        base = 0
-        for part_index, part_kept, _ in parts:
-            local = dr.arange(backend.UInt32, dr.width(part_index))
-            dr.scatter(order, local + dr.opaque(backend.UInt32, base), dr.gather(backend.UInt32, position, part_index),
-                       local < dr.opaque(backend.UInt32, part_kept))
-            base += dr.width(part_index)
-        real = dr.arange(backend.UInt32, dr.width(index)) < dr.opaque(backend.UInt32, kept)
-        columns_of_parts = ([dr.reshape(backend.TensorXf, part.values, (1, dr.width(part_index)))
-                             for part_index, _, part in parts],
-                            [part.colour for _, _, part in parts], [part.residuals for _, _, part in parts])
-        found = FieldSamples(*(None if tensors[0] is None else culling.select_columns(dr.concat(tensors, axis=1), order,
-                                                                                      real)
-                               for tensors in columns_of_parts))
+        places = [dr.gather(backend.UInt32, position, part_index) for part_index, _, _ in parts]
+        actives = [dr.arange(backend.UInt32, dr.width(part_index)) < dr.opaque(backend.UInt32, part_kept)
+                   for part_index, part_kept, _ in parts]
+        channels = ([dr.reshape(backend.TensorXf, part.values, (1, dr.width(part_index))) for part_index, _, part in parts],
+                    [part.colour for _, _, part in parts], [part.residuals for _, _, part in parts])
+        found = FieldSamples(*(None if tensors[0] is None else culling.place_columns(tensors, places, actives,
+                                                                                     dr.width(index))
+                               for tensors in channels))
         return index, kept, found, evaluated
 
     def __call__(self, rays: RayBatch, rng=None, step: int | None = None) -> ModelOutput:

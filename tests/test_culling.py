@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mi_nerf import config
-from mi_nerf.backend import Array3f, Bool, Float, TensorXf
+from mi_nerf.backend import Array3f, Bool, Float, TensorXf, UInt32
 from mi_nerf.data.rays import RayTable
 from mi_nerf.rendering import compositing, culling, sampling
 from mi_nerf.rendering.occupancy import OccupancyGrid
@@ -41,6 +41,43 @@ def test_expand_columns_passes_gradients_to_kept_values_only():
     full = culling.expand_columns(kept, inverse, mask)
     dr.backward(dr.sum(full * TensorXf(np.array([[10.0, 20.0, 30.0]], dtype=np.float32)), axis=None))
     np.testing.assert_array_equal(kept.grad.numpy(), [[10.0, 30.0]])
+
+
+def test_place_columns_puts_parts_in_place_and_gathers_their_gradients():
+    first = TensorXf(np.array([[1.0, 2.0, 9.0], [10.0, 20.0, 90.0]], dtype=np.float32))  # its 3rd column is padding
+    second = TensorXf(np.array([[3.0], [30.0]], dtype=np.float32))
+    for part in (first, second):
+        dr.enable_grad(part)
+    places = [UInt32([4, 0, 0]), UInt32([2])]
+    actives = [Bool([True, True, False]), Bool([True])]
+    placed = culling.place_columns([first, second], places, actives, 5)
+    np.testing.assert_array_equal(placed.numpy(), [[2, 0, 3, 0, 1], [20, 0, 30, 0, 10]])
+    dr.backward(dr.sum(placed * TensorXf(np.arange(10, dtype=np.float32).reshape(2, 5))))
+    np.testing.assert_array_equal(dr.grad(first).numpy(), [[4, 0, 0], [9, 5, 0]])
+    np.testing.assert_array_equal(dr.grad(second).numpy(), [[2], [7]])
+
+
+def test_place_columns_compiles_once_for_parts_of_any_width():
+    def inputs(widths):
+        parts = [TensorXf(np.ones((2, width), dtype=np.float32)) for width in widths]
+        places = [dr.arange(UInt32, width) * 2 + offset for offset, width in enumerate(widths)]
+        actives = [dr.full(Bool, True, width) for width in widths]
+        dr.eval(parts, places, actives)
+        return parts, places, actives, 2 * sum(widths)
+
+    dr.eval(culling.place_columns(*inputs([3, 5])))  # compiles
+    arguments = inputs([7, 2])
+    dr.sync_thread()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        placed = culling.place_columns(*arguments)
+        dr.eval(placed)
+        history = [kernel for kernel in dr.kernel_history() if kernel["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert history and all(kernel["cache_hit"] for kernel in history)
+    assert float(dr.sum(placed.array)[0]) == 18.0
 
 
 def test_stop_distance_is_the_far_edge_where_the_ray_turns_opaque():

@@ -72,6 +72,31 @@ def select_columns(tensor, index, active=None):
     return backend.TensorXf(dr.gather(type(tensor.array), tensor.array, source, mask), (rows, kept))
 
 
+def place_columns(parts, places, actives, width: int):
+    """TensorXf (C, ``width``): column ``places[i][j]`` holds column j of ``parts[i]`` (C, M_i)
+    where ``actives[i][j]`` (Bool (M_i)), zeros in every column no part fills.
+
+    ``places`` (UInt32 (M_i) each) must not repeat a column among the active entries. It is
+    a permuting scatter of each part, so its adjoint is a gather; every size enters the
+    kernels as an opaque value, so parts of new widths reuse the compiled kernels
+    (``dr.concat`` bakes each part's width and offset into its kernels, and compacted parts
+    change width every step).
+    """
+    rows = parts[0].shape[0]
+    result = dr.zeros(backend.TensorXf, (rows, width))
+    result_array = result.array
+    width_opaque = dr.opaque(backend.UInt32, width)
+    for part, place, active in zip(parts, places, actives):
+        columns = part.shape[1]
+        columns_opaque = dr.opaque(backend.UInt32, columns)
+        flat = dr.arange(backend.UInt32, rows * columns)
+        row = flat // columns_opaque
+        column = flat - row * columns_opaque
+        dr.scatter(result_array, part.array, row * width_opaque + dr.gather(backend.UInt32, place, column),
+                   dr.gather(backend.Bool, active, column), mode=dr.ReduceMode.Permute)
+    return result
+
+
 def expand_columns(values, inverse, mask):
     """Put (C, M) ``values`` back at their N positions: TensorXf (C, N), 0 where not ``mask``."""
     rows, kept = values.shape  # kept may include padding columns, which are never read
