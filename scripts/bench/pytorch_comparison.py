@@ -3,6 +3,7 @@
     .venv/bin/pip install -e ".[bench]"        # torch==2.13.0, the CPU build
     .venv/bin/python scripts/bench/pytorch_comparison.py --data data/blocks100 [--threads 2] [--rounds 5]
                                                           [--configs lego,cpu] [--steps-per-round 1]
+                                                          [--routes rule,host]
 
 Two configurations, the same on both sides (architecture, samples, rays per step, threads):
 
@@ -13,6 +14,10 @@ Two configurations, the same on both sides (architecture, samples, rays per step
 - ``cpu``: the ``cpu`` preset's network, 4 x 128 with the skip into layer 3, 64-wide view
   branch, L = 8 / 4, 32 + 64 samples, 1024 rays (``--preset cpu --set sampling.rays_per_step=1024``).
 
+``--routes`` runs one mi_nerf worker per route of its products (``rule``: the measured route
+rule of mi_nerf.fields.blas, what training uses; ``host``: every eligible product on the
+host sgemm; ``drjit``: none), each against the same PyTorch worker.
+
 The parent starts one worker process per side (``--worker mi`` / ``--worker torch``), lets
 each set up and warm up, then asks them in turn for ``--steps-per-round`` steps,
 ``--rounds`` times, so both see the same machine state. The PyTorch step is written the way
@@ -22,7 +27,7 @@ the view branch, positional encoding by ``torch.cat`` of sin/cos, stratified coa
 the network run in chunks of 65,536 samples, ``raw2outputs`` compositing on white,
 MSE(coarse) + MSE(fine) and ``torch.optim.Adam``. Network samples per step are rays x
 (Nc + Nc + Nf) on both sides. Reported: the median step time and samples per second of each
-side, their ratio (mi_nerf / PyTorch), and the share of the wall time the worker processes
+side, each mi_nerf route's ratio (mi_nerf / PyTorch), and the share of the wall time the worker processes
 got on the CPU (below 1 means other processes competed). The last line is one JSON object.
 """
 
@@ -50,9 +55,9 @@ CONFIGS = {
 # ---------------------------------------------------------------------- workers
 
 
-def mi_worker(config: dict, data: str, threads: int):
+def mi_worker(config: dict, data: str, threads: int, route: str):
     """Set up a mi_nerf training run; return a function that runs one step (mi_nerf.training.loop.fit)
-    and returns its sample count."""
+    with its products on ``route`` and returns its sample count."""
     from mi_nerf import backend
 
     backend.use("llvm", threads)
@@ -68,11 +73,15 @@ def mi_worker(config: dict, data: str, threads: int):
     mismatched = {key: value for key, value in checks.items() if config[key] != value}
     if mismatched:
         raise SystemExit(f"mi_nerf's preset differs from the benchmark config: {mismatched}")
+    from mi_nerf.fields import blas
+
+    forced = {"rule": None, "host": True, "drjit": False}[route]
     run = loop.start(loop.load_training_data(data), settings)
 
     def step() -> int:
         target = run.step + 1
-        loop.fit(run, until=lambda run: run.step >= target)
+        with blas.force(forced):
+            loop.fit(run, until=lambda run: run.step >= target)
         return sum(run.last.samples)
 
     return step
@@ -221,10 +230,10 @@ def torch_worker(config: dict, data: str, threads: int):
     return step
 
 
-def serve(side: str, config_name: str, data: str, threads: int) -> None:
+def serve(side: str, config_name: str, data: str, threads: int, route: str) -> None:
     """Worker loop: set up, say 'ready', then answer each 'N' on stdin with N timed steps."""
     config = CONFIGS[config_name]
-    step = (mi_worker if side == "mi" else torch_worker)(config, data, threads)
+    step = mi_worker(config, data, threads, route) if side == "mi" else torch_worker(config, data, threads)
     out = sys.stdout
     print(json.dumps({"ready": side}), file=out, flush=True)
     for line in sys.stdin:
@@ -242,10 +251,10 @@ def serve(side: str, config_name: str, data: str, threads: int) -> None:
 
 
 class Worker:
-    def __init__(self, side: str, config: str, arguments):
+    def __init__(self, side: str, config: str, arguments, route: str = "rule"):
         command = [sys.executable, os.path.abspath(__file__), "--worker", side, "--config", config,
-                   "--data", arguments.data, "--threads", str(arguments.threads)]
-        self.side = side
+                   "--data", arguments.data, "--threads", str(arguments.threads), "--route", route]
+        self.side = side if side == "torch" else f"mi-{route}"
         self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         reply = self.process.stdout.readline()
         if not reply:
@@ -272,20 +281,26 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="alternations per config")
     parser.add_argument("--steps-per-round", type=int, default=1)
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps per side first")
+    parser.add_argument("--routes", default="rule", help="mi_nerf workers, one per route: rule, host, drjit")
     parser.add_argument("--worker", choices=("mi", "torch"), help=argparse.SUPPRESS)
+    parser.add_argument("--route", default="rule", choices=("rule", "host", "drjit"), help=argparse.SUPPRESS)
     parser.add_argument("--config", help=argparse.SUPPRESS)
     arguments = parser.parse_args()
     if arguments.worker:
-        serve(arguments.worker, arguments.config, arguments.data, arguments.threads)
+        serve(arguments.worker, arguments.config, arguments.data, arguments.threads, arguments.route)
         return
 
+    routes = arguments.routes.split(",")
+    unknown = [route for route in routes if route not in ("rule", "host", "drjit")]
+    if unknown:
+        parser.error(f"--routes: unknown route {unknown[0]!r} (rule, host, drjit)")
     affinity = sorted(os.sched_getaffinity(0))
     print(f"threads {arguments.threads} on both sides, cores {affinity}, {arguments.rounds} rounds x "
           f"{arguments.steps_per_round} steps after {arguments.warmup} warm-up steps", flush=True)
     results = {}
     for name in arguments.configs.split(","):
         config = CONFIGS[name]
-        workers = [Worker("mi", name, arguments), Worker("torch", name, arguments)]
+        workers = [*(Worker("mi", name, arguments, route) for route in routes), Worker("torch", name, arguments)]
         for worker in workers:
             worker.run(arguments.warmup)
         records = {worker.side: [] for worker in workers}
@@ -303,15 +318,17 @@ def main() -> None:
                              "steps_s": [round(entry["seconds"], 4) for entry in entries],
                              "cpu_share": round(sum(entry["cpu_seconds"] for entry in entries)
                                                 / sum(entry["seconds"] for entry in entries) / arguments.threads, 3)}
-        ratio = summary["mi"]["samples_per_s"] / summary["torch"]["samples_per_s"]
-        results[name] = {"mi_nerf": summary["mi"], "pytorch": summary["torch"], "ratio": round(ratio, 3)}
+        torch_side = summary.pop("torch")
+        ratios = {side: round(entry["samples_per_s"] / torch_side["samples_per_s"], 3) for side, entry in summary.items()}
+        results[name] = {"mi_nerf": summary, "pytorch": torch_side, "ratios": ratios}
+        mi_sides = " | ".join(f"{side} {entry['step_s']:.3f} s/step ({entry['samples_per_s']:,} samples/s, cpu share "
+                              f"{entry['cpu_share']}, {ratios[side]:.2f}x)" for side, entry in summary.items())
         print(f"{name}: {config['depth']}x{config['width']}, {config['samples_coarse']} + {config['samples_fine']} "
-              f"samples, {config['rays']} rays | mi_nerf {summary['mi']['step_s']:.3f} s/step "
-              f"({summary['mi']['samples_per_s']:,} samples/s, cpu share {summary['mi']['cpu_share']}) | PyTorch "
-              f"{summary['torch']['step_s']:.3f} s/step ({summary['torch']['samples_per_s']:,} samples/s, "
-              f"cpu share {summary['torch']['cpu_share']}) | mi_nerf / PyTorch = {ratio:.2f}x", flush=True)
+              f"samples, {config['rays']} rays | {mi_sides} | PyTorch {torch_side['step_s']:.3f} s/step "
+              f"({torch_side['samples_per_s']:,} samples/s, cpu share {torch_side['cpu_share']}); x: mi_nerf / PyTorch",
+              flush=True)
     print(json.dumps({"threads": arguments.threads, "cores": affinity, "rounds": arguments.rounds,
-                      "ratios": {name: result["ratio"] for name, result in results.items()}, "configs": results}))
+                      "ratios": {name: result["ratios"] for name, result in results.items()}, "configs": results}))
 
 
 if __name__ == "__main__":
