@@ -173,14 +173,31 @@ def _autodiff_module():
 def as_columns(vectors):
     """A Dr.Jit vector of C components and width N (an Array3f, a hash grid's ArrayXf of
     features) as the TensorXf (C, N) the fields take: row c holds component c, column j entry j.
-    Example: an Array3f of the entries (1, 2, 3) and (4, 5, 6) -> [[1, 4], [2, 5], [3, 6]]."""
+    Example: an Array3f of the entries (1, 2, 3) and (4, 5, 6) -> [[1, 4], [2, 5], [3, 6]].
+
+    Written as one permuting scatter per row with N opaque: ``drjit.ravel`` writes N into the
+    kernel that computes the vector as a literal, and a field's batch changes size through a
+    run (the kept samples, bucketed), so each new size compiled the hash grid's kernels anew
+    (0.6-1.4 s each at 16 levels)."""
     import drjit
 
-    return _autodiff_module().TensorXf(drjit.ravel(vectors, order="C"), (len(vectors), drjit.width(vectors)))
+    module = _autodiff_module()
+    rows, count = len(vectors), drjit.width(vectors)
+    flat = drjit.zeros(module.Float, rows * count)
+    index = drjit.arange(module.UInt32, count)
+    width = drjit.opaque(module.UInt32, count)
+    for row in range(rows):
+        drjit.scatter(flat, vectors[row], index + row * width, mode=drjit.ReduceMode.Permute)
+    return module.TensorXf(flat, (rows, count))
 
 
 def as_array3f(columns):
-    """The reverse of :func:`as_columns` for three rows: TensorXf (3, N) -> Array3f of width N."""
+    """The reverse of :func:`as_columns` for three rows: TensorXf (3, N) -> Array3f of width N
+    (gathers with N opaque, as :func:`as_columns`)."""
     import drjit
 
-    return drjit.unravel(_autodiff_module().Array3f, columns.array, order="C")
+    module = _autodiff_module()
+    count = columns.shape[1]
+    index = drjit.arange(module.UInt32, count)
+    width = drjit.opaque(module.UInt32, count)
+    return module.Array3f(*(drjit.gather(module.Float, columns.array, index + row * width) for row in range(3)))

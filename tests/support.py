@@ -99,3 +99,22 @@ def assert_refused(capsys, arguments, message, *watched):
     assert "Traceback" not in error
     assert snapshot(*watched) == before, "nothing may be written or overwritten"
     return error
+
+
+def kernels_compiled(function):
+    """(function's result, the Dr.Jit kernels it compiled): the JIT kernels that
+    ``function()`` launched and missed the kernel cache, from ``drjit.kernel_history()``.
+    Evaluate the inputs first, so that only ``function``'s own kernels are counted."""
+    import drjit as dr
+
+    dr.sync_thread()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history_clear()
+        result = function()
+        dr.eval(result)
+        history = [kernel for kernel in dr.kernel_history() if kernel["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert history, "the function launched no kernel: nothing was checked"
+    return result, [kernel for kernel in history if not kernel["cache_hit"]]

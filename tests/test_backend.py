@@ -79,3 +79,25 @@ def test_vectors_and_columns_convert_both_ways():
     np.testing.assert_array_equal(columns.numpy(), [[1, 4], [2, 5], [3, 6]])
     np.testing.assert_array_equal(backend.as_array3f(columns).numpy(), vectors.numpy())
     assert backend._autodiff_module() is backend._autodiff_module()
+
+
+def test_columns_pass_gradients_and_compile_once_for_any_width():
+    """as_columns and as_array3f keep the width out of their kernels: a new width compiles nothing."""
+    import drjit as dr
+    import numpy as np
+
+    from support import kernels_compiled
+
+    def round_trip(width):
+        vectors = backend.Array3f(*(dr.arange(backend.Float, width) + row for row in range(3)))
+        dr.enable_grad(vectors)
+        dr.eval(vectors)
+        return vectors, lambda: backend.as_array3f(backend.as_columns(vectors) * 2.0)
+
+    dr.eval(round_trip(5)[1]())  # compiles
+    vectors, function = round_trip(9)
+    doubled, compiled = kernels_compiled(function)
+    assert compiled == []
+    np.testing.assert_array_equal(doubled.numpy(), 2.0 * vectors.numpy())
+    dr.backward(dr.sum(doubled))
+    np.testing.assert_array_equal(dr.grad(vectors).numpy(), np.full((3, 9), 2.0))

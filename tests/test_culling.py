@@ -14,6 +14,7 @@ from mi_nerf.rendering.occupancy import OccupancyGrid
 from mi_nerf.training import loop
 
 from analytic_fields import rays_at_sphere, sphere_model
+from support import kernels_compiled
 
 
 def test_compact_and_expand_round_trip():
@@ -67,16 +68,8 @@ def test_place_columns_compiles_once_for_parts_of_any_width():
 
     dr.eval(culling.place_columns(*inputs([3, 5])))  # compiles
     arguments = inputs([7, 2])
-    dr.sync_thread()
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history_clear()
-        placed = culling.place_columns(*arguments)
-        dr.eval(placed)
-        history = [kernel for kernel in dr.kernel_history() if kernel["type"] == dr.KernelType.JIT]
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-    assert history and all(kernel["cache_hit"] for kernel in history)
+    placed, compiled = kernels_compiled(lambda: culling.place_columns(*arguments))
+    assert compiled == []
     assert float(dr.sum(placed.array)[0]) == 18.0
 
 
