@@ -50,12 +50,13 @@ def run_cli_process(arguments, timeout: float = 120, **environment) -> subproces
                           text=True, env={**os.environ, **environment}, timeout=timeout)
 
 
-def run_script(relative_path: str, *arguments, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run ``scripts/<relative_path>`` in a fresh process; it must exit with status 0."""
+def run_script(relative_path: str, *arguments, timeout: float = 600, **environment) -> subprocess.CompletedProcess:
+    """Run ``scripts/<relative_path>`` in a fresh process, with ``environment`` added to this
+    one's; it must exit with status 0."""
     script = SCRIPTS / relative_path
     assert script.is_file(), script
     completed = subprocess.run([sys.executable, str(script), *map(str, arguments)], capture_output=True, text=True,
-                               timeout=timeout)
+                               timeout=timeout, env={**os.environ, **environment})
     assert completed.returncode == 0, completed.stderr[-2000:]
     return completed
 

@@ -37,3 +37,20 @@ def test_the_step_profile_finds_every_function_it_wraps_and_names_a_missing_one(
     monkeypatch.delattr(sampling, "merge_sorted")
     with pytest.raises(profile_step.MissingFunction, match=r"mi_nerf\.rendering\.sampling\.merge_sorted"):
         profile_step.stage_functions()
+
+
+def test_compile_cost_counts_the_kernels_a_first_run_compiles(sphere_dataset, tmp_path):
+    """scripts/bench/compile_cost.py: with an empty kernel cache (a fresh HOME) the run
+    compiles kernels; run again with the cache it left, it compiles fewer."""
+    import json
+
+    def cost():
+        completed = run_script("bench/compile_cost.py", sphere_dataset, "--preset", "tiny", "--steps", "4",
+                               "--warmup", "2", "--count-compiles", "--threads", "1", HOME=str(tmp_path))
+        return json.loads(completed.stdout.splitlines()[-1])
+
+    first, again = cost(), cost()
+    assert first["steps"] == 4 and first["preset"] == "tiny"
+    assert first["total_seconds"] == pytest.approx(first["warmup_seconds"] + first["after_seconds"], abs=0.02)
+    assert first["kernels_compiled"] > 0 and first["compile_seconds"] > 0
+    assert again["kernels_compiled"] < first["kernels_compiled"]
