@@ -316,9 +316,8 @@ class NeRFModel:
             optical_depth += packed.ray_sums([dr.select(segments.valid, thickness, 0.0)], segments)[0]
         if len(parts) <= 1:
             return (None, 0, None, evaluated) if not parts else (*parts[0], evaluated)
-        index, _, kept = culling.compact(evaluated)
         # Each evaluated sample's column in ray order is its rank among the evaluated ones.
-        position = dr.prefix_sum(backend.UInt32(evaluated))
+        index, position, kept = culling.compact(evaluated)
         places = [dr.gather(backend.UInt32, position, part_index) for part_index, _, _ in parts]
         actives = [dr.arange(backend.UInt32, dr.width(part_index)) < dr.opaque(backend.UInt32, part_kept)
                    for part_index, part_kept, _ in parts]

@@ -82,6 +82,10 @@ def host_pays(rows: int, inner: int, columns: int, differentiated: bool = True) 
     return not differentiated or sorted((rows, inner, columns))[1] >= MIN_WIDTH
 
 
+ROUTES = {"rule": None, "host": True, "drjit": False}
+"""The routes by name, as :func:`force` takes them: by :func:`host_pays`, the host always, never."""
+
+
 @contextlib.contextmanager
 def force(enabled: bool | None):
     """Within the block, take the host route for every eligible product (True), never

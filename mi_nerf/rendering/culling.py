@@ -55,18 +55,21 @@ def compact(mask):
     return index, inverse, kept
 
 
+def _entries(rows: int, columns: int):
+    """(row, column) UInt32 of each entry of a (rows, columns) tensor, in order. The column count enters the kernels as an opaque value: compacted sizes change
+    from step to step, and as literals each new size would compile the kernels anew."""
+    width = dr.opaque(backend.UInt32, columns)
+    flat = dr.arange(backend.UInt32, rows * columns)
+    row = flat // width
+    return row, flat - row * width
+
+
 def select_columns(tensor, index, active=None):
     """Columns ``index`` (UInt32 of width M) of a (C, N) tensor: TensorXf (C, M); with
     ``active`` (Bool (M)), 0 in the columns where it is False."""
     rows, columns = tensor.shape
     kept = dr.width(index)
-    flat = dr.arange(backend.UInt32, rows * kept)
-    # The kept count changes every step: an opaque value keeps it out of the kernel's code,
-    # so the kernel compiles once instead of at every step.
-    kept_opaque = dr.opaque(backend.UInt32, kept)
-    row = flat // kept_opaque
-    column = flat - row * kept_opaque
-    # Opaque too: the columns of a concatenation of compacted parts change every step.
+    row, column = _entries(rows, kept)
     source = row * dr.opaque(backend.UInt32, columns) + dr.gather(backend.UInt32, index, column)
     mask = True if active is None else dr.gather(backend.Bool, active, column)
     return backend.TensorXf(dr.gather(type(tensor.array), tensor.array, source, mask), (rows, kept))
@@ -87,11 +90,7 @@ def place_columns(parts, places, actives, width: int):
     result_array = result.array
     width_opaque = dr.opaque(backend.UInt32, width)
     for part, place, active in zip(parts, places, actives):
-        columns = part.shape[1]
-        columns_opaque = dr.opaque(backend.UInt32, columns)
-        flat = dr.arange(backend.UInt32, rows * columns)
-        row = flat // columns_opaque
-        column = flat - row * columns_opaque
+        row, column = _entries(rows, part.shape[1])
         dr.scatter(result_array, part.array, row * width_opaque + dr.gather(backend.UInt32, place, column),
                    dr.gather(backend.Bool, active, column), mode=dr.ReduceMode.Permute)
     return result
@@ -101,9 +100,7 @@ def expand_columns(values, inverse, mask):
     """Put (C, M) ``values`` back at their N positions: TensorXf (C, N), 0 where not ``mask``."""
     rows, kept = values.shape  # kept may include padding columns, which are never read
     count = dr.width(mask)
-    flat = dr.arange(backend.UInt32, rows * count)
-    row = flat // count
-    column = flat - row * count
+    row, column = _entries(rows, count)
     active = dr.gather(type(mask), mask, column)
     source = row * dr.opaque(backend.UInt32, kept) + dr.gather(backend.UInt32, inverse, column, active)
     return backend.TensorXf(dr.gather(type(values.array), values.array, source, active), (rows, count))

@@ -350,9 +350,9 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
     (metrics log, validation, checkpoints) and then ``hooks`` (e.g. the viewer's): a new run,
     the folder's own run resumed (``resume_run``: to its recorded step count, a budgeted run's
-    too, unless ``optimisation.iterations`` now differs from it: then the
-    budget's record is dropped), or a new run from another run's parameters (``initialise``), on the dataset's images
-    at 1 / ``downscale`` of their resolution. ``minutes``: a new run's time budget, turned into
+    too; a budgeted run resumed to another ``optimisation.iterations`` drops its budget's
+    record), or a new run from another run's parameters (``initialise``), on the dataset's
+    images at 1 / ``downscale`` of their resolution. ``minutes``: a new run's time budget, turned into
     its step count (:func:`budgeted`, recorded in config.json). ``announce`` receives the
     one-line memory estimate (and the budget's line). Returns the run and its last log record."""
     folder = Path(folder)

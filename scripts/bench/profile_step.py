@@ -357,7 +357,7 @@ def main() -> None:
 
     stage_functions()  # every function the profile wraps exists, before anything is trained
     config = configuration.resolve(arguments.preset, None, arguments.set)
-    route = {"rule": None, "host": True, "drjit": False}[arguments.route]
+    route = blas.ROUTES[arguments.route]
     with tempfile.TemporaryDirectory() as folder, blas.force(route):
         dataset = arguments.data
         if dataset is None:

@@ -75,7 +75,7 @@ def mi_worker(config: dict, data: str, threads: int, route: str):
         raise SystemExit(f"mi_nerf's preset differs from the benchmark config: {mismatched}")
     from mi_nerf.fields import blas
 
-    forced = {"rule": None, "host": True, "drjit": False}[route]
+    forced = blas.ROUTES[route]
     run = loop.start(loop.load_training_data(data), settings)
 
     def step() -> int:
@@ -283,17 +283,19 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps per side first")
     parser.add_argument("--routes", default="rule", help="mi_nerf workers, one per route: rule, host, drjit")
     parser.add_argument("--worker", choices=("mi", "torch"), help=argparse.SUPPRESS)
-    parser.add_argument("--route", default="rule", choices=("rule", "host", "drjit"), help=argparse.SUPPRESS)
+    parser.add_argument("--route", default="rule", help=argparse.SUPPRESS)
     parser.add_argument("--config", help=argparse.SUPPRESS)
     arguments = parser.parse_args()
     if arguments.worker:
         serve(arguments.worker, arguments.config, arguments.data, arguments.threads, arguments.route)
         return
 
+    from mi_nerf.fields import blas
+
     routes = arguments.routes.split(",")
-    unknown = [route for route in routes if route not in ("rule", "host", "drjit")]
+    unknown = [route for route in routes if route not in blas.ROUTES]
     if unknown:
-        parser.error(f"--routes: unknown route {unknown[0]!r} (rule, host, drjit)")
+        parser.error(f"--routes: unknown route {unknown[0]!r} ({', '.join(blas.ROUTES)})")
     affinity = sorted(os.sched_getaffinity(0))
     print(f"threads {arguments.threads} on both sides, cores {affinity}, {arguments.rounds} rounds x "
           f"{arguments.steps_per_round} steps after {arguments.warmup} warm-up steps", flush=True)
