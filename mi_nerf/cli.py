@@ -200,9 +200,10 @@ def _add_train(commands, parent) -> None:
                          help="override one config key, e.g. sampling.rays_per_step=512 (repeatable; applied last)")
     command.add_argument("--iters", type=positive_int, help="shorthand for --set optimisation.iterations=N")
     command.add_argument("--minutes", type=positive_minutes, metavar="M",
-                         help="train for about M minutes: a few throwaway steps are timed, the step count is fixed "
-                              "from their speed and the schedule stretched to it (recorded in config.json; --resume "
-                              "and rerunning the command continue to that step count)")
+                         help="train for about M minutes: the run times its first steps after the grid's warm-up, "
+                              "fixes its step count from their speed and stretches the rest of its schedule to it "
+                              "(recorded in config.json; --resume and rerunning the command continue to that step "
+                              "count)")
     command.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "
@@ -265,8 +266,11 @@ def _run_train(arguments) -> None:
             out, serve.DEFAULT_HOST if arguments.host is None else arguments.host,
             serve.DEFAULT_PORT if arguments.port is None else arguments.port,
             serve.DEFAULT_SHARE if arguments.view_share is None else arguments.view_share))
+    from mi_nerf.training.budget import Budget
+
+    time_budget = Budget(arguments.minutes) if arguments.minutes else None
     run, last = loop.train_in_folder(arguments.data, out, config, resume_run=resume, announce=print,
-                                      downscale=downscale, minutes=arguments.minutes, hooks=hooks)
+                                      downscale=downscale, time_budget=time_budget, hooks=hooks)
     print(f"trained {out}: step {run.step}, loss {last.get('loss', float('nan')):.5f}, "
           f"train PSNR {last.get('psnr', float('nan')):.2f} dB")
 
@@ -274,15 +278,15 @@ def _run_train(arguments) -> None:
 def _is_the_same_run(out: Path, dataset, config, downscale: int, minutes: float | None) -> bool:
     """Whether run folder ``out`` was started by this same ``train`` command: the same dataset
     folder, resolved configuration, downscale factor and time budget (a budgeted run's
-    configuration stretched to its recorded steps), so that rerunning a killed command
-    continues it, as ``--resume`` would."""
+    configuration stretched to its recorded steps, once they are fixed), so that rerunning
+    a killed command continues it, as ``--resume`` would."""
     from mi_nerf.training import budget, run_folder
 
     stored, stored_dataset = run_folder.open_run(out)
     recorded = run_folder.recorded_budget(out)
     if (None if recorded is None else recorded.minutes) != minutes:
         return False
-    if recorded is not None:
+    if recorded is not None and recorded.decided:
         config = budget.stretched(config, recorded.steps)
     return (stored == config and stored_dataset.resolve() == Path(dataset).resolve()
             and run_folder.trained_downscale(out) == downscale)

@@ -16,7 +16,8 @@ def test_stretching_scales_everything_counted_in_steps():
     fast = config.resolve("fast")
     doubled = budget.stretched(fast, 6000)
     assert doubled.optimisation.iterations == 6000 and doubled.optimisation.decay_steps == 6000
-    assert doubled.sampling.grid_warmup == 200 and doubled.sampling.grid_update_every == fast.sampling.grid_update_every
+    # The grid's warm-up is over before a budget fixes its count: it stays in steps.
+    assert doubled.sampling == fast.sampling
     assert (doubled.logging.validate_every, doubled.logging.checkpoint_every) == (1000, 1000)
     assert doubled.logging.log_every == fast.logging.log_every
     for step in (0, 500, 2999):  # step k of the stretched run has the original's rate at k / 2
@@ -31,33 +32,81 @@ def test_stretching_scales_everything_counted_in_steps():
     assert learning_rate_at(shortened.optimisation, 2499) == learning_rate_at(reference.optimisation, 9999)
     tiny = budget.stretched(config.resolve("tiny", None, ["logging.validate_every=0"]), 1)
     assert (tiny.optimisation.iterations, tiny.logging.validate_every, tiny.logging.checkpoint_every) == (1, 0, 1)
-    assert budget.steps_within(1.0, 0.5, 10.0) == 100 and budget.steps_within(0.1, 1.0, 60.0) == 1
+
+
+def test_the_count_is_fixed_from_the_remaining_time_and_the_schedule_continues_at_it():
+    # 1 minute, 12 s trained by step 40 at 0.1 s a step: 480 more steps.
+    fixed = budget.decide(1.0, 40, 12.0, 0.1, planned=200)
+    assert (fixed.steps, fixed.decided_at, fixed.planned) == (520, 40, 200)
+    assert budget.decide(1.0, 40, 61.0, 0.1, planned=200).steps == 40  # spent: the run ends at once
+    # u(k) = k N / I before D; after it linear from D N / I = 104 at D to N at N (hand values).
+    assert fixed.schedule_step(10) == pytest.approx(26.0)
+    assert fixed.schedule_step(40) == pytest.approx(104.0)
+    assert fixed.schedule_step(280) == pytest.approx(104.0 + 240 * 416 / 480)
+    assert fixed.schedule_step(520) == pytest.approx(520.0)
+    # On the stretched schedule the rate is continuous at D: the planned pace's at step 39-40.
+    planned = config.resolve("fast", None, ["optimisation.iterations=200", "optimisation.decay_steps=200"])
+    stretched = budget.stretched(planned, fixed.steps).optimisation
+    assert learning_rate_at(stretched, fixed.schedule_step(40)) == pytest.approx(
+        learning_rate_at(planned.optimisation, 40), rel=1e-12)
+    assert learning_rate_at(stretched, fixed.schedule_step(520)) == pytest.approx(1e-3, rel=1e-12)
+    # A planned run shorter than D: the rest of the run at its final rate's step.
+    short = budget.decide(1.0, 40, 12.0, 0.1, planned=30)
+    assert short.schedule_step(40) == short.schedule_step(300) == short.steps
+    # A record of a count fixed before training (older runs) is the plain stretched run.
+    old = budget.from_record({"minutes": 1.0, "steps": 300, "step_seconds": 0.2, "calibration_seconds": 3.0}, "c")
+    assert old.decided and [old.schedule_step(k) for k in (0, 7, 300)] == [0.0, 7.0, 300.0]
+    assert budget.from_record(budget.as_record(fixed), "c") == fixed
+    assert budget.from_record(budget.as_record(budget.Budget(2.0)), "c") == budget.Budget(2.0)
+    # Timing starts after the grid's first refresh and a restart, each with its compiling steps.
+    assert budget.first_timed_step(112, 0) == 118 and budget.first_timed_step(0, 30) == 36
+    refreshes = [config.resolve("fast", None, [f"sampling.grid_warmup={warmup}"]).sampling for warmup in (100, 0, 32)]
+    assert [loop.first_refresh(sampling) for sampling in refreshes] == [112, 16, 32]
 
 
 # The tiny preset with a learning rate that decays tenfold over its run.
 DECAYING = ["--preset", "tiny", "--set", "logging.validate_every=0", "--set", "optimisation.schedule=exponential",
             "--set", "optimisation.lr_decay=0.1", "--set", "optimisation.decay_steps=60"]
+FIXED_AT = budget.COMPILING_STEPS + budget.TIMED_STEPS
+"""The step a budgeted tiny run (no grid) fixes its count at."""
 
 
 def test_minutes_fix_the_steps_and_stretch_the_schedule_to_them(sphere_dataset, tmp_path, capsys):
     run = tmp_path / "run"
-    assert run_cli(["train", sphere_dataset, "--out", run, *DECAYING, "--minutes", "0.1"]) == 0
+    assert run_cli(["train", sphere_dataset, "--out", run, *DECAYING, "--set", "logging.log_every=1",
+                    "--minutes", "0.1"]) == 0
     assert "budget: 0.1 min -> " in capsys.readouterr().out
     stored = json.loads((run / run_folder.CONFIG).read_text())
     recorded = budget.from_record(stored["budget"], "config.json")
     steps = recorded.steps
-    assert recorded.minutes == 0.1 and steps == budget.steps_within(0.1, recorded.step_seconds,
-                                                                      recorded.calibration_seconds)
-    assert steps > 1  # a tiny step takes tens of milliseconds
-    assert stored["optimisation"]["iterations"] == stored["optimisation"]["decay_steps"] == steps
+    assert (recorded.minutes, recorded.decided_at, recorded.planned) == (0.1, FIXED_AT, 60)
+    assert steps == budget.decide(0.1, FIXED_AT, recorded.seconds_at_decision, recorded.step_seconds, 60).steps
+    assert steps > FIXED_AT  # a tiny step takes tens of milliseconds
+    assert stored["optimisation"]["iterations"] == steps and stored["optimisation"]["decay_steps"] == steps
     records = [record for record in run_folder.read_metrics(run) if "loss" in record]
-    assert records[-1]["step"] == steps
-    assert records[-1]["lr"] == 5e-3 * 0.1 ** ((steps - 1) / steps)  # the last step's scheduled rate
-    assert records[-1]["lr"] == pytest.approx(5e-3 * 0.1, rel=2.4 / steps)  # ... the schedule's final one
+    assert [record["step"] for record in records] == list(range(1, steps + 1))
+    # The first steps at the planned pace, then the stretched schedule's from where they left it.
+    rates = [record["lr"] for record in records]
+    assert rates[:FIXED_AT] == [5e-3 * 0.1 ** (k / 60) for k in range(FIXED_AT)]
+    assert rates[FIXED_AT:] == pytest.approx([5e-3 * 0.1 ** (recorded.schedule_step(k) / steps)
+                                              for k in range(FIXED_AT, steps)], rel=1e-12)
+    assert rates[-1] == pytest.approx(5e-3 * 0.1, rel=2.4 / (steps - FIXED_AT))  # ... ending at its final one
     with np.load(run / run_folder.CHECKPOINT) as arrays:
         assert int(arrays["step"]) == steps
-    requested = config.resolve("tiny", None, [item for item in DECAYING[2:] if item != "--set"])
+    overrides = [item for item in DECAYING[2:] if item != "--set"] + ["logging.log_every=1"]
+    requested = config.resolve("tiny", None, overrides)
     assert run_folder.open_run(run)[0] == budget.stretched(requested, steps)
+
+
+def test_a_budget_times_steps_after_the_grid_first_refresh(sphere_dataset, tmp_path):
+    settings = ["sampling.grid_resolution=8", "sampling.grid_warmup=6", "sampling.grid_update_every=4",
+                "logging.validate_every=0"]  # the first refresh after step 8
+    planned = config.resolve("tiny", None, settings)
+    run, _ = loop.train_in_folder(sphere_dataset, tmp_path / "run", planned, progress=False,
+                                  time_budget=budget.Budget(0.05))
+    assert run.model.grid is not None
+    assert run.budget.decided_at == 8 + FIXED_AT and run.step == run.budget.steps
+    assert run_folder.recorded_budget(tmp_path / "run") == run.budget
 
 
 def test_a_killed_budgeted_run_continues_to_its_recorded_steps(sphere_dataset, tmp_path):
@@ -65,12 +114,17 @@ def test_a_killed_budgeted_run_continues_to_its_recorded_steps(sphere_dataset, t
     command = ["train", sphere_dataset, "--out", run, *DECAYING, "--set", "deterministic=true",
                "--set", "optimisation.iterations=1000", "--set", "logging.checkpoint_every=1",
                "--set", "logging.log_every=1", "--minutes", "0.1"]
-    # Killed at its 5th real step (the calibration's 20 throwaway steps come first); the
-    # stretched checkpoint interval is one step below 1500 steps.
-    killed = run_cli_process(command, MI_NERF_KILL_AT=f"step:{budget.CALIBRATION_STEPS + 5}")
+    # Killed after its 5th step's checkpoint, before the count is fixed: the same command
+    # continues the run from that checkpoint and fixes the count after timing steps anew.
+    killed = run_cli_process(command, MI_NERF_KILL_AT="step:5")
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert run_folder.recorded_budget(run) == budget.Budget(0.1)
+    # Killed again after the count is fixed (at 5 + FIXED_AT steps).
+    killed = run_cli_process(command, MI_NERF_KILL_AT=f"step:{FIXED_AT + 5}")
     assert killed.returncode == -9, killed.stderr[-2000:]
     first = json.loads((run / run_folder.CONFIG).read_text())
-    steps = first["budget"]["steps"]
+    recorded = budget.from_record(first["budget"], "config.json")
+    assert recorded.decided_at == 5 + FIXED_AT
     # The same command continues it without timing anything again (the record is unchanged);
     # killed once more, --resume ends it.
     killed = run_cli_process(command, MI_NERF_KILL_AT="step:3")
@@ -79,11 +133,13 @@ def test_a_killed_budgeted_run_continues_to_its_recorded_steps(sphere_dataset, t
     assert run_cli(["train", sphere_dataset, "--out", run, "--resume"]) == 0
     assert json.loads((run / run_folder.CONFIG).read_text()) == first
     resumed = [record for record in run_folder.read_metrics(run) if "loss" in record]
-    assert [record["step"] for record in resumed] == list(range(1, steps + 1))
-    # ... and equals, bitwise, an uninterrupted run of the recorded steps.
-    stored, dataset = run_folder.open_run(run)
-    whole, _ = loop.train_in_folder(dataset, tmp_path / "whole", stored, progress=False)
-    assert whole.step == steps
+    assert [record["step"] for record in resumed] == list(range(1, recorded.steps + 1))
+    # ... and equals, bitwise, an uninterrupted run that follows the recorded budget.
+    _, dataset = run_folder.open_run(run)
+    requested = config.resolve("tiny", None, [item for item in command[6:-2] if item != "--set"])
+    whole, _ = loop.train_in_folder(dataset, tmp_path / "whole", requested, progress=False, time_budget=recorded)
+    assert whole.step == recorded.steps
+    assert json.loads((tmp_path / "whole" / run_folder.CONFIG).read_text())["budget"] == first["budget"]
     uninterrupted = [record for record in run_folder.read_metrics(tmp_path / "whole") if "loss" in record]
     assert [(r["loss"], r["lr"]) for r in resumed] == [(r["loss"], r["lr"]) for r in uninterrupted]
 

@@ -6,8 +6,9 @@
   logging to ``metrics.jsonl``, validation, checkpoints, a sweep's time budgets and
   evaluations (mi_nerf.studies.sweep) are all hooks. Each step draws the rays
   mi_nerf.training.batch_size picks (fixed, or the samples-per-step rule).
-- :func:`budgeted` turns ``train --minutes``'s budget into a step count once, from a few
-  timed throwaway steps, and stretches the schedule to it (mi_nerf.training.budget).
+- :class:`StepBudget` turns ``train --minutes``'s budget into a step count once, from the
+  run's own steps after the grid's warm-up, and stretches the schedule to it from there
+  (mi_nerf.training.budget).
 - :func:`train_in_folder` is what ``mi-nerf train`` and the pipeline run: a run folder with
   its standard hooks, fresh, resumed or initialised from another run; what the folder holds
   is mi_nerf.training.run_folder's.
@@ -104,12 +105,34 @@ class TrainingRun:
     recent_batches: list[tuple[int, int]] = dataclasses.field(default_factory=list)
     """(evaluated samples, rays) of the last steps, oldest first, for the samples-per-step
     rule (mi_nerf.training.batch_size); kept in the checkpoint."""
+    budget: budget.Budget | None = None
+    """A budgeted run's time budget (:class:`StepBudget` fixes its step count); None for a run
+    of fixed steps."""
 
     def __post_init__(self):
         if self.learning_rate is None:
             self.learning_rate = lambda step: learning_rate_at(self.config.optimisation, step)
         if self.total_steps is None:
             self.total_steps = self.config.optimisation.iterations
+
+    def final_step(self) -> int | None:
+        """The step the run ends at: optimisation.iterations, or a budget's step count; None
+        while a budget has not fixed it."""
+        if self.budget is None:
+            return self.config.optimisation.iterations
+        return self.budget.steps
+
+    def schedule_step(self) -> float:
+        """The step of the configuration's schedule that the next step follows: the step
+        itself, or for a budgeted run past the step its count was fixed at, the stretched
+        schedule's step u(step) (mi_nerf.training.budget); before it, at most the
+        configuration's iterations."""
+        recorded = self.budget
+        if recorded is None:
+            return float(self.step)
+        if not recorded.decided or self.step < recorded.decided_at:
+            return float(min(self.step, self.config.optimisation.iterations))
+        return recorded.schedule_step(self.step)
 
     def sync_model(self) -> NeRFModel:
         """The model holding the optimizer's current parameters (for rendering)."""
@@ -151,6 +174,13 @@ def draw_batch(run: TrainingRun, step: int, rays: int) -> RayBatch:
     return batch
 
 
+def first_refresh(sampling_config) -> int:
+    """The step after which :func:`update_grid` first refreshes the grid: the first multiple
+    of grid_update_every at or past grid_warmup (steps counted from 1)."""
+    every = sampling_config.grid_update_every
+    return max(every, -(-sampling_config.grid_warmup // every) * every)
+
+
 def update_grid(run: TrainingRun) -> None:
     """Refresh the occupancy grid every grid_update_every steps after the warm-up (jitter
     from mi_nerf.training.randomness.grid, so a resumed run refreshes identically)."""
@@ -169,8 +199,10 @@ class Hook(Protocol):
 
 
 def until_iterations(run: TrainingRun) -> bool:
-    """The default stopping rule of :func:`fit`: the config's iterations are done."""
-    return run.step >= run.config.optimisation.iterations
+    """The default stopping rule of :func:`fit`: the run's final step is reached (never while
+    a budget has not fixed it)."""
+    final = run.final_step()
+    return final is not None and run.step >= final
 
 
 def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingRun], bool] = until_iterations
@@ -184,10 +216,11 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
                                 "lower sampling.rays_per_step (or max_rays_per_step) or optimisation.memory_budget_gb",
                                 allocations_only=True):
                 batch = draw_batch(run, run.step, rays)
-                run.optimizer.set_learning_rate(run.learning_rate(run.step))
+                schedule = run.schedule_step()
+                run.optimizer.set_learning_rate(run.learning_rate(schedule))
                 run.last = train_step(run.model, run.optimizer, batch, run.config,
                                       randomness.device(run.config.seed, run.step), run.plan.micro_batch_rays,
-                                      min(1.0, run.step / run.total_steps), run.step)
+                                      min(1.0, schedule / run.total_steps), int(schedule))
             run.step += 1
             run.recent_batches = batch_size.remember(run.recent_batches, sum(run.last.samples), rays)
             update_grid(run)
@@ -215,25 +248,34 @@ class StepTimes:
         self.previous = run.trained_seconds
 
 
-def calibrate(training: TrainingData, config: TrainConfig, steps: int = budget.CALIBRATION_STEPS
-              ) -> tuple[float, float]:
-    """(median seconds of a step, seconds in all) of ``steps`` throwaway steps of a fresh run
-    of ``config`` on ``training``, the first budget.COMPILING_STEPS (which compile the
-    kernels) left out of the median; the run is discarded."""
-    started = time.perf_counter()
-    run = start(training, config)
-    times = StepTimes(run)
-    fit(run, [times], until=lambda timed_run: timed_run.step >= steps)
-    timed = times.durations[budget.COMPILING_STEPS:] or times.durations
-    return statistics.median(timed), time.perf_counter() - started
+class StepBudget:
+    """Fixes a budgeted run's step count once (mi_nerf.training.budget): it times the steps from
+    budget.first_timed_step on, and after budget.TIMED_STEPS of them sets ``run.budget`` to
+    the decided budget. At the step the count is fixed at (also when a run replays a decided
+    budget from step 0) the run continues as the configuration stretched to it, and
+    ``decided(run)`` is called (the run folder writes its checkpoint and config.json)."""
 
+    def __init__(self, run: TrainingRun, decided: Callable[[TrainingRun], None] = lambda run: None):
+        self.planned, self.decided = run.config, decided
+        refresh = first_refresh(run.config.sampling) if run.model.grid is not None else 0
+        self.first = budget.first_timed_step(refresh, run.step)
+        self.started = run.step
+        self.times = StepTimes(run)
 
-def budgeted(training: TrainingData, config: TrainConfig, minutes: float) -> tuple[TrainConfig, budget.Budget]:
-    """``config`` stretched to the steps ``minutes`` of training allow on this machine, and
-    the budget record (mi_nerf.training.budget: calibrate, then fix the step count once)."""
-    step_seconds, seconds = calibrate(training, config)
-    steps = budget.steps_within(minutes, step_seconds, seconds)
-    return budget.stretched(config, steps), budget.Budget(minutes, steps, step_seconds, seconds)
+    def after_step(self, run: TrainingRun) -> None:
+        recorded = run.budget
+        if recorded is None or (recorded.decided and run.step != recorded.decided_at):
+            return
+        if not recorded.decided:
+            self.times.after_step(run)
+            timed = self.times.durations[self.first - self.started - 1:]
+            if len(timed) < budget.TIMED_STEPS:
+                return
+            run.budget = budget.decide(recorded.minutes, run.step, run.trained_seconds, statistics.mean(timed),
+                                       self.planned.optimisation.iterations)
+        run.config = budget.stretched(self.planned, run.budget.steps)
+        run.total_steps = run.budget.steps
+        self.decided(run)
 
 
 # --------------------------------------------------------------------------- the standard hooks
@@ -248,7 +290,7 @@ class MetricsLog:
         self.last: dict = {}
 
     def after_step(self, run: TrainingRun) -> None:
-        every, last_step = run.config.logging.log_every, run.config.optimisation.iterations
+        every, last_step = run.config.logging.log_every, run.final_step()
         if run.step % every and run.step != last_step:
             return
         stats = run.last
@@ -259,7 +301,7 @@ class MetricsLog:
                             "Try a lower optimisation.learning_rate.")
         terms = {name: float(value.array[0]) for name, value in stats.terms.items()}
         self.last = {"step": run.step, "loss": loss, "psnr": metrics.psnr_from_mse(terms["colour"]),
-                     "lr": run.learning_rate(run.step - 1), "rays": stats.rays, "samples": sum(stats.samples),
+                     "lr": float(run.optimizer.learning_rate()), "rays": stats.rays, "samples": sum(stats.samples),
                      "samples_per_ray": stats.samples_per_ray,
                      "seconds": run.trained_seconds, "terms": terms}
         if run.model.has_surface:
@@ -295,8 +337,11 @@ class Checkpoints:
         """The step of the checkpoint on disk (None: none yet)."""
 
     def after_step(self, run: TrainingRun) -> None:
-        if run.step % run.config.logging.checkpoint_every and run.step != run.config.optimisation.iterations:
-            return
+        if run.step % run.config.logging.checkpoint_every == 0 or run.step == run.final_step():
+            self.save(run)
+
+    def save(self, run: TrainingRun) -> None:
+        """Write the checkpoint of ``run`` now."""
         try:
             checkpoint.save(self.path, run.model, run.optimizer, run.step, run.trained_seconds, run.config,
                             run.recent_batches)
@@ -316,10 +361,11 @@ class ProgressBar:
         from tqdm import tqdm
 
         self.log, self.validation = log, validation
-        self.bar = tqdm(total=run.config.optimisation.iterations, initial=run.step, desc="train", unit="step",
-                        dynamic_ncols=True)
+        self.bar = tqdm(total=run.final_step(), initial=run.step, desc="train", unit="step", dynamic_ncols=True)
 
     def after_step(self, run: TrainingRun) -> None:
+        if self.bar.total != run.final_step():  # a budget fixed its step count
+            self.bar.total = run.final_step()
         self.bar.update()
         if self.log.last.get("step") == run.step or self.validation.last.get("step") == run.step:
             shown = {"loss": f"{self.log.last.get('loss', math.nan):.4f}",
@@ -343,37 +389,47 @@ def validation_psnr(run: TrainingRun) -> float:
     return float(np.mean(values))
 
 
+def _resumed_budget(folder: Path, config: TrainConfig, announce: Callable[[str], None]) -> budget.Budget | None:
+    """The budget a resumed run folder continues under: its recorded one, or None for a run
+    of fixed steps, also when ``config`` (--resume --iters N) moved its end away from the
+    recorded step count (or the configuration's, while the count is not fixed)."""
+    recorded = run_folder.recorded_budget(folder)
+    if recorded is None:
+        return None
+    end = recorded.steps if recorded.decided else run_folder.open_run(folder)[0].optimisation.iterations
+    if end == config.optimisation.iterations:
+        return recorded
+    announce(f"{folder}: continues past its time budget to {config.optimisation.iterations} steps; "
+             f"{run_folder.CONFIG} no longer records the budget")
+    return None
+
+
 def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig, resume_run: bool = False,
                     initialise: str | Path | None = None, progress: bool = True,
                     announce: Callable[[str], None] | None = None, downscale: int = 1,
-                    minutes: float | None = None, hooks: Sequence[Hook] = ()) -> tuple[TrainingRun, dict]:
-    """Train a run folder to ``optimisation.iterations`` steps with the standard hooks
-    (metrics log, validation, checkpoints) and then ``hooks`` (e.g. the viewer's): a new run,
-    the folder's own run resumed (``resume_run``: to its recorded step count, a budgeted run's
-    too; a budgeted run resumed to another ``optimisation.iterations`` drops its budget's
-    record), or a new run from another run's parameters (``initialise``), on the dataset's
-    images at 1 / ``downscale`` of their resolution. ``minutes``: a new run's time budget, turned into
-    its step count (:func:`budgeted`, recorded in config.json). ``announce`` receives the
-    one-line memory estimate (and the budget's line). Returns the run and its last log record."""
+                    time_budget: budget.Budget | None = None, hooks: Sequence[Hook] = ()
+                    ) -> tuple[TrainingRun, dict]:
+    """Train a run folder to its final step with the standard hooks (metrics log, validation,
+    checkpoints) and then ``hooks`` (e.g. the viewer's): a new run, the folder's own run
+    resumed (``resume_run``: to its recorded step count, a budgeted run's too; a budgeted run
+    resumed to another ``optimisation.iterations`` drops its budget's record), or a new run
+    from another run's parameters (``initialise``), on the dataset's images at 1 /
+    ``downscale`` of their resolution. ``time_budget``: a new run's budget (:class:`StepBudget`
+    fixes its step count, recorded in config.json with a checkpoint at that step; a fixed
+    budget is followed as recorded). ``announce`` receives the one-line memory estimate (and
+    the budget's lines). Returns the run and its last log record."""
     folder = Path(folder)
+    announce = announce or (lambda line: None)
     training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,
                                   downscale)
-    recorded = run_folder.recorded_budget(folder) if resume_run else None
-    if recorded is not None and recorded.steps != config.optimisation.iterations:
-        # --resume --iters N moved the end: a run of N fixed steps now, no longer its budget's.
-        recorded = None
-        if announce is not None:
-            announce(f"{folder}: continues past its time budget to {config.optimisation.iterations} steps; "
-                     f"{run_folder.CONFIG} no longer records the budget")
-    if minutes is not None and not resume_run:
-        config, recorded = budgeted(training, config, minutes)
-        if announce is not None:
-            announce(recorded.describe())
+    recorded = _resumed_budget(folder, config, announce) if resume_run else time_budget
     run = start(training, config, initialise)
+    run.budget = recorded
     if resume_run:
         resume(run, folder / run_folder.CHECKPOINT)
-    if announce is not None:
-        announce(run.plan.describe())
+    announce(run.plan.describe())
+    if recorded is not None and run.final_step() is None:
+        announce(recorded.describe())
     files.make_output_folder(folder)
     with run_folder.training_lock(folder):
         run_folder.remove_stale_temporaries(folder)
@@ -381,7 +437,15 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
         run_folder.write_config(folder, run.config, training.dataset, downscale, recorded)
         log = MetricsLog(folder / run_folder.METRICS)
         validation = Validation(folder / run_folder.METRICS)
-        standard = [log, validation, Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)]
+        checkpoints = Checkpoints(folder / run_folder.CHECKPOINT, run.step if resume_run else None)
+
+        def decided(fixed: TrainingRun) -> None:
+            # The checkpoint first: a config.json with a fixed count always has one at or past its step.
+            checkpoints.save(fixed)
+            run_folder.write_config(folder, fixed.config, training.dataset, downscale, fixed.budget)
+            announce(fixed.budget.describe())
+
+        standard = [StepBudget(run, decided), log, validation, checkpoints]
         if progress:
             standard.append(ProgressBar(run, log, validation))
         fit(run, [*standard, *hooks])
