@@ -200,10 +200,10 @@ def _add_train(commands, parent) -> None:
                          help="override one config key, e.g. sampling.rays_per_step=512 (repeatable; applied last)")
     command.add_argument("--iters", type=positive_int, help="shorthand for --set optimisation.iterations=N")
     command.add_argument("--minutes", type=positive_minutes, metavar="M",
-                         help="train for about M minutes: the run times its first steps after the grid's warm-up, "
-                              "fixes its step count from their speed and stretches the rest of its schedule to it "
-                              "(recorded in config.json; --resume and rerunning the command continue to that step "
-                              "count)")
+                         help="train for about M minutes: the run times its own steps after the grid's warm-up, "
+                              "decides its step count from their speed (three times) and stretches the rest of its "
+                              "schedule to it (recorded in config.json; --resume and rerunning the command continue "
+                              "to that step count)")
     command.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     command.add_argument("--downscale", type=positive_int, metavar="N",
                          help="train on the images at 1/N of their resolution, box-filtered (default 1; a resumed "

@@ -34,30 +34,38 @@ def test_stretching_scales_everything_counted_in_steps():
     assert (tiny.optimisation.iterations, tiny.logging.validate_every, tiny.logging.checkpoint_every) == (1, 0, 1)
 
 
-def test_the_count_is_fixed_from_the_remaining_time_and_the_schedule_continues_at_it():
+def test_decisions_fix_the_count_from_the_remaining_time_and_the_schedule_continues_at_it():
     # 1 minute, 12 s trained by step 40 at 0.1 s a step: 480 more steps.
-    fixed = budget.decide(1.0, 40, 12.0, 0.1, planned=200)
-    assert (fixed.steps, fixed.decided_at, fixed.planned) == (520, 40, 200)
-    assert budget.decide(1.0, 40, 61.0, 0.1, planned=200).steps == 40  # spent: the run ends at once
-    # u(k) = k N / I before D; after it linear from D N / I = 104 at D to N at N (hand values).
-    assert fixed.schedule_step(10) == pytest.approx(26.0)
-    assert fixed.schedule_step(40) == pytest.approx(104.0)
-    assert fixed.schedule_step(280) == pytest.approx(104.0 + 240 * 416 / 480)
-    assert fixed.schedule_step(520) == pytest.approx(520.0)
-    # On the stretched schedule the rate is continuous at D: the planned pace's at step 39-40.
+    first = budget.Budget(1.0, planned=200).with_decision(40, 12.0, 0.1)
+    assert first.decisions == (budget.Decision(40, 520, 0.1, 12.0),) and first.steps == 520
+    assert budget.Budget(1.0, planned=200).with_decision(40, 61.0, 0.1).steps == 40  # spent: it ends at once
+    assert budget.Budget(1.0).next_decision() == 0 and first.next_decision() == 40 + 480 // 2
+    # v(k) = k before D; then linear from v(D) = 40 at D to I = 200 at N (hand values).
+    assert [first.planned_step(k) for k in (10, 40, 280, 520)] == pytest.approx([10, 40, 120, 200])
+    assert first.schedule_step(280) == pytest.approx(120 * 520 / 200)
+    # Halfway, 40 s trained at 0.05 s a step: 400 more; the pace goes on from v(280) = 120.
+    second = first.with_decision(280, 40.0, 0.05)
+    assert second.steps == 680 and second.in_force(279) == first.decisions[0]
+    assert [second.planned_step(k) for k in (40, 279, 280, 480, 680)] == pytest.approx(
+        [40, 40 + 239 * 160 / 480, 120, 160, 200])
+    assert second.schedule_step(480) == pytest.approx(160 * 680 / 200)
+    # On the stretched schedules the rate is the planned one at v: continuous at each decision.
     planned = config.resolve("fast", None, ["optimisation.iterations=200", "optimisation.decay_steps=200"])
-    stretched = budget.stretched(planned, fixed.steps).optimisation
-    assert learning_rate_at(stretched, fixed.schedule_step(40)) == pytest.approx(
-        learning_rate_at(planned.optimisation, 40), rel=1e-12)
-    assert learning_rate_at(stretched, fixed.schedule_step(520)) == pytest.approx(1e-3, rel=1e-12)
+    for budgeted, step in ((first, 40), (first, 279), (second, 280), (second, 680)):
+        stretched = budget.stretched(planned, budgeted.in_force(step).steps).optimisation
+        assert learning_rate_at(stretched, budgeted.schedule_step(step)) == pytest.approx(
+            learning_rate_at(planned.optimisation, budgeted.planned_step(step)), rel=1e-12)
+    third = second.with_decision(480, 50.0, 0.05)
+    assert third.next_decision() is None  # DECISIONS made
+    assert budget.Budget(1.0, planned=200).with_decision(40, 59.0, 0.05).next_decision() is None  # 20 steps left
     # A planned run shorter than D: the rest of the run at its final rate's step.
-    short = budget.decide(1.0, 40, 12.0, 0.1, planned=30)
+    short = budget.Budget(1.0, planned=30).with_decision(40, 12.0, 0.1)
     assert short.schedule_step(40) == short.schedule_step(300) == short.steps
     # A record of a count fixed before training (older runs) is the plain stretched run.
     old = budget.from_record({"minutes": 1.0, "steps": 300, "step_seconds": 0.2, "calibration_seconds": 3.0}, "c")
     assert old.decided and [old.schedule_step(k) for k in (0, 7, 300)] == [0.0, 7.0, 300.0]
-    assert budget.from_record(budget.as_record(fixed), "c") == fixed
-    assert budget.from_record(budget.as_record(budget.Budget(2.0)), "c") == budget.Budget(2.0)
+    for recorded in (second, budget.Budget(2.0)):
+        assert budget.from_record(json.loads(json.dumps(budget.as_record(recorded))), "c") == recorded
     # Timing starts after the grid's first refresh and a restart, each with its compiling steps.
     assert budget.first_timed_step(112, 0) == 118 and budget.first_timed_step(0, 30) == 36
     refreshes = [config.resolve("fast", None, [f"sampling.grid_warmup={warmup}"]).sampling for warmup in (100, 0, 32)]
@@ -78,19 +86,22 @@ def test_minutes_fix_the_steps_and_stretch_the_schedule_to_them(sphere_dataset, 
     assert "budget: 0.1 min -> " in capsys.readouterr().out
     stored = json.loads((run / run_folder.CONFIG).read_text())
     recorded = budget.from_record(stored["budget"], "config.json")
-    steps = recorded.steps
-    assert (recorded.minutes, recorded.decided_at, recorded.planned) == (0.1, FIXED_AT, 60)
-    assert steps == budget.decide(0.1, FIXED_AT, recorded.seconds_at_decision, recorded.step_seconds, 60).steps
-    assert steps > FIXED_AT  # a tiny step takes tens of milliseconds
+    steps, decisions = recorded.steps, recorded.decisions
+    assert (recorded.minutes, recorded.planned, decisions[0].step) == (0.1, 60, FIXED_AT)
+    assert 2 <= len(decisions) <= budget.DECISIONS  # a tiny step takes milliseconds: hundreds of steps
+    for number, decision in enumerate(decisions):
+        earlier = budget.Budget(0.1, 60, decisions[:number])
+        assert decision.step >= earlier.next_decision()
+        assert earlier.with_decision(decision.step, decision.seconds, decision.step_seconds).decisions[-1] == decision
     assert stored["optimisation"]["iterations"] == steps and stored["optimisation"]["decay_steps"] == steps
     records = [record for record in run_folder.read_metrics(run) if "loss" in record]
     assert [record["step"] for record in records] == list(range(1, steps + 1))
-    # The first steps at the planned pace, then the stretched schedule's from where they left it.
+    # Each step at the rate of the planned schedule at v(k): its own pace up to the first
+    # decision, then stretched to each decision's count; ending at its final rate.
     rates = [record["lr"] for record in records]
     assert rates[:FIXED_AT] == [5e-3 * 0.1 ** (k / 60) for k in range(FIXED_AT)]
-    assert rates[FIXED_AT:] == pytest.approx([5e-3 * 0.1 ** (recorded.schedule_step(k) / steps)
-                                              for k in range(FIXED_AT, steps)], rel=1e-12)
-    assert rates[-1] == pytest.approx(5e-3 * 0.1, rel=2.4 / (steps - FIXED_AT))  # ... ending at its final one
+    assert rates == pytest.approx([5e-3 * 0.1 ** (recorded.planned_step(k) / 60) for k in range(steps)], rel=1e-12)
+    assert rates[-1] == pytest.approx(5e-3 * 0.1, rel=2.4 / (steps - decisions[-1].step))
     with np.load(run / run_folder.CHECKPOINT) as arrays:
         assert int(arrays["step"]) == steps
     overrides = [item for item in DECAYING[2:] if item != "--set"] + ["logging.log_every=1"]
@@ -105,7 +116,7 @@ def test_a_budget_times_steps_after_the_grid_first_refresh(sphere_dataset, tmp_p
     run, _ = loop.train_in_folder(sphere_dataset, tmp_path / "run", planned, progress=False,
                                   time_budget=budget.Budget(0.05))
     assert run.model.grid is not None
-    assert run.budget.decided_at == 8 + FIXED_AT and run.step == run.budget.steps
+    assert run.budget.decisions[0].step == 8 + FIXED_AT and run.step == run.budget.steps
     assert run_folder.recorded_budget(tmp_path / "run") == run.budget
 
 
@@ -119,12 +130,12 @@ def test_a_killed_budgeted_run_continues_to_its_recorded_steps(sphere_dataset, t
     killed = run_cli_process(command, MI_NERF_KILL_AT="step:5")
     assert killed.returncode == -9, killed.stderr[-2000:]
     assert run_folder.recorded_budget(run) == budget.Budget(0.1)
-    # Killed again after the count is fixed (at 5 + FIXED_AT steps).
+    # Killed again after the first decision (at 5 + FIXED_AT steps).
     killed = run_cli_process(command, MI_NERF_KILL_AT=f"step:{FIXED_AT + 5}")
     assert killed.returncode == -9, killed.stderr[-2000:]
     first = json.loads((run / run_folder.CONFIG).read_text())
     recorded = budget.from_record(first["budget"], "config.json")
-    assert recorded.decided_at == 5 + FIXED_AT
+    assert [decision.step for decision in recorded.decisions] == [5 + FIXED_AT]
     # The same command continues it without timing anything again (the record is unchanged);
     # killed once more, --resume ends it.
     killed = run_cli_process(command, MI_NERF_KILL_AT="step:3")
@@ -163,7 +174,7 @@ def test_minutes_with_iters_or_resume_are_refused_without_writing(trained_run, s
 def test_resuming_a_budgeted_run_with_iters_drops_its_budget(sphere_dataset, tmp_path, capsys):
     run = tmp_path / "run"
     assert run_cli(["train", sphere_dataset, "--out", run, *DECAYING, "--minutes", "0.05"]) == 0
-    steps = json.loads((run / run_folder.CONFIG).read_text())["budget"]["steps"]
+    steps = run_folder.recorded_budget(run).steps
     capsys.readouterr()
     assert run_cli(["train", sphere_dataset, "--out", run, "--resume", "--iters", str(steps + 3)]) == 0
     assert "continues past its time budget" in capsys.readouterr().out

@@ -1,33 +1,38 @@
-"""A time budget as a step count, fixed once from the run's own steps, and a schedule stretched to it.
+"""A time budget as a step count, decided from the run's own steps, and a schedule stretched to it.
 
 ``mi-nerf train --minutes M`` starts the run on the configuration's own schedule (its
 ``optimisation.iterations`` I steps) and times its steps. Once it has timed
 :data:`TIMED_STEPS` steps past the occupancy grid's first refresh (and past the
 :data:`COMPILING_STEPS` after it or after a restart, which compile Dr.Jit's kernels), at
-step D, it fixes the run's step count once (:func:`decide`):
+step D_1, it decides the run's step count (:meth:`Budget.with_decision`):
 
-    N = D + max(0, floor((60 M - t_D) / s))
+    N_j = D_j + max(0, floor((60 M - t_j) / s_j))
 
-with t_D the training seconds of the first D steps and s the mean of the timed ones (two
-refresh periods of the grid at the presets' refresh every 16 steps, so the refreshes' cost is
-in s). The steps are timed after the first refresh because until it every sample in the box
-is evaluated: at 800 px a `fast` step before it takes two to three times one after it. From step D on
-the run follows the configuration stretched to N steps (:func:`stretched`), entered where
-the first D steps left its schedule: step k of the run is step u(k) of the stretched
-schedule (:meth:`Budget.schedule_step`),
+with t_j the training seconds of the first D_j steps and s_j the mean of the TIMED_STEPS
+steps before D_j (two refresh periods of the grid at the presets' refresh every 16 steps, so
+the refreshes' cost is in s). The steps are timed after the first refresh because until it
+every sample in the box is evaluated: at 800 px a `fast` step before it takes two to three
+times one after it. Steps keep getting cheaper as the grid culls more of a sharpening field
+(on `blocks` at 800 px from 117 ms a step at step 500 to 66 ms at step 4500), so the run
+decides again halfway through the steps the last decision left, D_(j+1) = D_j + (N_j - D_j) // 2,
+:data:`DECISIONS` times in all.
 
-    u(k) = k N / I                                     for k < D,
-    u(k) = a + (k - D) (N - a) / (N - D)                for k >= D, a = min(D, I) N / I,
+From D_j on the run follows the configuration stretched to N_j steps (:func:`stretched`),
+entered where the steps before left its schedule. In the configuration's own steps, run step
+k follows (:meth:`Budget.planned_step`)
 
-so the first D steps ran at the configuration's own pace, the rest at the pace that ends
-the stretched schedule at step N, and the learning rate is continuous at D.
+    v(k) = min(k, I)                                          before D_1,
+    v(k) = v(D_j) + (k - D_j) (I - v(D_j)) / (N_j - D_j)       from D_j on,
 
-Why the count is fixed once, and the schedule a function of the step: after D a budgeted
-run is deterministic given N, and a resumed run equals the uninterrupted one; a schedule
-on elapsed time would make every step's learning rate depend on the machine's load at that
-moment. The budget is as good as the timed steps' speed is for the rest: a machine whose
-load changes ends the run early or late, and steps get cheaper as the occupancy grid culls
-more of a sharpening field, so a run tends to end before its budget.
+and the stretched schedule's step u(k) = v(k) N_j / I (:meth:`Budget.schedule_step`): the
+learning rate is continuous at each decision and ends at the schedule's final rate at step N.
+
+Why decisions at steps, and the schedule a function of the step: given its decisions a
+budgeted run is deterministic (a run that follows a recorded budget from step 0 equals the
+one that made it), and a run resumed after its decisions equals the uninterrupted one; a
+schedule on elapsed time would make every step's learning rate depend on the machine's
+load at that moment. A run resumed before its first decision times its steps anew; one
+resumed after it keeps its recorded step count and decides no more.
 """
 
 from __future__ import annotations
@@ -40,65 +45,114 @@ from mi_nerf.config import TrainConfig
 from mi_nerf.errors import UserError
 
 TIMED_STEPS = 32
-"""Steps timed before the step count is fixed."""
+"""Steps timed before each decision on the step count."""
 COMPILING_STEPS = 5
 """Steps left out before the timed ones, after the grid's first refresh or a restart: they compile kernels."""
+DECISIONS = 3
+"""Decisions on the step count a run makes: after its first timed steps, then halfway through
+the steps the last decision left, twice."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision:
+    """One decision on a budgeted run's step count."""
+
+    step: int
+    """D_j, the step it was made at."""
+    steps: int
+    """N_j, the step count it fixed."""
+    step_seconds: float
+    """s_j, the mean seconds of the TIMED_STEPS steps before it."""
+    seconds: float
+    """t_j, the training seconds of the first D_j steps."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Budget:
-    """A run's time budget and, once fixed, the steps it was turned into (``budget`` in config.json)."""
+    """A run's time budget and the decisions on its step count (``budget`` in config.json)."""
 
     minutes: float
     """The budget asked for, in minutes of training time (loading, validation and checkpoint
     writes excluded)."""
-    steps: int | None = None
-    """N, the step count it was turned into (the run's optimisation.iterations); None until fixed."""
-    decided_at: int = 0
-    """D, the step at which N was fixed (0 in records written before the count was fixed in the run)."""
     planned: int = 0
-    """I, the configuration's own iterations, whose pace the first D steps followed."""
-    step_seconds: float = math.nan
-    """s, the mean seconds of a timed step."""
-    seconds_at_decision: float = math.nan
-    """t_D, the training seconds of the first D steps."""
+    """I, the configuration's own iterations, whose pace the steps before the first decision follow."""
+    decisions: tuple[Decision, ...] = ()
+    """The decisions so far, in order (none until the first steps are timed)."""
 
     @property
     def decided(self) -> bool:
-        """Whether the step count is fixed."""
-        return self.steps is not None
+        """Whether a step count is fixed."""
+        return bool(self.decisions)
+
+    @property
+    def steps(self) -> int | None:
+        """N, the step count of the last decision (the run's optimisation.iterations); None before one."""
+        return self.decisions[-1].steps if self.decisions else None
+
+    def next_decision(self) -> int | None:
+        """The step from which the next decision is due: 0 before the first, then halfway
+        through the steps the last one left, D + (N - D) // 2; None after DECISIONS of them,
+        or when fewer than 2 TIMED_STEPS steps were left."""
+        if not self.decisions:
+            return 0
+        last = self.decisions[-1]
+        if len(self.decisions) >= DECISIONS or last.steps - last.step < 2 * TIMED_STEPS:
+            return None
+        return last.step + (last.steps - last.step) // 2
+
+    def with_decision(self, step: int, seconds: float, step_seconds: float) -> "Budget":
+        """This budget with one more decision at ``step`` after ``seconds`` of training, at
+        ``step_seconds`` a step: N = step + max(0, floor((60 minutes - seconds) / step_seconds))."""
+        remaining = max(0, math.floor((60.0 * self.minutes - seconds) / step_seconds))
+        return dataclasses.replace(self, decisions=(*self.decisions, Decision(step, step + remaining, step_seconds,
+                                                                               seconds)))
+
+    def in_force(self, step: int) -> Decision | None:
+        """The last decision made at or before ``step`` (None before the first)."""
+        made = [decision for decision in self.decisions if decision.step <= step]
+        return made[-1] if made else None
+
+    def planned_step(self, step: int) -> float:
+        """v(step), the step of the configuration's own schedule (of I steps) that run step
+        ``step`` follows: min(step, I) before the first decision; from decision j on, linear
+        from v(D_j) at D_j to I at N_j (module docstring)."""
+        planned = self.planned or self.steps
+        value, previous = None, None
+        for decision in self.decisions:
+            if decision.step > step:
+                break
+            value = (min(decision.step, planned) if previous is None else
+                     _towards(previous, value, decision.step, planned))
+            previous = decision
+        return float(min(step, planned)) if previous is None else _towards(previous, value, step, planned)
 
     def schedule_step(self, step: int) -> float:
-        """u(step): the step of the schedule stretched to N that run step ``step`` follows
-        (module docstring); only for a decided budget."""
-        steps, decided_at, planned = self.steps, self.decided_at, self.planned or self.steps
-        if step < decided_at:
-            return min(step, planned) * steps / planned
-        start = min(decided_at, planned) * steps / planned
-        return start if steps == decided_at else start + (step - decided_at) * (steps - start) / (steps - decided_at)
+        """u(step) = v(step) N_j / I, the step of the schedule stretched to the step count N_j
+        in force at ``step`` (:func:`stretched`) that run step ``step`` follows."""
+        return self.planned_step(step) * self.in_force(step).steps / (self.planned or self.steps)
 
     def describe(self) -> str:
-        """One line for the user."""
+        """One line for the user on the last decision (or the pending first one)."""
         if not self.decided:
             return f"budget: {self.minutes:g} min; the step count is fixed after {TIMED_STEPS} timed steps"
-        return (f"budget: {self.minutes:g} min -> {self.steps} steps ({self.step_seconds:.3f} s a step, timed "
-                f"over steps {self.decided_at - TIMED_STEPS + 1}-{self.decided_at}, "
-                f"{self.seconds_at_decision:.1f} s trained by then)")
+        last = self.decisions[-1]
+        return (f"budget: {self.minutes:g} min -> {last.steps} steps ({last.step_seconds:.3f} s a step over steps "
+                f"{last.step - TIMED_STEPS + 1}-{last.step}, {last.seconds:.1f} s trained by then)")
+
+
+def _towards(decision: Decision, start: float, step: int, planned: int) -> float:
+    """The planned step at run ``step`` under ``decision``: linear from ``start`` at its step
+    to ``planned`` at its step count."""
+    if decision.steps == decision.step:
+        return start
+    return start + (step - decision.step) * (planned - start) / (decision.steps - decision.step)
 
 
 def first_timed_step(first_refresh: int, started: int) -> int:
     """The first step (1-based count of steps taken) a budget times: the one after the
     grid's ``first_refresh`` (0 without a grid) or the (re)start at step ``started``,
-    whichever is later, and the COMPILING_STEPS after it. The count is fixed at step
-    first + TIMED_STEPS - 1."""
+    whichever is later, and the COMPILING_STEPS after it."""
     return max(first_refresh, started) + COMPILING_STEPS + 1
-
-
-def decide(minutes: float, step: int, seconds: float, step_seconds: float, planned: int) -> Budget:
-    """The budget of ``minutes`` fixed at ``step`` after ``seconds`` of training:
-    N = step + max(0, floor((60 minutes - seconds) / step_seconds))."""
-    remaining = max(0, math.floor((60.0 * minutes - seconds) / step_seconds))
-    return Budget(minutes, step + remaining, step, planned, step_seconds, seconds)
 
 
 def _scaled(count: int, factor: tuple[int, int], least: int = 1) -> int:
@@ -127,21 +181,25 @@ def stretched(config: TrainConfig, steps: int) -> TrainConfig:
 
 
 def as_record(budget: Budget) -> dict:
-    """The plain-dict form config.json holds (the minutes alone until the count is fixed)."""
-    return dataclasses.asdict(budget) if budget.decided else {"minutes": budget.minutes}
+    """The plain-dict form config.json holds."""
+    return dataclasses.asdict(budget)
 
 
 def from_record(record: dict, source: str) -> Budget:
     """The Budget of a config.json's ``budget`` record (UserError when it is malformed).
-    Records of runs that fixed their count before training (with ``calibration_seconds``)
-    read as fixed at step 0."""
+    Records of one decision written before the decisions were listed (``steps``, with
+    ``decided_at``, or with ``calibration_seconds`` from runs that fixed their count before
+    training, i.e. at step 0) read as that one decision."""
     try:
-        if "steps" not in record:
-            return Budget(float(record["minutes"]))
-        steps = int(record["steps"])
-        return Budget(float(record["minutes"]), steps, int(record.get("decided_at", 0)),
-                      int(record.get("planned", steps)), float(record["step_seconds"]),
-                      float(record.get("seconds_at_decision", record.get("calibration_seconds", math.nan))))
+        minutes = float(record["minutes"])
+        if "steps" in record:
+            steps = int(record["steps"])
+            seconds = record.get("seconds_at_decision", record.get("calibration_seconds"))
+            decision = Decision(int(record.get("decided_at", 0)), steps, float(record["step_seconds"]), float(seconds))
+            return Budget(minutes, int(record.get("planned", steps)), (decision,))
+        decisions = tuple(Decision(int(item["step"]), int(item["steps"]), float(item["step_seconds"]),
+                                   float(item["seconds"])) for item in record.get("decisions", ()))
+        return Budget(minutes, int(record.get("planned", 0)), decisions)
     except (KeyError, TypeError, ValueError):
-        raise UserError(f"{source}: the 'budget' record must hold minutes, and once fixed steps, decided_at, "
-                        f"planned and step_seconds, got {record!r}") from None
+        raise UserError(f"{source}: the 'budget' record must hold minutes, planned and decisions (each step, "
+                        f"steps, step_seconds, seconds), got {record!r}") from None

@@ -106,7 +106,7 @@ class TrainingRun:
     """(evaluated samples, rays) of the last steps, oldest first, for the samples-per-step
     rule (mi_nerf.training.batch_size); kept in the checkpoint."""
     budget: budget.Budget | None = None
-    """A budgeted run's time budget (:class:`StepBudget` fixes its step count); None for a run
+    """A budgeted run's time budget (:class:`StepBudget` decides its step count); None for a run
     of fixed steps."""
 
     def __post_init__(self):
@@ -124,13 +124,13 @@ class TrainingRun:
 
     def schedule_step(self) -> float:
         """The step of the configuration's schedule that the next step follows: the step
-        itself, or for a budgeted run past the step its count was fixed at, the stretched
-        schedule's step u(step) (mi_nerf.training.budget); before it, at most the
-        configuration's iterations."""
+        itself, or for a budgeted run from its first decision on, the stretched schedule's
+        step u(step) (mi_nerf.training.budget); before it, at most the configuration's
+        iterations."""
         recorded = self.budget
         if recorded is None:
             return float(self.step)
-        if not recorded.decided or self.step < recorded.decided_at:
+        if recorded.in_force(self.step) is None:
             return float(min(self.step, self.config.optimisation.iterations))
         return recorded.schedule_step(self.step)
 
@@ -249,33 +249,49 @@ class StepTimes:
 
 
 class StepBudget:
-    """Fixes a budgeted run's step count once (mi_nerf.training.budget): it times the steps from
-    budget.first_timed_step on, and after budget.TIMED_STEPS of them sets ``run.budget`` to
-    the decided budget. At the step the count is fixed at (also when a run replays a decided
-    budget from step 0) the run continues as the configuration stretched to it, and
-    ``decided(run)`` is called (the run folder writes its checkpoint and config.json)."""
+    """Decides a budgeted run's step count (mi_nerf.training.budget): once the decision due
+    (Budget.next_decision) has budget.TIMED_STEPS timed steps behind it, from
+    budget.first_timed_step on, it adds the decision to ``run.budget``. A run given a
+    budget with decisions at step 0 follows them without timing anything (a replay); a run
+    resumed after its first decision keeps its recorded count. At each decision's step the
+    run continues as the configuration stretched to its count, and ``decided(run)`` is called
+    after one the run made (the run folder writes its checkpoint and config.json)."""
 
     def __init__(self, run: TrainingRun, decided: Callable[[TrainingRun], None] = lambda run: None):
         self.planned, self.decided = run.config, decided
+        recorded = run.budget
+        self.replay = recorded is not None and recorded.decided and run.step == 0
+        self.deciding = recorded is not None and not recorded.decided
+        if self.deciding:  # its pace before the first decision: the configuration's own iterations
+            run.budget = dataclasses.replace(recorded, planned=run.config.optimisation.iterations)
         refresh = first_refresh(run.config.sampling) if run.model.grid is not None else 0
         self.first = budget.first_timed_step(refresh, run.step)
         self.started = run.step
         self.times = StepTimes(run)
+        if self.replay and recorded.in_force(0) is not None:  # a record decided at step 0 (older runs)
+            self._follow(run, recorded.in_force(0).steps)
 
     def after_step(self, run: TrainingRun) -> None:
         recorded = run.budget
-        if recorded is None or (recorded.decided and run.step != recorded.decided_at):
+        if self.replay:
+            if any(decision.step == run.step for decision in recorded.decisions):
+                self._follow(run, recorded.in_force(run.step).steps)
             return
-        if not recorded.decided:
-            self.times.after_step(run)
-            timed = self.times.durations[self.first - self.started - 1:]
-            if len(timed) < budget.TIMED_STEPS:
-                return
-            run.budget = budget.decide(recorded.minutes, run.step, run.trained_seconds, statistics.mean(timed),
-                                       self.planned.optimisation.iterations)
-        run.config = budget.stretched(self.planned, run.budget.steps)
-        run.total_steps = run.budget.steps
+        if not self.deciding:
+            return
+        self.times.after_step(run)
+        due = recorded.next_decision()
+        timed = self.times.durations[max(0, self.first - self.started - 1):]
+        if due is None or run.step < due or len(timed) < budget.TIMED_STEPS:
+            return
+        run.budget = recorded.with_decision(run.step, run.trained_seconds,
+                                            statistics.mean(timed[-budget.TIMED_STEPS:]))
+        self._follow(run, run.budget.steps)
         self.decided(run)
+
+    def _follow(self, run: TrainingRun, steps: int) -> None:
+        run.config = budget.stretched(self.planned, steps)
+        run.total_steps = steps
 
 
 # --------------------------------------------------------------------------- the standard hooks
@@ -415,9 +431,9 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     resumed to another ``optimisation.iterations`` drops its budget's record), or a new run
     from another run's parameters (``initialise``), on the dataset's images at 1 /
     ``downscale`` of their resolution. ``time_budget``: a new run's budget (:class:`StepBudget`
-    fixes its step count, recorded in config.json with a checkpoint at that step; a fixed
-    budget is followed as recorded). ``announce`` receives the one-line memory estimate (and
-    the budget's lines). Returns the run and its last log record."""
+    decides its step count, each decision recorded in config.json with a checkpoint at its
+    step; a budget with decisions is followed as recorded). ``announce`` receives the
+    one-line memory estimate (and the budget's lines). Returns the run and its last log record."""
     folder = Path(folder)
     announce = announce or (lambda line: None)
     training = load_training_data(dataset, config.logging.validation_views if config.logging.validate_every else 0,

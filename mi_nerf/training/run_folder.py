@@ -3,9 +3,9 @@
 A run folder holds:
 
 - ``config.json``: the dataset path, the downscale factor its images were trained at, the
-  time budget of a ``--minutes`` run (``budget``: minutes, and once the run fixed its step
-  count steps, decided_at, planned, step_seconds, seconds_at_decision; mi_nerf.training.budget),
-  and the nested configuration
+  time budget of a ``--minutes`` run (``budget``: minutes, planned and the decisions on its
+  step count, each step, steps, step_seconds, seconds; mi_nerf.training.budget), and the
+  nested configuration
   (mi_nerf.config.as_dict); the flat one of runs written before the config was nested
   still reads (mi_nerf.config.legacy);
 - ``metrics.jsonl``: one strict-JSON object a line, ``{"step", "loss", "psnr", "lr", "rays",
