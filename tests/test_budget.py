@@ -129,7 +129,7 @@ def test_a_killed_budgeted_run_continues_to_its_recorded_steps(sphere_dataset, t
     # continues the run from that checkpoint and fixes the count after timing steps anew.
     killed = run_cli_process(command, MI_NERF_KILL_AT="step:5")
     assert killed.returncode == -9, killed.stderr[-2000:]
-    assert run_folder.recorded_budget(run) == budget.Budget(0.1)
+    assert run_folder.recorded_budget(run) == budget.Budget(0.1, planned=1000)
     # Killed again after the first decision (at 5 + FIXED_AT steps).
     killed = run_cli_process(command, MI_NERF_KILL_AT=f"step:{FIXED_AT + 5}")
     assert killed.returncode == -9, killed.stderr[-2000:]

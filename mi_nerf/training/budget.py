@@ -116,7 +116,7 @@ class Budget:
         """v(step), the step of the configuration's own schedule (of I steps) that run step
         ``step`` follows: min(step, I) before the first decision; from decision j on, linear
         from v(D_j) at D_j to I at N_j (module docstring)."""
-        planned = self.planned or self.steps
+        planned = self.planned
         value, previous = None, None
         for decision in self.decisions:
             if decision.step > step:
@@ -129,7 +129,7 @@ class Budget:
     def schedule_step(self, step: int) -> float:
         """u(step) = v(step) N_j / I, the step of the schedule stretched to the step count N_j
         in force at ``step`` (:func:`stretched`) that run step ``step`` follows."""
-        return self.planned_step(step) * self.in_force(step).steps / (self.planned or self.steps)
+        return self.planned_step(step) * self.in_force(step).steps / self.planned
 
     def describe(self) -> str:
         """One line for the user on the last decision (or the pending first one)."""
@@ -199,7 +199,7 @@ def from_record(record: dict, source: str) -> Budget:
             return Budget(minutes, int(record.get("planned", steps)), (decision,))
         decisions = tuple(Decision(int(item["step"]), int(item["steps"]), float(item["step_seconds"]),
                                    float(item["seconds"])) for item in record.get("decisions", ()))
-        return Budget(minutes, int(record.get("planned", 0)), decisions)
+        return Budget(minutes, int(record["planned"]) if decisions else int(record.get("planned", 0)), decisions)
     except (KeyError, TypeError, ValueError):
         raise UserError(f"{source}: the 'budget' record must hold minutes, planned and decisions (each step, "
                         f"steps, step_seconds, seconds), got {record!r}") from None

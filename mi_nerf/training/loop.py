@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import statistics
@@ -262,12 +263,11 @@ class StepBudget:
         recorded = run.budget
         self.replay = recorded is not None and recorded.decided and run.step == 0
         self.deciding = recorded is not None and not recorded.decided
-        if self.deciding:  # its pace before the first decision: the configuration's own iterations
-            run.budget = dataclasses.replace(recorded, planned=run.config.optimisation.iterations)
         refresh = first_refresh(run.config.sampling) if run.model.grid is not None else 0
         self.first = budget.first_timed_step(refresh, run.step)
-        self.started = run.step
-        self.times = StepTimes(run)
+        self.previous = run.trained_seconds
+        self.timed: collections.deque[float] = collections.deque(maxlen=budget.TIMED_STEPS)
+        """The last timed steps' seconds."""
         if self.replay and recorded.in_force(0) is not None:  # a record decided at step 0 (older runs)
             self._follow(run, recorded.in_force(0).steps)
 
@@ -279,13 +279,14 @@ class StepBudget:
             return
         if not self.deciding:
             return
-        self.times.after_step(run)
+        if run.step >= self.first:
+            self.timed.append(run.trained_seconds - self.previous)
+        self.previous = run.trained_seconds
         due = recorded.next_decision()
-        timed = self.times.durations[max(0, self.first - self.started - 1):]
-        if due is None or run.step < due or len(timed) < budget.TIMED_STEPS:
+        if run.step < due or len(self.timed) < budget.TIMED_STEPS:
             return
-        run.budget = recorded.with_decision(run.step, run.trained_seconds,
-                                            statistics.mean(timed[-budget.TIMED_STEPS:]))
+        run.budget = recorded.with_decision(run.step, run.trained_seconds, statistics.mean(self.timed))
+        self.deciding = run.budget.next_decision() is not None
         self._follow(run, run.budget.steps)
         self.decided(run)
 
@@ -440,6 +441,8 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
                                   downscale)
     recorded = _resumed_budget(folder, config, announce) if resume_run else time_budget
     run = start(training, config, initialise)
+    if recorded is not None and not recorded.decided:  # the pace before the first decision
+        recorded = dataclasses.replace(recorded, planned=run.config.optimisation.iterations)
     run.budget = recorded
     if resume_run:
         resume(run, folder / run_folder.CHECKPOINT)
