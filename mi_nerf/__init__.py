@@ -17,9 +17,11 @@ The package is layered; each subpackage imports only those listed before it:
 - ``cli``: the ``mi-nerf`` command.
 
 Importing the package points Dr.Jit at a working libLLVM (:func:`mi_nerf.backend.prepare_llvm`)
-before anything can import Dr.Jit.
+before anything can import Dr.Jit, and stops OpenBLAS's threads spinning after each product
+(:func:`mi_nerf.backend.prepare_openblas`) before anything can import numpy.
 """
 
 from mi_nerf import backend as _backend
 
 _backend.prepare_llvm()
+_backend.prepare_openblas()

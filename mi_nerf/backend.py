@@ -105,6 +105,25 @@ def prepare_llvm() -> None:
         os.environ["DRJIT_LIBLLVM_PATH"] = path
 
 
+OPENBLAS_THREAD_TIMEOUT = "4"
+"""OpenBLAS's idle spin after a product, as log2 of CPU cycles (its range is 4-30; OpenBLAS's
+own default, 28, is about 0.1 s here): 2^4 cycles, so its threads sleep as soon as a product
+ends. The host products (mi_nerf.fields.blas) alternate with Dr.Jit kernels on the same cores,
+and a spinning OpenBLAS thread takes a core from Dr.Jit's pool: on 2 cores an 800 x 800 `fast`
+render took 3.6-3.7 s with it against 4.7-4.9 s without (alternated), and the training step
+after each occupancy-grid refresh (whose products run on the host) was 55 ms slower than the
+others without it and not slower with it (docs/measurements.md, "OpenBLAS's idle spin")."""
+
+
+def prepare_openblas() -> None:
+    """Set OPENBLAS_THREAD_TIMEOUT (:data:`OPENBLAS_THREAD_TIMEOUT`) unless the user chose one.
+
+    OpenBLAS reads it when it loads, with numpy; afterwards this has no effect.
+    """
+    if "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", OPENBLAS_THREAD_TIMEOUT)
+
+
 def _check_llvm(drjit_module) -> None:
     version = drjit_module.detail.llvm_version()
     loaded = os.environ.get("DRJIT_LIBLLVM_PATH", "the default search")

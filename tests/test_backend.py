@@ -1,6 +1,9 @@
 """The backend guard: a working libLLVM is chosen before Dr.Jit loads, bad ones are refused."""
 
 import glob
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -36,6 +39,22 @@ def test_an_old_llvm_is_refused_with_the_fix_instead_of_aborting(tmp_path):
 def test_a_missing_llvm_path_is_refused(tmp_path):
     result = run_cli_process(["inspect", tmp_path], DRJIT_LIBLLVM_PATH=str(tmp_path / "libLLVM.so"))
     assert result.returncode == 2 and "could not load libLLVM" in result.stderr
+
+
+def _timeout_seen(code: str, **environment: str) -> str:
+    """OPENBLAS_THREAD_TIMEOUT as a fresh interpreter sees it after running ``code``."""
+    child = {key: value for key, value in os.environ.items() if key != "OPENBLAS_THREAD_TIMEOUT"}
+    child.update(environment)
+    result = subprocess.run([sys.executable, "-c", f"{code}; import os; print(os.environ.get('OPENBLAS_THREAD_TIMEOUT'))"],
+                            env=child, capture_output=True, text=True, check=True)
+    return result.stdout.strip()
+
+
+def test_openblas_threads_stop_spinning_unless_the_user_chose_otherwise():
+    assert _timeout_seen("import mi_nerf, numpy") == backend.OPENBLAS_THREAD_TIMEOUT == "4"
+    assert _timeout_seen("import mi_nerf", OPENBLAS_THREAD_TIMEOUT="12") == "12"
+    # OpenBLAS reads it when numpy loads: set afterwards it would only mislead, so it is not.
+    assert _timeout_seen("import numpy, mi_nerf") == "None"
 
 
 def test_cuda_without_a_gpu_is_a_clear_error(tmp_path):

@@ -281,6 +281,7 @@ def info() -> dict:
         "blas": _CONFIG().decode() if _CONFIG is not None else "unknown (thread count not controlled)",
         "core": _CORENAME().decode() if _CORENAME is not None else "unknown",
         "threads": int(_GET_THREADS()) if _GET_THREADS is not None else None,
+        "thread_timeout": os.environ.get("OPENBLAS_THREAD_TIMEOUT"),
         "drjit_threads": int(dr.thread_count()),
         "min_inner": MIN_INNER,
         "min_macs": MIN_MACS,
