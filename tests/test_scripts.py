@@ -54,3 +54,18 @@ def test_compile_cost_counts_the_kernels_a_first_run_compiles(sphere_dataset, tm
     assert first["total_seconds"] == pytest.approx(first["warmup_seconds"] + first["after_seconds"], abs=0.02)
     assert first["kernels_compiled"] > 0 and first["compile_seconds"] > 0
     assert again["kernels_compiled"] < first["kernels_compiled"]
+
+
+def test_the_grid_refresh_cost_times_every_position_of_the_cycle(sphere_dataset):
+    """scripts/bench/grid_refresh_cost.py on a few steps of a small grid: one median per
+    position in the refresh cycle, and the refreshing step takes at least its refresh."""
+    import json
+
+    completed = run_script("bench/grid_refresh_cost.py", "--data", sphere_dataset, "--steps", "20", "--after", "4",
+                           "--set", "sampling.rays_per_step=64", "--set", "sampling.grid_resolution=16",
+                           "--set", "sampling.grid_warmup=2", "--set", "sampling.grid_update_every=4",
+                           "--set", "field.levels=4", "--threads", "1", timeout=300)
+    summary = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert sorted(summary["by_position_ms"]) == ["0", "1", "2", "3"] and summary["grid_update_every"] == 4
+    assert 0 < summary["refresh_alone_ms"] <= summary["refresh_step_ms"]
+    assert summary["ordinary_step_ms"] > 0 and 0 < summary["occupied_fraction"] <= 1
