@@ -194,3 +194,14 @@ def test_eval_renders_with_the_threshold_it_is_given(hash_run, tmp_path):
               for threshold in ("0", "0.01")}
     assert scores["0"]["psnr"] != scores["0.01"]["psnr"], "the threshold reached the renderer"
     assert abs(scores["0"]["psnr"] - scores["0.01"]["psnr"]) < 1.0
+
+
+def test_a_batch_whose_rays_all_miss_the_box_evaluates_nothing():
+    """The pass over the intervals runs only on rays that cross the box: with none, no sample."""
+    batch = rays_at_sphere(count=50)
+    away = dataclasses.replace(batch, directions=-batch.directions)  # from z = -3 towards -z
+    packed, evaluated = march.march(sphere_model(field=SolidSphere()), away)
+    assert evaluated == 0
+    np.testing.assert_array_equal(packed.colour.numpy(), 1.0)
+    for name in ("opacity", "distance", "median_distance", "z_depth"):
+        np.testing.assert_array_equal(getattr(packed, name).numpy(), 0.0, err_msg=name)

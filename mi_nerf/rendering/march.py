@@ -5,9 +5,10 @@ a dense (R, S) layout, so compositing and the early-termination masks touch all 
 candidates in every segment, and it colours every sample it evaluates. Rendering needs
 neither (instant-ngp's and nerfacc's marching):
 
-1. one pass over the R x S uniform intervals queries the occupancy grid at their midpoints
-   (with a grid) and packs each ray's kept intervals in order: their ids, and per ray their
-   count and offset;
+1. one pass over the S uniform intervals of the rays that cross the box queries the
+   occupancy grid at their midpoints (with a grid) and packs each ray's kept intervals in
+   order: their sample numbers, and per ray their count and offset (rays that miss the box,
+   more than half of an 800 px view of `blocks` or `plant`, keep none and cost no pass);
 2. the rays then march through their kept intervals in segments of ``segment_samples``
    kept intervals, then twice, four times as many (each segment costs a fixed amount of
    tracing and host synchronisation, so they grow). A segment runs only on the rays still
@@ -105,9 +106,10 @@ class _Candidates(NamedTuple):
 
 
 class _PackedMarch:
-    """One packed render of R rays: their box segments, their kept intervals, packed (flat ids
-    ray * S + sample in order, per ray their count and the offset of the first), and the
-    running per-ray sums of the compositing (module docstring, step 3), Float or Array3f (R)."""
+    """One packed render of R rays: their box segments, their kept intervals, packed (their
+    sample numbers in 0 .. S - 1, ray by ray in order; per ray their count and the offset of the
+    first), and the running per-ray sums of the compositing (module docstring, step 3), Float or
+    Array3f (R)."""
 
     def __init__(self, model, rays):
         self.model = model
@@ -119,7 +121,7 @@ class _PackedMarch:
                                                       model.near, model.far)
         self.length = t_end - self.t_start
         self.ray_count = dr.width(self.t_start)
-        self.kept_ids, self.kept_count, self.offset = self._pack_kept_intervals()
+        self.kept_samples, self.kept_count, self.offset = self._pack_kept_intervals()
         self.optical_depth, self.opacity, self.weighted_t, self.median = (
             dr.zeros(backend.Float, self.ray_count) for _ in range(4))
         self.weighted_colour = dr.zeros(backend.Array3f, self.ray_count)
@@ -138,15 +140,23 @@ class _PackedMarch:
         return dr.fma(direction, t, origin)
 
     def _pack_kept_intervals(self):
-        """(kept ids UInt32 (K), kept count UInt32 (R), offset UInt32 (R)) of the non-empty
-        intervals in occupied grid cells (module docstring, step 1)."""
-        ray, sample = sampling.sample_indices(self.ray_count, self.sample_count)
+        """(kept sample numbers UInt32 (K), kept count UInt32 (R), offset UInt32 (R)) of the
+        non-empty intervals in occupied grid cells (module docstring, step 1), found on the
+        rays that cross the box only."""
+        kept_count = dr.zeros(backend.UInt32, self.ray_count)
+        crossing = dr.compress(self.length > 0)
+        if dr.width(crossing) == 0:
+            return dr.zeros(backend.UInt32, 0), kept_count, kept_count
+        slot, sample = sampling.sample_indices(dr.width(crossing), self.sample_count)
+        ray = dr.gather(backend.UInt32, crossing, slot)
         _, midpoint, delta = self._interval(ray, sample)
         keep = delta > 0
         if self.model.grid is not None:
             keep &= self.model.grid.query(backend.as_columns(self._points(ray, midpoint)))
-        kept_count = dr.block_sum(backend.UInt32(keep), self.sample_count)
-        return dr.compress(keep), kept_count, dr.prefix_sum(kept_count)
+        dr.scatter(kept_count, dr.block_sum(backend.UInt32(keep), self.sample_count), crossing)
+        kept = dr.compress(keep)  # local flat ids slot * S + sample
+        samples = kept % self.sample_count if dr.width(kept) else kept
+        return samples, kept_count, dr.prefix_sum(kept_count)
 
     def run(self) -> int:
         """March the rays through their kept intervals in growing segments, each on the rays
@@ -206,8 +216,8 @@ class _PackedMarch:
         ray = dr.gather(backend.UInt32, live, slot // size)
         rank = first + slot % size
         valid = rank < dr.gather(backend.UInt32, self.kept_count, ray)
-        flat_id = dr.gather(backend.UInt32, self.kept_ids, dr.gather(backend.UInt32, self.offset, ray) + rank, valid)
-        near_edge, midpoint, delta = self._interval(ray, dr.select(valid, flat_id - ray * self.sample_count, 0))
+        sample = dr.gather(backend.UInt32, self.kept_samples, dr.gather(backend.UInt32, self.offset, ray) + rank, valid)
+        near_edge, midpoint, delta = self._interval(ray, sample)
         return _Candidates(ray, valid, near_edge, midpoint, dr.select(valid, delta, 0.0))
 
     def _densities(self, candidates: _Candidates):
