@@ -122,6 +122,29 @@ def test_density_range_is_the_clipped_exponential():
         assert all(np.all(np.isfinite(value.grad.numpy())) for value in parameters.values())
 
 
+@pytest.mark.parametrize("host", [True, False])
+def test_the_density_alone_is_the_heads_first_output(host):
+    """density_at computes only the head's density row (the grid refresh, meshes): the sigma of
+    density_and_features and of the float64 reference, on either route of the products."""
+    from mi_nerf.fields import blas
+    from mi_nerf.fields.encoding import positional_encoding
+
+    field = HashGridField(SMALL, seed=6)
+    generator = np.random.default_rng(7)
+    arrays = field.to_numpy()
+    arrays["hash.table"] = generator.uniform(-1, 1, arrays["hash.table"].shape).astype(np.float32)
+    arrays["density.1.bias"] = generator.normal(size=arrays["density.1.bias"].shape).astype(np.float32)
+    field.from_numpy(arrays)
+    points, directions = random_points(4096, seed=8)
+    features = field._grid_features(TensorXf(points)).numpy().astype(np.float64)
+    reference, _ = numpy_mlps(arrays, features, positional_encoding(TensorXf(directions), 2).numpy().astype(np.float64))
+    with blas.force(host):
+        alone = field.density_at(TensorXf(points)).numpy()
+        together = field.density_and_features(TensorXf(points))[0].numpy()
+    np.testing.assert_allclose(alone, reference, rtol=1e-4)
+    np.testing.assert_allclose(alone, together, rtol=1e-5)
+
+
 def test_culled_evaluation_runs_the_field_only_at_kept_samples():
     settings = config.resolve("fast", None, ["field.levels=4", "field.table_size_log2=10", "sampling.samples_coarse=32"])
     model = NeRFModel(settings, splits.SceneBounds(np.array([[-1.0] * 3, [1.0] * 3]), 0.5, 8.0))

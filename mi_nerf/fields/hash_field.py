@@ -28,6 +28,11 @@ from mi_nerf.fields.layers import affine, relu, sigmoid, uniform_weights
 LOG_DENSITY_RANGE = (-15.0, 11.0)
 
 
+def _density(log_density):
+    """sigma = exp(clip(s, -15, 11)) of the density head's first output s, 1 / scene unit."""
+    return dr.exp(dr.clip(log_density, *LOG_DENSITY_RANGE))
+
+
 def hash_encoding(config: HashFieldConfig, seed: int):
     """The ``drjit.nn.HashGridEncoding`` of ``config``'s levels and sizes, its table drawn
     from ``seed`` (U(-1e-4, 1e-4))."""
@@ -107,14 +112,20 @@ class HashGridField(HashGridParameters):
     def density_and_features(self, points):
         """(sigma (N,), geometry features g (geometry_features, N)) at (3, N) box-normalised
         points: the density MLP's outputs (s, g), sigma = exp(clip(s, -15, 11))."""
-        hidden = relu(affine(self._parameters, "density.0", self._grid_features(points)))
-        output = affine(self._parameters, "density.1", hidden)
-        sigma = dr.exp(dr.clip(output[0], *LOG_DENSITY_RANGE))
-        return sigma, output[1:]
+        output = affine(self._parameters, "density.1", self._density_hidden(points))
+        return _density(output[0]), output[1:]
 
     def density_at(self, points):
-        """sigma (N,) at (3, N) box-normalised points."""
-        return self.density_and_features(points)[0]
+        """sigma (N,) at (3, N) box-normalised points, from the head's first row alone: the
+        occupancy grid's refreshes and meshes need no features (a refresh of 64^3 points took
+        92 ms against 116-125 ms with the whole head, on 2 cores)."""
+        weight, bias = (self._parameters[f"density.1.{kind}"] for kind in ("weight", "bias"))
+        head = {"sigma.weight": weight[0:1], "sigma.bias": bias[0:1]}
+        return _density(affine(head, "sigma", self._density_hidden(points))[0])
+
+    def _density_hidden(self, points):
+        """TensorXf (hidden_width, N): the density MLP's hidden layer at (3, N) box-normalised points."""
+        return relu(affine(self._parameters, "density.0", self._grid_features(points)))
 
     def colour_from(self, features, directions):
         """rgb (3, N) from :meth:`density_and_features`' (geometry_features, N) features seen
