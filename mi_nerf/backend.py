@@ -110,9 +110,10 @@ OPENBLAS_THREAD_TIMEOUT = "4"
 own default, 28, is about 0.1 s here): 2^4 cycles, so its threads sleep as soon as a product
 ends. The host products (mi_nerf.fields.blas) alternate with Dr.Jit kernels on the same cores,
 and a spinning OpenBLAS thread takes a core from Dr.Jit's pool: on 2 cores an 800 x 800 `fast`
-render took 3.6-3.7 s with it against 4.7-4.9 s without (alternated), and the training step
-after each occupancy-grid refresh (whose products run on the host) was 55 ms slower than the
-others without it and not slower with it (docs/measurements.md, "OpenBLAS's idle spin")."""
+render of `blocks` took 3.35-3.77 s with it against 4.03-5.03 s without (alternated), and the
+training step after each occupancy-grid refresh (whose products run on the host) was 47-53 ms
+slower than the others without it and not slower with it (docs/measurements.md, "OpenBLAS's
+idle spin")."""
 
 
 def prepare_openblas() -> None:

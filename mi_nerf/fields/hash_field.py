@@ -118,7 +118,7 @@ class HashGridField(HashGridParameters):
     def density_at(self, points):
         """sigma (N,) at (3, N) box-normalised points, from the head's first row alone: the
         occupancy grid's refreshes and meshes need no features (a refresh of 64^3 points took
-        92 ms against 116-125 ms with the whole head, on 2 cores)."""
+        106-114 ms against 128-150 ms with the whole head, on 2 cores; docs/measurements.md)."""
         weight, bias = (self._parameters[f"density.1.{kind}"] for kind in ("weight", "bias"))
         head = {"sigma.weight": weight[0:1], "sigma.bias": bias[0:1]}
         return _density(affine(head, "sigma", self._density_hidden(points))[0])

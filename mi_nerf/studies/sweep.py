@@ -74,14 +74,14 @@ class StretchSchedule:
     def __init__(self, run: loop.TrainingRun, budget_seconds: float):
         self.budget = budget_seconds
         self.requested = run.config
-        self.times = loop.StepTimes(run)
+        self.times = loop.StepTimes(run, RECENT_STEPS)
 
     def after_step(self, run: loop.TrainingRun) -> None:
         self.times.after_step(run)
         if run.step % RECENT_STEPS:
             return
         remaining = self.budget - run.trained_seconds
-        expected = max(run.step + int(remaining / statistics.median(self.times.durations[-RECENT_STEPS:])), 1)
+        expected = max(run.step + int(remaining / statistics.median(self.times.durations)), 1)
         run.total_steps = expected
         schedule = budget.stretched(self.requested, expected).optimisation
         run.learning_rate = lambda step: learning_rate_at(schedule, step)

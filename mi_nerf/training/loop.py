@@ -238,10 +238,11 @@ def fit(run: TrainingRun, hooks: Sequence[Hook] = (), until: Callable[[TrainingR
 
 
 class StepTimes:
-    """Records the training seconds of each step of ``run`` from now on (``durations``, in order)."""
+    """Records the training seconds of each step of ``run`` from now on (``durations``, in
+    order): the last ``keep`` of them."""
 
-    def __init__(self, run: TrainingRun):
-        self.durations: list[float] = []
+    def __init__(self, run: TrainingRun, keep: int):
+        self.durations: collections.deque[float] = collections.deque(maxlen=keep)
         self.previous = run.trained_seconds
 
     def after_step(self, run: TrainingRun) -> None:
@@ -265,9 +266,7 @@ class StepBudget:
         self.deciding = recorded is not None and not recorded.decided
         refresh = first_refresh(run.config.sampling) if run.model.grid is not None else 0
         self.first = budget.first_timed_step(refresh, run.step)
-        self.previous = run.trained_seconds
-        self.timed: collections.deque[float] = collections.deque(maxlen=budget.TIMED_STEPS)
-        """The last timed steps' seconds."""
+        self.times = StepTimes(run, budget.TIMED_STEPS)
         if self.replay and recorded.in_force(0) is not None:  # a record decided at step 0 (older runs)
             self._follow(run, recorded.in_force(0).steps)
 
@@ -279,13 +278,11 @@ class StepBudget:
             return
         if not self.deciding:
             return
-        if run.step >= self.first:
-            self.timed.append(run.trained_seconds - self.previous)
-        self.previous = run.trained_seconds
-        due = recorded.next_decision()
-        if run.step < due or len(self.timed) < budget.TIMED_STEPS:
+        self.times.after_step(run)
+        # The last TIMED_STEPS steps are all timed ones (from self.first on) from this step on.
+        if run.step < max(recorded.next_decision(), self.first + budget.TIMED_STEPS - 1):
             return
-        run.budget = recorded.with_decision(run.step, run.trained_seconds, statistics.mean(self.timed))
+        run.budget = recorded.with_decision(run.step, run.trained_seconds, statistics.mean(self.times.durations))
         self.deciding = run.budget.next_decision() is not None
         self._follow(run, run.budget.steps)
         self.decided(run)
