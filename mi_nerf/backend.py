@@ -30,9 +30,11 @@ if TYPE_CHECKING:  # for type checkers: the Dr.Jit array types of either backend
     Bool = drjit.llvm.ad.Bool | drjit.cuda.ad.Bool
     Float64 = drjit.llvm.ad.Float64 | drjit.cuda.ad.Float64
     Array3f = drjit.llvm.ad.Array3f | drjit.cuda.ad.Array3f
+    Array3u = drjit.llvm.ad.Array3u | drjit.cuda.ad.Array3u
+    ArrayXf = drjit.llvm.ad.ArrayXf | drjit.cuda.ad.ArrayXf
     TensorXf = drjit.llvm.ad.TensorXf | drjit.cuda.ad.TensorXf
 
-ARRAY_TYPES = ("Float", "Float64", "UInt32", "Bool", "Array3f", "TensorXf")
+ARRAY_TYPES = ("Float", "Float64", "UInt32", "Bool", "Array3f", "Array3u", "ArrayXf", "TensorXf")
 
 
 def __getattr__(name: str):

@@ -52,7 +52,7 @@ def test_parameter_shapes_and_round_trip():
     assert shapes["colour.0.weight"] == (16, 7 + encoded_width(2))
     assert shapes["colour.2.weight"] == (3, 16) and shapes["colour.2.bias"] == (3,)
     # Coarse levels are dense: (4+1)^3 and (8+1)^3 vertices, finer ones hashed into 2^10.
-    assert shapes["hash.table"][0] == field.encoding.n_params and shapes["hash.table"][0] <= 4 * 2**10 * 2
+    assert shapes["hash.table"][0] == field.grid.parameter_count and shapes["hash.table"][0] <= 4 * 2**10 * 2
     diffuse = HashGridField(dataclasses.replace(SMALL, view_dependent=False), seed=1)
     assert diffuse.parameter_shapes()["colour.0.weight"] == (16, 7)
     other = HashGridField(SMALL, seed=2)

@@ -69,3 +69,17 @@ def test_the_grid_refresh_cost_times_every_position_of_the_cycle(sphere_dataset)
     assert sorted(summary["by_position_ms"]) == ["0", "1", "2", "3"] and summary["grid_update_every"] == 4
     assert 0 < summary["refresh_alone_ms"] <= summary["refresh_step_ms"]
     assert summary["ordinary_step_ms"] > 0 and 0 < summary["occupied_fraction"] <= 1
+
+
+def test_the_hash_grid_speed_times_both_encodings_forward_and_backward():
+    """scripts/bench/hash_grid_speed.py on two small batches: a median for each encoding, role
+    and batch (the script itself refuses to time encodings whose features differ)."""
+    import json
+
+    completed = run_script("bench/hash_grid_speed.py", "--points", "64,300", "--repeats", "1",
+                           "--set", "field.levels=4", "--threads", "1", timeout=300)
+    summary = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert summary["levels"] == 4 and summary["threads"] == 1
+    assert [(row["points"], row["role"]) for row in summary["results"]] == [
+        (64, "forward"), (64, "backward"), (300, "forward"), (300, "backward")]
+    assert all(row["mi_nerf_ms"] > 0 and row["drjit_ms"] > 0 for row in summary["results"])

@@ -9,9 +9,9 @@
 
 The grid's level resolutions grow geometrically from ``base_resolution`` to
 ``finest_resolution``; tables hold at most 2^table_size_log2 entries per level (coarse
-levels are dense). It uses ``drjit.nn.HashGridEncoding``; the table is one parameter
-('hash.table') so the optimizer owns it like every other weight. Sizes:
-:class:`mi_nerf.config.HashFieldConfig`.
+levels are dense). The grid is :mod:`mi_nerf.fields.hash_grid` (``drjit.nn.HashGridEncoding``'s
+function, in one pass over the levels); its table is one parameter ('hash.table'), so the
+optimizer owns it like every other weight. Sizes: :class:`mi_nerf.config.HashFieldConfig`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from mi_nerf import backend
 from mi_nerf.fields.encoding import encoded_width, positional_encoding
 from mi_nerf.fields.base_field import DENSITY, ParameterSet
+from mi_nerf.fields.hash_grid import HashGrid
 from mi_nerf.config import HashFieldConfig
 from mi_nerf.fields.layers import affine, relu, sigmoid, uniform_weights
 
@@ -33,21 +33,10 @@ def _density(log_density):
     return dr.exp(dr.clip(log_density, *LOG_DENSITY_RANGE))
 
 
-def hash_encoding(config: HashFieldConfig, seed: int):
-    """The ``drjit.nn.HashGridEncoding`` of ``config``'s levels and sizes, its table drawn
-    from ``seed`` (U(-1e-4, 1e-4))."""
-    return dr.nn.HashGridEncoding(
-        backend.Float, 3, n_levels=config.levels, n_features_per_level=config.features_per_level,
-        hashmap_size=2**config.table_size_log2, base_resolution=config.base_resolution,
-        per_level_scale=config.per_level_scale, init_scale=1e-4, rng=dr.rng(seed))
-
-
-def grid_features(encoding, table, points):
-    """TensorXf (levels x features, N) of ``encoding`` with the flat parameter ``table`` at
-    (3, N) box-normalised points (clamped to the box)."""
-    encoding.data = table.array
-    unit = dr.clip(0.5 * (points + 1.0), 0.0, 1.0)
-    return backend.as_columns(encoding(backend.as_array3f(unit)))
+def hash_grid(config: HashFieldConfig) -> HashGrid:
+    """The :class:`~mi_nerf.fields.hash_grid.HashGrid` of ``config``'s levels and sizes."""
+    return HashGrid(config.levels, config.features_per_level, 2**config.table_size_log2, config.base_resolution,
+                    config.per_level_scale)
 
 
 class HashGridParameters(ParameterSet):
@@ -58,8 +47,8 @@ class HashGridParameters(ParameterSet):
 
     def __init__(self, config: HashFieldConfig, seed: int):
         self.config = config
-        self.encoding = hash_encoding(config, seed)
-        self._table_size = self.encoding.n_params
+        self.grid = hash_grid(config)
+        self._table_size = self.grid.parameter_count
         self._parameters: dict = {}
         self.from_numpy(self._initial_parameters(seed))
 
@@ -73,8 +62,9 @@ class HashGridParameters(ParameterSet):
         return shapes
 
     def _grid_features(self, points):
-        """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points."""
-        return grid_features(self.encoding, self._parameters["hash.table"], points)
+        """TensorXf (levels x features, N) of the hash grid at (3, N) box-normalised points
+        (clamped to the box): the grid at u = (x_n + 1) / 2."""
+        return self.grid(self._parameters["hash.table"].array, 0.5 * (points + 1.0))
 
 
 class HashGridField(HashGridParameters):
@@ -100,7 +90,7 @@ class HashGridField(HashGridParameters):
 
     def _initial_parameters(self, seed: int) -> dict[str, np.ndarray]:
         generator = np.random.default_rng(seed)
-        parameters = {"hash.table": np.asarray(self.encoding.data.numpy(), dtype=np.float32)}
+        parameters = {"hash.table": self.grid.initial_table(seed)}
         for name, shape in self.parameter_shapes().items():
             if name.endswith(".bias"):
                 parameters[name] = np.zeros(shape, dtype=np.float32)

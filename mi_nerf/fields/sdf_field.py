@@ -256,7 +256,7 @@ class SDFField(HashGridParameters):
         config = self.config
         shapes = self.parameter_shapes()
         parameters = {name: np.zeros(shape, np.float32) for name, shape in shapes.items()}
-        parameters["hash.table"] = np.asarray(self.encoding.data.numpy(), dtype=np.float32)
+        parameters["hash.table"] = self.grid.initial_table(seed)
         parameters["sharpness"][:] = config.initial_sharpness
         hidden = config.hidden_width
         parameters["geometry.0.weight"][:, :3] = sphere_directions(hidden, generator)

@@ -105,7 +105,7 @@ STAGE_FUNCTIONS = [
     ("mi_nerf.model", "normalize_to_box", "encoding"),
     ("mi_nerf.fields.mlp_field", "positional_encoding", "encoding"),
     ("mi_nerf.fields.hash_field", "positional_encoding", "encoding"),
-    ("mi_nerf.fields.hash_field", "grid_features", "encoding: hash grid (gathers)"),
+    ("mi_nerf.fields.hash_grid", "HashGrid.__call__", "encoding: hash grid (gathers)"),
     ("mi_nerf.fields.hash_field", "HashGridField.density_and_features", "density MLP"),
     ("mi_nerf.fields.hash_field", "HashGridField.colour_from", "colour MLP"),
     ("mi_nerf.rendering.compositing", "composite_rays", "compositing"),
