@@ -101,3 +101,22 @@ def test_cameras_without_images_equal_the_loaded_split(sphere_dataset):
     split = splits.load_split(sphere_dataset, "train", with_depth=False)
     np.testing.assert_array_equal(camera_to_world, split.camera_to_world)
     assert intrinsics == split.intrinsics and (intrinsics.width, intrinsics.height) == (24, 16)
+
+
+def test_a_split_is_loaded_into_one_array_without_a_second_copy(make_dataset):
+    """The images (and depth) are read straight into the split's arrays: the load's peak
+    allocation is the arrays themselves plus one image's decoding, not the arrays twice."""
+    import tracemalloc
+
+    from mi_nerf.data import splits
+
+    dataset = make_dataset("sphere", 48, 48, (12, 0, 1), spp=2)
+    tracemalloc.start()
+    try:
+        split = splits.load_split(dataset, "train")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    arrays = split.images.nbytes + split.depth.nbytes + split.depth_mask.nbytes
+    assert split.images.shape == (12, 48, 48, 4) and split.images.dtype == np.float32
+    assert peak < arrays + split.images.nbytes / 2, (peak, arrays)
