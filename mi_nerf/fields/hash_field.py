@@ -48,14 +48,13 @@ class HashGridParameters(ParameterSet):
     def __init__(self, config: HashFieldConfig, seed: int):
         self.config = config
         self.grid = hash_grid(config)
-        self._table_size = self.grid.parameter_count
         self._parameters: dict = {}
         self.from_numpy(self._initial_parameters(seed))
 
     def _shapes_with(self, layers: dict, **others: tuple[int, ...]) -> dict[str, tuple[int, ...]]:
         """Name -> shape of the table, ``others`` and each layer's weight and bias, from
         ``layers``: name -> weight shape (out, in)."""
-        shapes = {"hash.table": (self._table_size,), **others}
+        shapes = {"hash.table": (self.grid.parameter_count,), **others}
         for name, shape in layers.items():
             shapes[f"{name}.weight"] = shape
             shapes[f"{name}.bias"] = (shape[0],)

@@ -76,7 +76,7 @@ class HashGrid:
         self._scale = backend.Float(scales)
         self._resolution, self._offset, self._size = (backend.UInt32(values)
                                                       for values in (resolutions, offsets, sizes))
-        self._dense = dr.mask_t(backend.Float)(dense)
+        self._dense = backend.Bool(dense)
 
     @property
     def parameter_count(self) -> int:
@@ -115,17 +115,22 @@ class HashGrid:
         lower = 1.0 - upper
         resolution, first, size = (dr.gather(backend.UInt32, values, level)
                                    for values in (self._resolution, self._offset, self._size))
-        dense = dr.gather(type(self._dense), self._dense, level)
+        dense = dr.gather(backend.Bool, self._dense, level)
+        mask = size - 1
+        # Per axis, the terms of both corner coordinates (x0 and x0 + 1), shared by the 8 corners.
+        keys = [[corner[axis], corner[axis] + 1] for axis in range(3)]
+        square = resolution * resolution
+        dense_terms = [keys[0], [key * resolution for key in keys[1]], [key * square for key in keys[2]]]
+        hash_terms = [keys[0], *([key * backend.UInt32(prime) for key in keys[axis + 1]]
+                                 for axis, prime in enumerate(PRIMES))]
         features = [backend.Float(0.0)] * self.features_per_level
         for vertex in range(8):
             up = [(vertex >> axis) & 1 for axis in range(3)]
-            key = [corner[axis] + 1 if up[axis] else corner[axis] for axis in range(3)]
             factors = [upper[axis] if up[axis] else lower[axis] for axis in range(3)]
             weight = factors[0] * factors[1] * factors[2]
-            dense_index = key[0] + key[1] * resolution + key[2] * (resolution * resolution)
-            dense_index = dr.minimum(dr.select(dense_index >= size, dense_index - size, dense_index), size - 1)
-            multiplied = [key[1] * backend.UInt32(PRIMES[0]), key[2] * backend.UInt32(PRIMES[1])]
-            hashed_index = (key[0] ^ multiplied[0] ^ multiplied[1]) & (size - 1)
+            dense_index = dense_terms[0][up[0]] + dense_terms[1][up[1]] + dense_terms[2][up[2]]
+            dense_index = dr.minimum(dr.select(dense_index >= size, dense_index - size, dense_index), mask)
+            hashed_index = (hash_terms[0][up[0]] ^ hash_terms[1][up[1]] ^ hash_terms[2][up[2]]) & mask
             index = first + dr.select(dense, dense_index, hashed_index)
             values = dr.gather(backend.ArrayXf, table, index, shape=(self.features_per_level, dr.width(index)))
             for feature in range(self.features_per_level):
