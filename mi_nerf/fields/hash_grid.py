@@ -16,9 +16,9 @@ arithmetic and gather, at 16 levels), and at a training step's size that tracing
 autodiff bookkeeping cost more than the kernels. Here one lane per (level, point), L N lanes
 in all, reads its level's constants from small arrays, so a call traces the 8 corners once,
 and its kernels hold no level constant or batch width as a literal (a new width compiles
-nothing). ``scripts/bench/hash_grid_speed.py`` times the two: 2.3-4x at 2,048-16,384 points,
-1.7-2x at 131,072-262,144, forward and backward (docs/measurements.md, "The hash grid in one
-pass"). The modulo is a subtraction for dense levels (their index is below 2 n_l: every
+nothing). ``scripts/bench/hash_grid_speed.py`` times the two: 1.8-5.8x at 2,048-16,384
+points, 1.3-2.1x at 131,072-262,144, forward and backward, in two runs (docs/measurements.md,
+"The hash grid in one pass"). The modulo is a subtraction for dense levels (their index is below 2 n_l: every
 coordinate is at most r_l) and a mask for hashed ones (n_l a power of two), as an integer
 division by a value held in an array costs a scalar division per lane.
 """
