@@ -22,11 +22,13 @@ transmittance, weights, colours and their adjoints). A coarse + fine model evalu
 coarse and Nc + Nf fine samples per ray. Peak step bytes = 4 x ACTIVATION_FACTOR x rays x
 sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers the
 backward pass's transient adjoints and Dr.Jit's own copies. A packed step (a single-field
-model, mi_nerf.rendering.packed) keeps only its evaluated samples' activations, in compacted
-tensors, and no (R, S) layout: PACKED_ACTIVATION_FACTOR instead (every sample evaluated,
-the step peaked at 0.37-0.48x the dense step's growth: `surface` 0.30 against 0.78 GB,
-`fast` 0.20 against 0.37 GB at 1024 rays; 1.21 and 0.64 GB packed at 4096 rays; the
-estimate is then 1.0-1.3x the measured growth). A render chunk has no AD graph
+model, mi_nerf.rendering.packed) peaks as the dense one does when every sample is evaluated:
+with every ray crossing the scene box, no grid and no early termination, 3 steps on 2
+cores grew the process by 0.78 (dense) and 0.78 GB (packed) for `surface` at 1024 rays
+(0.81 GB estimated), 0.36 and 0.38 GB for `fast` at 1024 rays (0.45 GB), 1.41 and 1.47 GB at
+4096 rays (1.80 GB). A step's own culling (rays that miss the box, the occupancy grid, early
+termination) only lowers its peak: on a dataset where 29% of the rays cross the box, the same
+`fast` steps grew by 0.20 and 0.59 GB. A render chunk has no AD graph
 but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
 (widest layer + RENDER_FLOATS) floats per sample of the larger pass; a single-field model
 renders packed (mi_nerf.rendering.march), about PACKED_FLOATS per interval (its layout's bound: an
@@ -62,7 +64,6 @@ from mi_nerf.errors import UserError
 GB = 1e9
 BYTES_PER_FLOAT = 4
 ACTIVATION_FACTOR = 1.5
-PACKED_ACTIVATION_FACTOR = 0.7  # a packed training step (module docstring)
 RENDER_FLOATS = 24
 FORWARD_FACTOR = 8.0  # a render chunk keeps several evaluated layer outputs of both passes alive
 PACKED_FLOATS = 8  # a packed render's interval pass (ids, mask, position)
@@ -136,10 +137,10 @@ def trains_packed(config: TrainConfig) -> bool:
 
 
 def step_bytes_per_ray(config: TrainConfig) -> float:
-    """Estimated peak bytes of a training step per ray of the batch, every sample evaluated."""
+    """Estimated peak bytes of a training step per ray of the batch, every sample evaluated
+    (packed or dense: module docstring)."""
     per_sample = field_floats(config.field) + RENDER_FLOATS
-    factor = PACKED_ACTIVATION_FACTOR if trains_packed(config) else ACTIVATION_FACTOR
-    return BYTES_PER_FLOAT * factor * per_sample * sum(samples_per_pass(config))
+    return BYTES_PER_FLOAT * ACTIVATION_FACTOR * per_sample * sum(samples_per_pass(config))
 
 
 def widest_layer(field: MLPFieldConfig | HashFieldConfig) -> int:

@@ -7,11 +7,15 @@ peak (VmHWM, mi_nerf.memory.peak_resident_gb) less the resident memory just befo
 - lattice: a mesh of an analytic sphere on a SIZE^3 lattice;
 - load: DATASET's train split at 1 / DOWNSCALE;
 - step: three training steps of the `surface` preset on SIZE rays of DATASET, every sample
-  evaluated (no grid, no early termination), in the preset's dense layout;
-- packed-step: the same, packed (mi_nerf.rendering.packed).
+  evaluated (no grid, no early termination, and the scene box widened to hold the cameras,
+  so that every ray crosses it: :func:`every_ray_crossing`), in the preset's dense layout;
+- packed-step: the same, packed (mi_nerf.rendering.packed);
+- fast-step: the same for the `fast` preset, packed (its own layout).
 """
 
+import json
 import os
+import shutil
 import sys
 import tempfile
 
@@ -35,8 +39,8 @@ def warm_up(kind: str, dataset: str = "") -> None:
         files.read_png(f"{dataset}/train/r_0.png")
         files.read_exr(f"{dataset}/train/r_0_depth.exr")
     else:
-        probe(kind, {"generate": 8, "surface": 100, "batch": 16, "lattice": 8, "step": 32, "packed-step": 32}[kind],
-              dataset)
+        probe(kind, {"generate": 8, "surface": 100, "batch": 16, "lattice": 8, "step": 32, "packed-step": 32,
+                     "fast-step": 32}[kind], dataset)
 
 
 def probe(kind: str, size: int, dataset: str = "", downscale: int = 1) -> None:
@@ -64,28 +68,49 @@ def probe(kind: str, size: int, dataset: str = "", downscale: int = 1) -> None:
         from mi_nerf.data import splits
 
         splits.load_split(dataset, "train", downscale=downscale)
-    elif kind in ("step", "packed-step"):
+    elif kind in STEPS:
         from mi_nerf.training import loop
 
-        config = step_config(size, packed=kind == "packed-step")
+        config = step_config(size, *STEPS[kind])
         loop.fit(loop.start(loop.load_training_data(dataset), config), [], until=lambda run: run.step >= 3)
     else:
         raise SystemExit(f"unknown probe {kind!r}")
 
 
-def step_config(rays: int, packed: bool = False):
-    """The `surface` preset on ``rays`` rays a step, every sample evaluated, no validation;
-    ``packed``: trained packed instead of in the preset's dense layout."""
+def every_ray_crossing(dataset: str) -> str:
+    """A copy of ``dataset`` whose scene box reaches twice the camera distance: the cameras lie
+    inside it, so every ray crosses it and no sample is skipped as outside the box."""
+    copy = os.path.join(tempfile.mkdtemp(), "dataset")
+    shutil.copytree(dataset, copy)
+    with open(os.path.join(copy, "dataset.json")) as handle:
+        metadata = json.load(handle)
+    reach = 2.0 * metadata["camera_distance"]
+    metadata["bounding_box"] = [[-reach] * 3, [reach] * 3]
+    with open(os.path.join(copy, "dataset.json"), "w") as handle:
+        json.dump(metadata, handle)
+    return copy
+
+
+STEPS = {"step": (False, "surface"), "packed-step": (True, "surface"), "fast-step": (True, "fast")}
+"""The step kinds: (packed, preset)."""
+
+
+def step_config(rays: int, packed: bool = False, preset: str = "surface"):
+    """``preset`` on ``rays`` rays a step, every sample evaluated (no grid, no early
+    termination), no validation; ``packed``: trained packed, else in the dense layout."""
     from mi_nerf import config
 
-    return config.resolve("surface", None, [f"sampling.rays_per_step={rays}", "sampling.termination_threshold=0",
+    return config.resolve(preset, None, [f"sampling.rays_per_step={rays}", "sampling.termination_threshold=0",
                                             "sampling.grid_resolution=0", "logging.validate_every=0",
                                             f"sampling.packed={str(packed).lower()}"])
 
 
 if __name__ == "__main__":
     backend.use("llvm")
-    warm_up(sys.argv[1], *sys.argv[3:4])
+    kind, data = sys.argv[1], sys.argv[3:4]
+    if kind in STEPS:
+        data = [every_ray_crossing(*data)]
+    warm_up(kind, *data)
     before = resident_bytes()
-    probe(sys.argv[1], int(sys.argv[2]), *sys.argv[3:4], *map(int, sys.argv[4:5]))
+    probe(kind, int(sys.argv[2]), *data, *map(int, sys.argv[4:5]))
     print(memory.peak_resident_gb() * memory.GB - before)

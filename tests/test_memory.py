@@ -100,7 +100,7 @@ def test_render_chunks_follow_the_budget():
 def test_training_says_its_memory_and_splits_under_a_small_budget(sphere_dataset, tmp_path, capsys):
     run = tmp_path / "run"
     arguments = ["train", str(sphere_dataset), "--out", str(run), "--preset", "tiny", "--iters", "3",
-                 "--set", "logging.validate_every=0", "--set", "optimisation.memory_budget_gb=0.0025"]
+                 "--set", "logging.validate_every=0", "--set", "optimisation.memory_budget_gb=0.005"]
     assert cli.main(arguments) == 0
     out = capsys.readouterr().out
     assert "memory: about" in out and "2 micro-batches of 128 rays" in out

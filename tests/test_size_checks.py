@@ -130,15 +130,18 @@ def test_estimates_are_within_2x_of_the_measured_growth(sphere_dataset, kind):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["step", "packed-step"])
-def test_the_surface_step_estimate_is_within_2x_of_the_measured_growth(sphere_dataset, kind):
-    """An sdf step runs its geometry at seven points a sample (measured at 1024 rays on the
-    24 px sphere: dense 0.78 GB against 0.81 GB estimated, packed 0.30 GB against 0.38 GB)."""
-    from memory_probe import step_config
+@pytest.mark.parametrize("kind", ["step", "packed-step", "fast-step"])
+def test_the_step_estimate_covers_the_measured_growth_within_2x(sphere_dataset, kind):
+    """An sdf step runs its geometry at seven points a sample; a packed step keeps as much as a
+    dense one. Measured at 1024 rays on the 24 px sphere, every ray crossing the box: `surface`
+    dense and packed 0.78 GB against 0.81 GB estimated, `fast` packed 0.38 against 0.45 GB (the
+    packed estimates were 0.38 and 0.21 GB when the plan took a packed step for smaller)."""
+    from memory_probe import STEPS, step_config
 
-    estimated = memory.step_bytes_per_ray(step_config(1024, packed=kind == "packed-step")) * 1024
+    estimated = memory.step_bytes_per_ray(step_config(1024, *STEPS[kind])) * 1024
     growth = measured_growth(kind, 1024, sphere_dataset)
-    assert 0.5 <= estimated / growth <= 2.0, (estimated, growth)
+    # The plan sizes micro-batches by this estimate: it may be generous, not short.
+    assert 0.9 <= estimated / growth <= 2.0, (estimated, growth)
 
 
 @pytest.mark.slow
