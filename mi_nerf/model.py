@@ -216,21 +216,23 @@ class NeRFModel:
         (rays, samples evaluated, residual sums: TensorXf (2,) of the eikonal and curvature
         residuals over them, or None).
 
-        Without a grid, ``stop`` or ``in_segments`` every sample is evaluated. Otherwise only
-        the kept samples of :meth:`_candidates` are, and with ``in_segments`` only those of
-        rays not yet opaque (:meth:`_in_segments`); the others count as empty space (tau 0).
+        Only the kept samples of :meth:`_candidates` are evaluated (without a grid or
+        ``stop``, the non-empty intervals: a ray that misses the box costs no field sample),
+        and with ``in_segments`` only those of rays not yet opaque (:meth:`_in_segments`); the
+        others count as empty space (tau 0), which is what they would composite to anyway.
         ``step``: the training step (the SDF field's cos-annealing), None when rendering.
         """
         columns, midpoints, keep = self._candidates(rays, edges, stop)
-        if self.grid is None and stop is None and not in_segments:
-            field_samples, kept = self.field_samples(field, *columns, step), dr.width(midpoints.array)
-        elif in_segments:
+        if in_segments:
             index, kept, found, evaluated = self._in_segments(field, columns, keep, step, edges.shape[1] - 1)
             field_samples = self._expand(field, found, evaluated)
         else:
             index, inverse, kept = culling.compact(keep)
-            found = None if kept == 0 else self.field_samples(field, *_selected(columns, index), step)
-            field_samples = self._expand(field, found, keep, inverse)
+            if kept == dr.width(keep):  # nothing to skip: no gathers
+                field_samples = self.field_samples(field, *columns, step)
+            else:
+                found = None if kept == 0 else self.field_samples(field, *_selected(columns, index), step)
+                field_samples = self._expand(field, found, keep, inverse)
         residual_sums = None if field_samples.residuals is None else dr.sum(field_samples.residuals, axis=1)
         return self._composite(field, field_samples, edges, rays), kept, residual_sums
 

@@ -219,3 +219,42 @@ def test_single_pass_early_termination_matches_the_full_evaluation():
     # Without a grid the samples in front of the sphere are evaluated too; those behind its
     # front surface are not.
     assert marched.coarse_samples < 0.85 * full.coarse_samples, (marched.coarse_samples, full.coarse_samples)
+
+
+def test_rays_that_miss_the_box_cost_the_coarse_and_fine_networks_nothing(monkeypatch):
+    # The classic coarse + fine model has no grid: only the empty intervals of rays that miss
+    # the box are skipped, and everything is as if they had been evaluated.
+    model = sphere_model("sampling.samples_coarse=16", "sampling.samples_fine=16")
+    model.coarse = type(model.fine)(model.config.field, seed=1)  # two MLP fields, not the analytic sphere
+    batch = rays_at_sphere(96, spread=2.5)  # the box's edge is at spread 1.33: about half miss it
+    _, _, hits = sampling.clip_to_box(batch.origins, batch.directions, model.box_min, model.box_max, model.near,
+                                      model.far)
+    hit_count = int(dr.count(hits)[0])
+    assert 20 < hit_count < 76
+    parameters = model.parameters()
+
+    def render():
+        dr.enable_grad(parameters)
+        output = model(batch, rng=dr.rng(seed=5))
+        loss = sum(dr.mean(dr.square(rendered.colour - 0.3), axis=None) + dr.mean(rendered.distance)
+                   for rendered in (output.coarse, output.final))
+        dr.backward(loss)
+        gradients = {name: value.grad.numpy() for name, value in parameters.items()}
+        dr.disable_grad(parameters)
+        return output, gradients
+
+    skipped, skipped_gradients = render()
+    compact = culling.compact
+    monkeypatch.setattr(culling, "compact", lambda mask: compact(dr.full(Bool, True, dr.width(mask))))
+    full, full_gradients = render()
+    assert (skipped.coarse_samples, skipped.fine_samples) == (hit_count * 16, hit_count * 32)
+    assert (full.coarse_samples, full.fine_samples) == (96 * 16, 96 * 32)
+    for name in ("colour", "opacity", "distance", "z_depth"):
+        for skipped_pass, full_pass in ((skipped.coarse, full.coarse), (skipped.final, full.final)):
+            np.testing.assert_allclose(getattr(skipped_pass, name).numpy(), getattr(full_pass, name).numpy(),
+                                       rtol=1e-5, atol=1e-6, err_msg=name)
+    missed = ~hits.numpy()
+    np.testing.assert_array_equal(skipped.final.colour.numpy()[:, missed], 1.0)
+    for name, gradient in skipped_gradients.items():
+        assert np.any(gradient != 0.0), name
+        np.testing.assert_allclose(gradient, full_gradients[name], rtol=1e-4, atol=1e-7, err_msg=name)

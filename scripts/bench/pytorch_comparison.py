@@ -25,10 +25,13 @@ users write it (after nerf-pytorch): ``nn.Linear`` layers, ``torch.cat`` for the
 the view branch, positional encoding by ``torch.cat`` of sin/cos, stratified coarse samples,
 ``sample_pdf`` importance samples, the fine network on the sorted coarse + fine samples,
 the network run in chunks of 65,536 samples, ``raw2outputs`` compositing on white,
-MSE(coarse) + MSE(fine) and ``torch.optim.Adam``. Network samples per step are rays x
-(Nc + Nc + Nf) on both sides. Reported: the median step time and samples per second of each
-side, each mi_nerf route's ratio (mi_nerf / PyTorch), and the share of the wall time the worker processes
-got on the CPU (below 1 means other processes competed). The last line is one JSON object.
+MSE(coarse) + MSE(fine) and ``torch.optim.Adam``. PyTorch's network runs on rays x
+(Nc + Nc + Nf) samples a step; mi_nerf's on the non-empty ones only: its intervals are clipped
+to the scene box, so a ray that misses the box costs no network sample (about half of them on
+`blocks`). Reported: the median step time and samples per second of each side, each mi_nerf
+route's speed-up per step (PyTorch's step time / mi_nerf's, the same rays and loss) and per
+network sample, and the share of the wall time the worker processes got on the CPU (below 1
+means other processes competed). The last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -321,14 +324,17 @@ def main() -> None:
                              "cpu_share": round(sum(entry["cpu_seconds"] for entry in entries)
                                                 / sum(entry["seconds"] for entry in entries) / arguments.threads, 3)}
         torch_side = summary.pop("torch")
-        ratios = {side: round(entry["samples_per_s"] / torch_side["samples_per_s"], 3) for side, entry in summary.items()}
-        results[name] = {"mi_nerf": summary, "pytorch": torch_side, "ratios": ratios}
+        ratios = {side: round(torch_side["step_s"] / entry["step_s"], 3) for side, entry in summary.items()}
+        sample_ratios = {side: round(entry["samples_per_s"] / torch_side["samples_per_s"], 3)
+                         for side, entry in summary.items()}
+        results[name] = {"mi_nerf": summary, "pytorch": torch_side, "ratios": ratios, "sample_ratios": sample_ratios}
         mi_sides = " | ".join(f"{side} {entry['step_s']:.3f} s/step ({entry['samples_per_s']:,} samples/s, cpu share "
-                              f"{entry['cpu_share']}, {ratios[side]:.2f}x)" for side, entry in summary.items())
+                              f"{entry['cpu_share']}; {ratios[side]:.2f}x a step, {sample_ratios[side]:.2f}x a sample)"
+                              for side, entry in summary.items())
         print(f"{name}: {config['depth']}x{config['width']}, {config['samples_coarse']} + {config['samples_fine']} "
               f"samples, {config['rays']} rays | {mi_sides} | PyTorch {torch_side['step_s']:.3f} s/step "
-              f"({torch_side['samples_per_s']:,} samples/s, cpu share {torch_side['cpu_share']}); x: mi_nerf / PyTorch",
-              flush=True)
+              f"({torch_side['samples_per_s']:,} samples/s, cpu share {torch_side['cpu_share']}); x: PyTorch's time / "
+              f"mi_nerf's", flush=True)
     print(json.dumps({"threads": arguments.threads, "cores": affinity, "rounds": arguments.rounds,
                       "ratios": {name: result["ratios"] for name, result in results.items()}, "configs": results}))
 
