@@ -22,13 +22,13 @@ transmittance, weights, colours and their adjoints). A coarse + fine model evalu
 coarse and Nc + Nf fine samples per ray. Peak step bytes = 4 x ACTIVATION_FACTOR x rays x
 sum over passes of samples x (field + render floats); ACTIVATION_FACTOR covers the
 backward pass's transient adjoints and Dr.Jit's own copies. A packed step (a single-field
-model, mi_nerf.rendering.packed) peaks as the dense one does when every sample is evaluated:
-with every ray crossing the scene box, no grid and no early termination, 3 steps on 2
-cores grew the process by 0.78 (dense) and 0.78 GB (packed) for `surface` at 1024 rays
-(0.81 GB estimated), 0.36 and 0.38 GB for `fast` at 1024 rays (0.45 GB), 1.41 and 1.47 GB at
-4096 rays (1.80 GB). A step's own culling (rays that miss the box, the occupancy grid, early
-termination) only lowers its peak: on a dataset where 29% of the rays cross the box, the same
-`fast` steps grew by 0.20 and 0.59 GB. A render chunk has no AD graph
+model, mi_nerf.rendering.packed) peaks as the dense one does when every sample is evaluated
+(tests/memory_probe.py: every ray crossing the scene box, no grid, no early termination, 3
+steps): `surface` at 1024 rays grew the process by 0.78 GB dense and packed (0.81 GB
+estimated), `fast` packed by 0.38 GB at 1024 rays (0.45 GB) and 1.48 GB at 4096 (1.80 GB).
+A step's own culling (rays that miss the box, the occupancy grid, early termination) only
+lowers its peak: where 29% of the rays cross the box, the `surface` steps grew by 0.30 GB.
+A render chunk has no AD graph
 but keeps several evaluated layer outputs of both passes alive: about FORWARD_FACTOR x
 (widest layer + RENDER_FLOATS) floats per sample of the larger pass; a single-field model
 renders packed (mi_nerf.rendering.march), about PACKED_FLOATS per interval (its layout's bound: an

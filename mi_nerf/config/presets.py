@@ -57,7 +57,7 @@ PRESETS: dict[str, Preset] = {
          "logging": validate_and_save_every(500)}),
     "cpu": Preset(
         "the classic coarse + fine NeRF sized for 2 CPU cores: 4x128 MLPs with a softplus density, (32, 64) "
-        "samples, 512 rays, random backgrounds and a decaying distortion loss, about ten minutes at 100 px",
+        "samples, 512 rays, random backgrounds and a decaying distortion loss, about six minutes at 100 px",
         {"field": dict(kind="mlp", mlp_depth=4, width=128, skip_layer=2, direction_width=64,
                        position_frequencies=8, direction_frequencies=4, density_activation="softplus"),
          "sampling": dict(rays_per_step=512, samples_coarse=32, samples_fine=64),
