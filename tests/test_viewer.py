@@ -293,3 +293,33 @@ def test_ctrl_c_during_train_view_writes_the_step_checkpoint_and_frees_the_port(
     assert written is not None, error
     assert int(checkpoint.read(run / "checkpoint.npz")["step"]) == int(written.group(1)) > 0
     serve.check_address("127.0.0.1", port)
+
+
+def test_view_stops_on_sigint_even_when_started_with_sigint_ignored(trained_run):
+    # A script's background job (`mi-nerf view RUN &`) starts with SIGINT ignored, and Python
+    # then installs no KeyboardInterrupt handler: the viewer must install its own.
+    import signal
+    import subprocess
+    import sys
+
+    from mi_nerf.viewer import serve
+
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "view", str(trained_run), "--port", str(port)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        said = []
+        for line in process.stdout:  # viser's banner, then the viewer's own line
+            said.append(line)
+            if line.startswith("viewer at"):
+                break
+        assert said and said[-1].startswith("viewer at"), "".join(said)
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0 and "viewer stopped" in output, output
+    serve.check_address("127.0.0.1", port)

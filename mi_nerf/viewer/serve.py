@@ -9,6 +9,7 @@ command line reads its defaults while building its parser).
 
 from __future__ import annotations
 
+import signal
 import socket
 import sys
 from pathlib import Path
@@ -99,10 +100,13 @@ def frame_chunks(config) -> tuple[int, int]:
 
 
 def serve(source: session.Source, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT) -> None:
-    """Serve ``source`` and render on this thread until Ctrl-C; the port is released on return."""
+    """Serve ``source`` and render on this thread until Ctrl-C (SIGINT); the port is released on
+    return. SIGINT is handled here whatever the process inherited: a job that a script starts in
+    the background begins with SIGINT ignored, and Python then installs no handler of its own."""
     from mi_nerf.viewer import session
 
     server = open_server(host, port)
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         viewer = session.Session(server, source)
         announce(host, port)
@@ -113,4 +117,5 @@ def serve(source: session.Source, host: str = DEFAULT_HOST, port: int = DEFAULT_
     except KeyboardInterrupt:
         print("viewer stopped", file=sys.stderr)
     finally:
+        signal.signal(signal.SIGINT, previous_handler)
         server.stop()
