@@ -222,7 +222,7 @@ class NeRFModel:
         others count as empty space (tau 0), which is what they would composite to anyway.
         ``step``: the training step (the SDF field's cos-annealing), None when rendering.
         """
-        columns, midpoints, keep = self._candidates(rays, edges, stop)
+        columns, _, keep = self._candidates(rays, edges, stop)
         if in_segments:
             index, kept, found, evaluated = self._in_segments(field, columns, keep, step, edges.shape[1] - 1)
             field_samples = self._expand(field, found, evaluated)
