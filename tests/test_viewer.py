@@ -2,6 +2,7 @@
 command's refusals, and that ``train --view`` leaves the training bit for bit as it was.
 The browser test is tests/test_viewer_browser.py."""
 
+import contextlib
 import math
 import re
 import socket
@@ -16,6 +17,17 @@ from mi_nerf.data import cameras
 from mi_nerf.errors import UserError
 from mi_nerf.rendering.images import RenderedImage
 from mi_nerf.viewer import outputs, serve, viewpoints
+
+
+@contextlib.contextmanager
+def reaped(process):
+    """``process`` for the block; killed and waited for if it still runs when the block ends."""
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
 
 
 def free_port() -> int:
@@ -273,21 +285,16 @@ def test_ctrl_c_during_train_view_writes_the_step_checkpoint_and_frees_the_port(
     from mi_nerf.training import checkpoint
 
     run, port = tmp_path / "run", free_port()
-    process = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "train", str(sphere_dataset), "--out", str(run),
-                                *TINY_TRAIN, "--iters", "100000", "--set", "logging.checkpoint_every=100000",
-                                "--set", "logging.log_every=5", "--view", "--port", str(port)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    with reaped(subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "train", str(sphere_dataset), "--out", str(run),
+                                  *TINY_TRAIN, "--iters", "100000", "--set", "logging.checkpoint_every=100000",
+                                  "--set", "logging.log_every=5", "--view", "--port", str(port)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)) as process:
         deadline = time.monotonic() + 60
         while not (run / "metrics.jsonl").exists() or not (run / "metrics.jsonl").read_text().strip():
             assert process.poll() is None and time.monotonic() < deadline, "training did not start"
             time.sleep(0.2)
         process.send_signal(signal.SIGINT)
         _, error = process.communicate(timeout=60)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
     assert process.returncode == 130, error
     written = re.search(r"wrote \S+checkpoint\.npz at step (\d+)", error)
     assert written is not None, error
@@ -302,13 +309,10 @@ def test_view_stops_on_sigint_even_when_started_with_sigint_ignored(trained_run)
     import subprocess
     import sys
 
-    from mi_nerf.viewer import serve
-
     port = free_port()
-    process = subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "view", str(trained_run), "--port", str(port)],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    try:
+    with reaped(subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "view", str(trained_run), "--port", str(port)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))) as process:
         said = []
         for line in process.stdout:  # viser's banner, then the viewer's own line
             said.append(line)
@@ -317,9 +321,5 @@ def test_view_stops_on_sigint_even_when_started_with_sigint_ignored(trained_run)
         assert said and said[-1].startswith("viewer at"), "".join(said)
         process.send_signal(signal.SIGINT)
         output, _ = process.communicate(timeout=30)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
     assert process.returncode == 0 and "viewer stopped" in output, output
     serve.check_address("127.0.0.1", port)
