@@ -141,4 +141,3 @@ class HashGrid:
             destination = lane + (level * (self.features_per_level - 1) + feature) * width
             dr.scatter(output, features[feature], destination, mode=dr.ReduceMode.Permute)
         return backend.TensorXf(output, (rows, count))
-
