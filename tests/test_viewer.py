@@ -173,6 +173,27 @@ def test_frames_refine_level_by_level_once_the_camera_rests(viewer_session):
     assert viewer.render_next() and client.frames[-1] == (32, 64, 3)
 
 
+def test_a_tab_whose_first_camera_message_came_before_its_callback_still_gets_frames(viewer_session):
+    """viser calls the connect callback on a thread after the tab's first camera message, whose
+    camera callbacks it has already run: with no other message (a camera at rest) the tab must
+    still get its first frame."""
+    from unittest import mock
+
+    viewer, camera = viewer_session
+    wxyz, position = viewpoints.viser_pose(camera.camera_to_world)
+    callbacks = []
+    client = mock.MagicMock(client_id=7)
+    client.camera = types.SimpleNamespace(wxyz=wxyz, position=position, fov=viewpoints.vertical_fov(camera.intrinsics),
+                                          image_width=200, image_height=100, on_update=callbacks.append)
+    assert not viewer.pending()
+    viewer._connect(client)
+    assert len(callbacks) == 1  # registered, never called: no camera message comes after it
+    tab = viewer.tabs[7]
+    assert tab.viewpoint is not None and (tab.viewpoint.width, tab.viewpoint.height) == (200, 100)
+    np.testing.assert_allclose(tab.viewpoint.camera_to_world, camera.camera_to_world, atol=1e-6)
+    assert viewer.pending()
+
+
 def test_a_frame_the_camera_leaves_is_dropped_between_chunks(viewer_session):
     viewer, camera = viewer_session
     client, tab = _fake_tab(camera, 200, 100, outputs.COLOUR)

@@ -11,6 +11,7 @@ functions."""
 
 import io
 import re
+import time
 
 import numpy as np
 import pytest
@@ -50,6 +51,38 @@ def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
                 # under the panel (top right)
                 return viewer.name, camera.name, (float(column), float(row))
     pytest.fail("no dataset camera's frustum is on the page from another")
+
+
+def _scored(camera: str) -> str:
+    """A pattern of the panel's depth-error line for dataset camera ``camera``: (AbsRel, δ<1.01)."""
+    return re.escape(camera) + r"\s*\(expected depth\): AbsRel (\S+) · δ<1.01 (\S+)"
+
+
+def _wait_for_text(page, pattern: str, timeout: float = TIMEOUT_MS) -> None:
+    """Wait until the page's text matches the regular expression ``pattern``."""
+    page.wait_for_function("pattern => new RegExp(pattern).test(document.body.innerText)", arg=pattern,
+                           timeout=timeout)
+
+
+def _jump_by_frustum(page, driver, start: str, name: str, pixel: tuple[float, float]) -> None:
+    """With the depth error shown, stand at dataset camera ``start`` and click camera ``name``'s
+    frustum at ``pixel`` until the tab jumps there and scores it. The panel scores a dataset
+    camera only once the browser's camera has reached it, so each click waits for that, and a
+    missed one is tried again (on 2 busy cores a camera's move takes seconds)."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    deadline = time.monotonic() + TIMEOUT_MS / 1000
+    while True:
+        if page.locator(f'input[value="{start}"]').count() == 0:  # the first try, or a click on another frustum
+            driver.pick(page, "dataset camera", start)
+        _wait_for_text(page, _scored(start))
+        page.mouse.click(*pixel)
+        try:
+            _wait_for_text(page, _scored(name), timeout=5000)
+            return
+        except PlaywrightTimeout:
+            if time.monotonic() > deadline:
+                raise
 
 
 @pytest.fixture(scope="module")
@@ -111,18 +144,11 @@ def test_the_viewer_in_chromium(viewed_run, viewed_dataset, tmp_path):
                 notice = page.locator(f"#{driver.SOFTWARE_WEBGL_NOTICE} .mantine-Notification-closeButton")
                 if notice.count():
                     notice.click()
-                start, name, (x, y) = _frustum_on_page(viewed_run)
-                driver.pick(page, "dataset camera", start)
-                page.wait_for_timeout(1000)  # the camera's move and the notice's closing
-                page.mouse.click(x, y)  # on that camera's frustum: the tab jumps there
-                page.wait_for_function(f"() => document.querySelector('input[value=\"{name}\"]') !== null",
-                                       timeout=TIMEOUT_MS)
-                driver.pick(page, "dataset camera", "test r_0")
                 driver.pick(page, "output", "depth error")
-                metrics = page.get_by_text(re.compile(r"AbsRel \S+"))
-                metrics.wait_for(timeout=TIMEOUT_MS)
-                shown = re.search(r"test r_0\s*\(expected depth\): AbsRel (\S+) · δ<1.01 (\S+)", metrics.inner_text())
-                assert shown is not None, metrics.inner_text()
+                _jump_by_frustum(page, driver, *_frustum_on_page(viewed_run))
+                driver.pick(page, "dataset camera", "test r_0")
+                _wait_for_text(page, _scored("test r_0"))
+                shown = re.search(_scored("test r_0"), page.inner_text("body"))
             finally:
                 browser.close()
         assert run_cli(["render", viewed_run, "--split", "test", "--out", tmp_path / "test"]) == 0

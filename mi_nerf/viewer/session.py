@@ -245,6 +245,9 @@ class Session:
         tab.jumped_to = self.first
         with self.lock:
             self.tabs[client.client_id] = tab
+        # viser calls this after the tab's first camera message, on another thread, so that
+        # message may have found no camera callback yet; its camera is read here.
+        self._camera_moved(tab, client.camera)
 
     def _disconnect(self, client) -> None:
         with self.lock:
