@@ -311,6 +311,24 @@ def test_profile_records_roles_and_shapes():
     assert all(value >= 0 for record in records for value in record[4:])
 
 
+def test_the_step_profile_counts_the_hash_tables_gradient_as_backward_not_adam(sphere_dataset):
+    """Dr.Jit defers the hash table's gradient (a scatter-add over points x levels) until Adam
+    reads it; the profile evaluates it in the backward stage, so no Adam kernel is wider than
+    the largest parameter. 4096 rays x 16 samples x 4 levels of lanes against a table of at
+    most 4 x 2^10 x 2 entries, so the scatter would be the wider."""
+    import json
+
+    completed = run_script("bench/profile_step.py", "--preset", "tiny", "--data", sphere_dataset, "--steps", "1",
+                           "--warmup", "1", "--threads", "2", "--set", "field.kind=hash",
+                           "--set", "field.levels=4", "--set", "field.table_size_log2=10",
+                           "--set", "sampling.rays_per_step=4096", timeout=300)
+    summary = json.loads(completed.stdout.strip().splitlines()[-1])
+    largest = summary["largest_kernel_by_stage"]
+    scatter = "backward: scatter-adds (hash table and bias gradients, atomics)"
+    assert largest[scatter] > 4 * summary["largest_parameter"]
+    assert 0 < largest["adam"] <= summary["largest_parameter"]
+
+
 def test_the_step_profile_runs_and_accounts_for_its_host_products(sphere_dataset):
     """scripts/bench/profile_step.py end to end on the tiny preset, every product on the host: its
     last line is the JSON summary, with every host product's shape and a total that the

@@ -39,6 +39,30 @@ def test_the_step_profile_finds_every_function_it_wraps_and_names_a_missing_one(
         profile_step.stage_functions()
 
 
+def test_the_step_profile_recognises_scalar_and_packet_scatter_adds():
+    """The adjoint of a gather of one float and of a packet of two (the hash table's rows):
+    Dr.Jit writes the first's scatter-add as ``reduce_add``, the second's as a
+    ``scatter_add_2xf32`` call; the profile counts both kernels as scatter-adds."""
+    import drjit as dr
+
+    from mi_nerf import backend
+
+    profile_step = load_script("bench/profile_step.py")
+    found = []
+    for packet in (backend.Float, dr.llvm.ad.Array2f):
+        table = dr.zeros(backend.Float, 64)
+        dr.enable_grad(table)
+        values = dr.gather(packet, table, dr.arange(backend.UInt32, 4096) % 32)
+        dr.backward(dr.sum(values if packet is backend.Float else values.x + values.y))
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            dr.kernel_history_clear()
+            dr.eval(dr.grad(table))
+            irs = [kernel["ir"].getvalue() for kernel in dr.kernel_history() if "ir" in kernel]
+        assert len(irs) == 1
+        found.append(("reduce_add" in irs[0], profile_step.scatters(irs[0])))
+    assert found == [(True, True), (False, True)]
+
+
 def test_compile_cost_counts_the_kernels_a_first_run_compiles(sphere_dataset, tmp_path):
     """scripts/bench/compile_cost.py: with an empty kernel cache (a fresh HOME) the run
     compiles kernels; run again with the cache it left, it compiles fewer."""

@@ -29,7 +29,10 @@ Stages are marked by evaluating the outputs of the sampling, encoding, field, co
 and loss functions (wrapped for the profiled steps only), and kernels run with
 ``JitFlag.LaunchBlocking`` so each is timed alone; the profiled step is therefore a little
 slower than a plain one, which is printed beside it. The only call into the training API is
-:func:`run_step`. The last line printed is one JSON object.
+:func:`run_step`. The gradients are evaluated at the end of the backward pass, so a
+scatter-add that Dr.Jit defers until Adam reads its result (the hash table's gradient) counts
+as backward, not as Adam. The last line printed is one JSON object; beside the times it holds
+each stage's largest kernel (lanes) and the largest parameter array (entries).
 """
 
 from __future__ import annotations
@@ -57,6 +60,12 @@ def run_step(run) -> None:
     loop.fit(run, until=lambda run: run.step >= target)
 
 
+def scatters(ir: str) -> bool:
+    """Whether a kernel's LLVM IR holds a scatter-add: Dr.Jit calls a lane's ``reduce_add`` or,
+    for packets (the hash table's rows of features), ``scatter_add_<n>x<type>``."""
+    return "reduce_add" in ir or "@scatter_add_" in ir
+
+
 class StageRecorder:
     """Attributes Dr.Jit kernels to the stage that was running when they were launched."""
 
@@ -75,7 +84,7 @@ class StageRecorder:
             label = self.stage
             if kernel["type"] == dr.KernelType.BatchedGemm:
                 label = f"{'backward' if self.in_backward else self.stage}: Dr.Jit GEMMs"
-            elif self.in_backward and "ir" in kernel and "reduce_add" in kernel["ir"].getvalue():
+            elif self.in_backward and "ir" in kernel and scatters(kernel["ir"].getvalue()):
                 label = "backward: scatter-adds (hash table and bias gradients, atomics)"
             kernel = {key: value for key, value in kernel.items() if key != "ir"}
             self.kernels.append((label, kernel))
@@ -179,6 +188,9 @@ def stage_markers(recorder: StageRecorder, run):
     table.gather = marked(original_gather, "ray batch")
 
     def step(*args, **kwargs):  # mi_nerf.training.step.train_step calls it right after the backward pass
+        # The gradients are evaluated first, in the backward stage: Dr.Jit defers a scatter-add
+        # (the hash table's gradient) until its result is read, here by Adam.
+        dr.eval([dr.grad(value) for value in optimizer.values()])
         recorder.flush("adam")
         recorder.in_backward = False
         result = original_step(*args, **kwargs)
@@ -226,11 +238,13 @@ def summarise(recorder: StageRecorder, records, wall: float) -> dict:
     """Seconds by group, GEMM rows by (role, shape), compile time and the rest."""
     stages: dict = defaultdict(float)
     launches: dict = defaultdict(int)
+    largest: dict = defaultdict(int)
     compile_seconds, kernel_seconds, kernels = 0.0, 0.0, 0
     for label, kernel in recorder.kernels:
         seconds = kernel.get("execution_time", 0.0) / 1000.0
         stages[label] += seconds
         launches[label] += 1
+        largest[label] = max(largest[label], kernel.get("size", 0))
         kernel_seconds += seconds
         kernels += 1
         compile_seconds += (kernel.get("codegen_time", 0.0) + kernel.get("backend_time", 0.0)) / 1000.0
@@ -250,6 +264,7 @@ def summarise(recorder: StageRecorder, records, wall: float) -> dict:
         "kernels": kernels,
         "stages": dict(stages),
         "launches": dict(launches),
+        "largest": dict(largest),
         "gemms": {key: dict(value) for key, value in gemms.items()},
         "host_gemm_s": host_gemm_seconds,
         "host_sync_s": host_sync,
@@ -270,6 +285,7 @@ def median_summary(summaries: list[dict]) -> dict:
     result["stages"] = {name: median([summary["stages"].get(name, 0.0) for summary in summaries]) for name in stage_names}
     result["launches"] = {name: median([summary["launches"].get(name, 0) for summary in summaries])
                           for name in stage_names}
+    result["largest"] = {name: max(summary["largest"].get(name, 0) for summary in summaries) for name in stage_names}
     result["gemms"] = {}
     for key in gemm_keys:  # a product in fewer than half the steps (the grid's refresh) has median 0
         entries = [summary["gemms"][key] for summary in summaries if key in summary["gemms"]]
@@ -330,7 +346,7 @@ def report(profile: dict, plain_step_s: float, samples: int) -> dict:
             "host_gemm_ms": round(1000 * profile["host_gemm_s"], 2),
             "host_gemm_gflops": round(total_flop / profile["host_gemm_s"], 1) if profile["host_gemm_s"] else None,
             "gemms": gemm_rows, "rest_ms": {name: round(1000 * seconds, 3) for name, seconds in rest.items()},
-            "kernels_by_stage": launches}
+            "kernels_by_stage": launches, "largest_kernel_by_stage": profile["largest"]}
 
 
 def main() -> None:
@@ -383,6 +399,7 @@ def main() -> None:
     print(f"occupancy-grid refresh (outside the profiled steps): {1000 * refresh:.1f} ms every {every} steps, "
           f"{1000 * refresh / every:.1f} ms a step")
     record["grid_refresh_ms"] = round(1000 * refresh, 2)
+    record["largest_parameter"] = max(dr.width(value) for value in run.optimizer.values())
     print(json.dumps({"preset": arguments.preset, "overrides": arguments.set, "threads": dr.thread_count(),
                       "route": arguments.route, **record}))
 
