@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job end to end on the built-in default: set up, generate the `blocks` dataset
 # (200 px, 100/100/200 views), train the `fast` preset (hash grid + occupancy grid, about
-# three minutes on 2 cores), render and score all test views (images, and depth against the
+# two to three minutes on 2 cores), render and score all test views (images, and depth against the
 # exact ground truth), print a summary. PRESET=cpu trains the classic coarse + fine NeRF.
 # Re-running reuses the dataset and resumes (or skips) the finished training.
 set -euo pipefail

@@ -35,10 +35,10 @@ def validate_and_save_every(steps: int) -> dict:
 
 PRESETS: dict[str, Preset] = {
     "fast": Preset(
-        "the default: hash grid + 64-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
-        "random backgrounds and a distortion loss; about 3 minutes on 2 CPU cores, the best images and depth "
+        "the default: hash grid + 32-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid, "
+        "random backgrounds and a distortion loss; about 2 minutes on 2 CPU cores, the best images and depth "
         "per minute",
-        {"field": dict(kind="hash", hidden_width=64, colour_width=64, direction_frequencies=4),
+        {"field": dict(kind="hash", hidden_width=32, colour_width=32, direction_frequencies=4),
          "sampling": dict(rays_per_step=1024, samples_coarse=128, samples_fine=0, grid_resolution=64,
                           grid_warmup=100, grid_update_every=16),
          "optimisation": decay_over_run(3000, 1e-2),

@@ -54,7 +54,7 @@ MLP layer the larger of its two widths, the batch being the largest) is narrower
 Dr.Jit. In a training step the host route also costs what Dr.Jit can no longer fuse around
 each product (its inputs are evaluated first), a host sync per product and the custom
 operation's autodiff bookkeeping, which isolated GEMMs do not show: with
-``scripts/bench/profile_step.py`` on 2 cores the ``fast`` preset's 64-wide MLPs stepped in 240 ms
+``scripts/bench/profile_step.py`` on 2 cores the ``fast`` preset's MLPs (then 64 wide) stepped in 240 ms
 with every product of inner dimension >= 24 on the host against 116 ms on Dr.Jit's, the
 ``cpu`` preset's 128-wide ones in 905 against 881 ms, and the 256-wide lego config
 (``seed-double``, 512 rays) in 7.4 s against 10.0 s. Products without gradients (rendering)
