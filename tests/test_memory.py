@@ -93,7 +93,8 @@ def test_render_chunks_follow_the_budget():
     assert chunk < packed.chunk
     assert memory.packed_field_bytes(packed) == 0.25e9, "half the budget, below PACKED_FIELD_BYTES"
     assert chunk * memory.render_bytes_per_ray(packed) + memory.packed_field_bytes(packed) <= 0.5e9
-    per_sample = memory.BYTES_PER_FLOAT * memory.FORWARD_FACTOR * (64 + memory.RENDER_FLOATS)
+    widest = 32  # the grid's 16 levels x 2 features and the 32-wide MLPs
+    per_sample = memory.BYTES_PER_FLOAT * memory.FORWARD_FACTOR * (widest + memory.RENDER_FLOATS)
     assert memory.packed_segment_samples(packed) * per_sample <= 0.25e9
 
 
