@@ -5,7 +5,10 @@ The browser test is tests/test_viewer_browser.py."""
 import contextlib
 import math
 import re
+import signal
 import socket
+import subprocess
+import sys
 import time
 import types
 
@@ -299,10 +302,6 @@ def test_train_refuses_viewer_options_without_view(capsys, sphere_dataset, tmp_p
 
 @pytest.mark.slow
 def test_ctrl_c_during_train_view_writes_the_step_checkpoint_and_frees_the_port(sphere_dataset, tmp_path):
-    import signal
-    import subprocess
-    import sys
-
     from mi_nerf.training import checkpoint
 
     run, port = tmp_path / "run", free_port()
@@ -326,10 +325,6 @@ def test_ctrl_c_during_train_view_writes_the_step_checkpoint_and_frees_the_port(
 def test_view_stops_on_sigint_even_when_started_with_sigint_ignored(trained_run):
     # A script's background job (`mi-nerf view RUN &`) starts with SIGINT ignored, and Python
     # then installs no KeyboardInterrupt handler: the viewer must install its own.
-    import signal
-    import subprocess
-    import sys
-
     port = free_port()
     with reaped(subprocess.Popen([sys.executable, "-m", "mi_nerf.cli", "view", str(trained_run), "--port", str(port)],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
