@@ -25,7 +25,24 @@ TIMEOUT_MS = 60_000  # per wait: frames take seconds on 2 busy cores
 def _screenshot(page) -> np.ndarray:
     from PIL import Image
 
-    return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"), dtype=np.float64)[REGION] / 255.0
+    picture = Image.open(io.BytesIO(page.screenshot(timeout=TIMEOUT_MS))).convert("RGB")
+    return np.asarray(picture, dtype=np.float64)[REGION] / 255.0
+
+
+def _screenshot_once(page, shown, timeout: float = TIMEOUT_MS) -> np.ndarray:
+    """The render region once ``shown(region)`` holds, or the last one taken at ``timeout`` ms.
+    The readout's text is set synchronously, but the browser decodes the frame's JPEG and
+    uploads it as a texture asynchronously, so on busy cores the picture lags the text."""
+    deadline = time.monotonic() + timeout / 1000
+    while True:
+        region = _screenshot(page)
+        if shown(region) or time.monotonic() > deadline:
+            return region
+        page.wait_for_timeout(250)
+
+
+def _not_blank(region: np.ndarray) -> bool:
+    return region.std(axis=(0, 1)).max() > 0.03
 
 
 def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
@@ -123,12 +140,16 @@ def test_the_viewer_in_chromium(viewed_run, viewed_dataset, tmp_path):
                 page.goto(f"http://127.0.0.1:{port}")
                 readout = page.get_by_text(driver.FINISHED)
                 readout.wait_for(timeout=TIMEOUT_MS)
-                first = _screenshot(page)
-                assert first.std(axis=(0, 1)).max() > 0.03, "the render region is blank"
                 truth = files.read_png(viewed_dataset / "test" / "r_0.png")
                 sphere = truth[truth[..., 3] > 0.5][:, :3].mean(axis=0)  # the sphere's mean colour
-                near = np.abs(first - sphere).max(axis=-1) < 0.08
-                assert near.mean() > 0.02, f"the sphere's colour {sphere} is not on the page"
+
+                def near_sphere(region: np.ndarray) -> float:
+                    """The fraction of the region's pixels within 0.08 of the sphere's colour."""
+                    return float((np.abs(region - sphere).max(axis=-1) < 0.08).mean())
+
+                first = _screenshot_once(page, lambda region: _not_blank(region) and near_sphere(region) > 0.02)
+                assert _not_blank(first), "the render region is blank"
+                assert near_sphere(first) > 0.02, f"the sphere's colour {sphere} is not on the page"
 
                 before = readout.inner_text()
                 page.mouse.move(200, 200)
@@ -138,7 +159,7 @@ def test_the_viewer_in_chromium(viewed_run, viewed_dataset, tmp_path):
                 page.wait_for_function("text => !document.body.innerText.includes(text)", arg=before,
                                        timeout=TIMEOUT_MS)
                 readout.wait_for(timeout=TIMEOUT_MS)
-                moved = _screenshot(page)
+                moved = _screenshot_once(page, lambda region: np.abs(region - first).mean() > 0.005)
                 assert np.abs(moved - first).mean() > 0.005, "the frame did not change with the camera"
 
                 notice = page.locator(f"#{driver.SOFTWARE_WEBGL_NOTICE} .mantine-Notification-closeButton")
