@@ -107,3 +107,47 @@ def test_the_hash_grid_speed_times_both_encodings_forward_and_backward():
     assert [(row["points"], row["role"]) for row in summary["results"]] == [
         (64, "forward"), (64, "backward"), (300, "forward"), (300, "backward")]
     assert all(row["mi_nerf_ms"] > 0 and row["drjit_ms"] > 0 for row in summary["results"])
+
+
+def test_tree_throughput_counts_samples_and_seconds_after_the_warm_up():
+    """scripts/bench/tree_throughput.py's formula on hand-made records: steps 1-4 of 10, 20,
+    30 and 40 samples at cumulative 1, 3, 4 and 8 s, a warm-up of 2 steps."""
+    tree_throughput = load_script("bench/tree_throughput.py")
+    records = [{"step": step, "samples": 10 * step, "seconds": seconds} for step, seconds in zip((1, 2, 3, 4),
+                                                                                              (1.0, 3.0, 4.0, 8.0))]
+    measured = tree_throughput.throughput(records, warmup=2)
+    assert measured["samples_per_second_after_warmup"] == pytest.approx((30 + 40) / (8.0 - 3.0))
+    assert measured["samples_per_second"] == pytest.approx(100 / 8.0)
+    assert measured["median_step_ms_after_warmup"] == pytest.approx(1000 * (1.0 + 4.0) / 2)
+    assert (measured["steps"], measured["warmup_seconds"]) == (4, 3.0)
+
+
+def test_tree_throughput_trains_with_each_trees_own_mi_nerf(sphere_dataset, tmp_path):
+    """Two rounds over this tree on a few tiny steps give a record per round; a tree whose
+    mi_nerf differs (its cli.main exits with a marker) is the one that runs, not the
+    installed package; a folder without mi_nerf is refused in one line."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    arguments = [sphere_dataset, "--preset", "tiny", "--iters", "6", "--set", "sampling.grid_warmup=3",
+                 "--threads", "1"]
+    completed = run_script("bench/tree_throughput.py", *arguments, "--tree", REPOSITORY, "--rounds", "2", timeout=300)
+    summary = json.loads(completed.stdout.strip().splitlines()[-1])
+    runs = summary["runs"][str(REPOSITORY)]
+    assert len(runs) == 2 and all(run["steps"] == 6 and run["samples_per_second_after_warmup"] > 0 for run in runs)
+    assert summary["warmup_steps"] == 3 and summary["median"][str(REPOSITORY)]["steps"] == 6
+
+    other = tmp_path / "other"
+    shutil.copytree(REPOSITORY / "mi_nerf", other / "mi_nerf", ignore=shutil.ignore_patterns("__pycache__"))
+    with (other / "mi_nerf" / "cli.py").open("a") as cli:
+        cli.write("\n\ndef main(argv=None):\n    raise SystemExit('the other tree ran')\n")
+    script = str(SCRIPTS / "bench" / "tree_throughput.py")
+    failed = subprocess.run([sys.executable, script, *map(str, arguments), "--tree", str(other), "--rounds", "1"],
+                            capture_output=True, text=True, timeout=300)
+    assert failed.returncode != 0 and "the other tree ran" in failed.stderr
+    refused = subprocess.run([sys.executable, script, *map(str, arguments), "--tree", str(tmp_path)],
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode != 0 and "holds no mi_nerf/cli.py" in refused.stderr
+    assert "Traceback" not in refused.stderr
