@@ -151,3 +151,29 @@ def test_tree_throughput_trains_with_each_trees_own_mi_nerf(sphere_dataset, tmp_
                              capture_output=True, text=True, timeout=60)
     assert refused.returncode != 0 and "holds no mi_nerf/cli.py" in refused.stderr
     assert "Traceback" not in refused.stderr
+
+
+class _Page:
+    """A stand-in for a playwright page whose screenshots are ``shots`` in turn (the last
+    repeated), or a new picture each time when ``shots`` is empty."""
+
+    def __init__(self, shots=()):
+        self.shots, self.taken = list(shots), 0
+
+    def screenshot(self, timeout):
+        self.taken += 1
+        return self.shots[min(self.taken, len(self.shots)) - 1] if self.shots else str(self.taken).encode()
+
+    def wait_for_timeout(self, milliseconds):
+        pass
+
+
+def test_the_viewer_screenshot_waits_for_the_picture_to_settle():
+    """scripts/reports/viewer_screenshot.py's settled_screenshot returns the first picture that
+    two shots in a row agree on, and the last one when the page never settles."""
+    viewer_screenshot = load_script("reports/viewer_screenshot.py")
+    page = _Page([b"text only", b"frame", b"frame", b"other"])
+    assert viewer_screenshot.settled_screenshot(page, timeout=60, interval_ms=1) == b"frame" and page.taken == 3
+    changing = _Page()
+    last = viewer_screenshot.settled_screenshot(changing, timeout=0.05, interval_ms=1)
+    assert changing.taken > 2 and last == str(changing.taken).encode()

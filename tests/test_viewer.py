@@ -197,6 +197,39 @@ def test_a_tab_whose_first_camera_message_came_before_its_callback_still_gets_fr
     assert viewer.pending()
 
 
+def test_a_tab_hides_the_frustums_near_its_camera_and_shows_them_again_when_it_leaves(viewer_session):
+    """At a dataset camera the tab hides that camera's frustum and every one within
+    HIDE_WITHIN x the box's diagonal (a camera path's neighbours, whose images would cover the
+    view), and shows the rest; far from every camera it shows them all."""
+    from mi_nerf.viewer import session
+
+    viewer, camera = viewer_session
+    client, tab = _fake_tab(camera, output=outputs.COLOUR)
+    tab.frustums = {other.name: types.SimpleNamespace(visible=True) for other in viewer.source.cameras}
+    beside = camera.camera_to_world.copy()  # a camera just next to the tab's, on its path
+    beside[:3, 3] += 0.5 * session.HIDE_WITHIN * viewer.diagonal * beside[:3, 0]
+    viewer.source.cameras.append(session.DatasetCamera("test", 99, beside, camera.intrinsics,
+                                                       camera.image.with_name("r_99.png")))
+    viewer._positions = np.concatenate([viewer._positions, beside[None, :3, 3]])
+    tab.frustums["test r_99"] = types.SimpleNamespace(visible=True)
+    viewer.tabs[client.client_id] = tab
+
+    def shown():
+        return {name for name, frustum in tab.frustums.items() if frustum.visible}
+
+    assert viewer.render_next()
+    assert {camera.name, "test r_99"} <= tab.hidden and shown() == set(tab.frustums) - tab.hidden
+    far = {other.name for other in viewer.source.cameras if np.linalg.norm(
+        other.camera_to_world[:3, 3] - camera.camera_to_world[:3, 3]) >= session.HIDE_WITHIN * viewer.diagonal}
+    assert far and far <= shown()
+    away = camera.camera_to_world.copy()
+    away[:3, 3] *= 100.0  # far from every camera
+    tab.viewpoint, tab.jumped_to = viewpoints.Viewpoint(away, tab.viewpoint.fov_y, 24, 16), None
+    tab.generation += 1
+    assert viewer.render_next() and tab.hidden == set() and shown() == set(tab.frustums)
+    assert tab.panel["camera"].value == session.FREE
+
+
 def test_a_frame_the_camera_leaves_is_dropped_between_chunks(viewer_session):
     viewer, camera = viewer_session
     client, tab = _fake_tab(camera, 200, 100, outputs.COLOUR)

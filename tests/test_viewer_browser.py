@@ -47,7 +47,7 @@ def _not_blank(region: np.ndarray) -> bool:
 
 def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
     """(a dataset camera, another one whose frustum image's centre the page shows from the
-    first, away from the panel, and that page pixel)."""
+    first, away from the panel and not hidden as too near, and that page pixel)."""
     from mi_nerf.training import run_folder
     from mi_nerf.viewer import session, viewpoints
 
@@ -61,8 +61,9 @@ def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
         for camera in cameras:
             centre = camera.camera_to_world[:3, 3] - camera.camera_to_world[:3, 2] * depth
             x, y, z, _ = np.linalg.inv(viewer.camera_to_world) @ np.append(centre, 1.0)
-            if camera is viewer or z >= 0:
-                continue
+            apart = np.linalg.norm(camera.camera_to_world[:3, 3] - viewer.camera_to_world[:3, 3])
+            if camera is viewer or z >= 0 or apart < session.HIDE_WITHIN * np.linalg.norm(box[1] - box[0]):
+                continue  # behind, or hidden from there
             column, row = width / 2 + focal * x / -z, height / 2 - focal * y / -z
             if 20 < column < width - 20 and 20 < row < height - 20 and (column < width - 340 or row > 200):  # not
                 # under the panel (top right)

@@ -2,7 +2,8 @@
 
 Every browser tab (a viser client) has its own camera and panel. The scene all tabs share:
 the run's scene box (wireframe) and the dataset's cameras as frustums with their images
-(clicking one moves the tab's camera there). Each tab's panel: the output, the depth
+(clicking one moves the tab's camera there); a tab hides the frustums near its camera, whose
+images would cover its view. Each tab's panel: the output, the depth
 estimator, a list of the dataset's cameras, the run's mesh (when there is one), a line of
 metrics at a dataset camera, and the frame-time readout. The frames carry their depth, so
 the box and the frustums hide behind the rendered surface; while the mesh is shown they do
@@ -40,6 +41,7 @@ LEVELS = (64, 128, 256, 512, 1024, 2048)  # pixels along the frame's longer side
 LAST_STEP = 0.6  # the last level below the canvas is at most this share of its longer side
 REST_SECONDS = 0.15  # a camera unchanged this long is at rest: refine its frame
 FRUSTUM_SCALE = 0.06  # a frustum's depth, as a share of the scene box's diagonal
+HIDE_WITHIN = 0.25  # a tab hides the frustums of the cameras closer to its own than this share of the diagonal
 THUMBNAIL_SIDE = 64  # pixels along a frustum image's longer side
 SPLIT_COLOURS = {"train": (40, 110, 230), "val": (120, 120, 120), "test": (230, 120, 20)}
 FREE = "(free)"  # the camera list's entry for a camera at no dataset camera
@@ -149,8 +151,8 @@ class Tab:
     last: Frame | None = None
     metrics_line: str = ""
     frustums: dict = field(default_factory=dict)
-    hidden: str | None = None
-    """The name of the dataset camera whose frustum is hidden (the one the tab stands at)."""
+    hidden: set[str] = field(default_factory=set)
+    """The names of the dataset cameras whose frustums the tab hides (those near its camera)."""
 
 
 class Session:
@@ -167,6 +169,7 @@ class Session:
         model = source.model
         self.box = np.stack([np.asarray(model.box_min, np.float64), np.asarray(model.box_max, np.float64)])
         self.diagonal = float(np.linalg.norm(self.box[1] - self.box[0]))
+        self._positions = np.array([camera.camera_to_world[:3, 3] for camera in source.cameras]).reshape(-1, 3)
         self.first = next((camera for camera in source.cameras if camera.split == "test"),
                           source.cameras[0] if source.cameras else None)
         """The camera a new tab starts at: the first test camera."""
@@ -208,20 +211,23 @@ class Session:
             self._thumbnails[camera.name] = thumbnail(camera.image)
         return self._thumbnails[camera.name]
 
-    def _follow_camera(self, tab: Tab, camera: DatasetCamera | None) -> None:
-        """Show that ``tab`` stands at dataset camera ``camera`` (None: at none): the camera
-        list names it (or says "(free)", so that picking the camera again jumps back), and
-        every frustum but its own is shown (its image would cover the view)."""
-        name = camera.name if camera is not None else None
-        listed = name or FREE
+    def _follow_camera(self, tab: Tab, camera: DatasetCamera | None, viewpoint: viewpoints.Viewpoint) -> None:
+        """Show that ``tab`` stands at ``viewpoint``, at dataset camera ``camera`` (None: at
+        none): the camera list names it (or says "(free)", so that picking the camera again
+        jumps back), and the frustums of the cameras within HIDE_WITHIN x the box's diagonal of
+        the viewpoint are hidden, the others shown. Close up a frustum's image would cover the
+        view: on a camera path (a test split's circle) the neighbours of the camera the tab
+        stands at are a few hundredths of the diagonal away."""
+        listed = camera.name if camera is not None else FREE
         if tab.panel["camera"].value != listed:
             tab.panel["camera"].value = listed
-        if name == tab.hidden:
-            return
-        for which, visible in ((tab.hidden, True), (name, False)):
-            if which in tab.frustums:
-                tab.frustums[which].visible = visible
-        tab.hidden = name
+        distance = np.linalg.norm(self._positions - viewpoint.camera_to_world[:3, 3], axis=1)
+        near = {dataset_camera.name for dataset_camera, apart in zip(self.source.cameras, distance)
+                if apart < HIDE_WITHIN * self.diagonal}
+        for name in tab.hidden ^ near:
+            if name in tab.frustums:
+                tab.frustums[name].visible = name not in near
+        tab.hidden = near
 
     def _connect(self, client) -> None:
         tab = Tab(client)
@@ -373,7 +379,7 @@ class Session:
             if tab.generation != generation:
                 raise Superseded
 
-        self._follow_camera(tab, camera)
+        self._follow_camera(tab, camera, viewpoint)
         truth = self._truth(camera) if camera is not None and output == outputs.DEPTH_ERROR else None
         if truth is not None:  # exactly the dataset view, at its full resolution, as depth-eval scores it
             pose, intrinsics, chunk = camera.camera_to_world, camera.intrinsics, self.source.chunk

@@ -87,6 +87,20 @@ def pick(page, label: str, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click()
 
 
+def settled_screenshot(page, timeout: float, interval_ms: int = 500) -> bytes:
+    """A PNG of the page once two screenshots ``interval_ms`` apart are the same, or the last
+    one after ``timeout`` s. The readout's text shows at once, but the browser decodes a
+    frame's JPEG and uploads it as a texture afterwards, so the picture can lag the text."""
+    deadline = time.monotonic() + timeout
+    shot = page.screenshot(timeout=1000 * timeout)
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(interval_ms)
+        previous, shot = shot, page.screenshot(timeout=1000 * timeout)
+        if shot == previous:
+            break
+    return shot
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run")
@@ -119,8 +133,7 @@ def main() -> None:
                 notice = page.locator(f"#{SOFTWARE_WEBGL_NOTICE} .mantine-Notification-closeButton")
                 if notice.count():
                     notice.click()
-                    page.wait_for_timeout(500)  # its closing animation
-                picture = page.screenshot()
+                picture = settled_screenshot(page, arguments.timeout)  # also waits out the notice's closing
                 readout = page.get_by_text(FINISHED).inner_text()
             finally:
                 browser.close()
