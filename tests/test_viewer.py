@@ -210,7 +210,6 @@ def test_a_tab_hides_the_frustums_near_its_camera_and_shows_them_again_when_it_l
     beside[:3, 3] += 0.5 * session.HIDE_WITHIN * viewer.diagonal * beside[:3, 0]
     viewer.source.cameras.append(session.DatasetCamera("test", 99, beside, camera.intrinsics,
                                                        camera.image.with_name("r_99.png")))
-    viewer._positions = np.concatenate([viewer._positions, beside[None, :3, 3]])
     tab.frustums["test r_99"] = types.SimpleNamespace(visible=True)
     viewer.tabs[client.client_id] = tab
 

@@ -54,7 +54,8 @@ def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
     _, dataset = run_folder.open_run(run)
     cameras = session.dataset_cameras(dataset)
     box = session.splits.scene_bounds(dataset).box
-    depth = session.FRUSTUM_SCALE * float(np.linalg.norm(box[1] - box[0]))
+    diagonal = float(np.linalg.norm(box[1] - box[0]))
+    depth = session.FRUSTUM_SCALE * diagonal
     width, height = VIEWPORT["width"], VIEWPORT["height"]
     for viewer in cameras:
         focal = 0.5 * height / np.tan(0.5 * viewpoints.vertical_fov(viewer.intrinsics))
@@ -62,7 +63,7 @@ def _frustum_on_page(run) -> tuple[str, str, tuple[float, float]]:
             centre = camera.camera_to_world[:3, 3] - camera.camera_to_world[:3, 2] * depth
             x, y, z, _ = np.linalg.inv(viewer.camera_to_world) @ np.append(centre, 1.0)
             apart = np.linalg.norm(camera.camera_to_world[:3, 3] - viewer.camera_to_world[:3, 3])
-            if camera is viewer or z >= 0 or apart < session.HIDE_WITHIN * np.linalg.norm(box[1] - box[0]):
+            if camera is viewer or z >= 0 or apart < session.HIDE_WITHIN * diagonal:
                 continue  # behind, or hidden from there
             column, row = width / 2 + focal * x / -z, height / 2 - focal * y / -z
             if 20 < column < width - 20 and 20 < row < height - 20 and (column < width - 340 or row > 200):  # not

@@ -169,7 +169,6 @@ class Session:
         model = source.model
         self.box = np.stack([np.asarray(model.box_min, np.float64), np.asarray(model.box_max, np.float64)])
         self.diagonal = float(np.linalg.norm(self.box[1] - self.box[0]))
-        self._positions = np.array([camera.camera_to_world[:3, 3] for camera in source.cameras]).reshape(-1, 3)
         self.first = next((camera for camera in source.cameras if camera.split == "test"),
                           source.cameras[0] if source.cameras else None)
         """The camera a new tab starts at: the first test camera."""
@@ -221,9 +220,9 @@ class Session:
         listed = camera.name if camera is not None else FREE
         if tab.panel["camera"].value != listed:
             tab.panel["camera"].value = listed
-        distance = np.linalg.norm(self._positions - viewpoint.camera_to_world[:3, 3], axis=1)
-        near = {dataset_camera.name for dataset_camera, apart in zip(self.source.cameras, distance)
-                if apart < HIDE_WITHIN * self.diagonal}
+        position = viewpoint.camera_to_world[:3, 3]
+        near = {dataset_camera.name for dataset_camera in self.source.cameras
+                if np.linalg.norm(dataset_camera.camera_to_world[:3, 3] - position) < HIDE_WITHIN * self.diagonal}
         for name in tab.hidden ^ near:
             if name in tab.frustums:
                 tab.frustums[name].visible = name not in near
