@@ -336,7 +336,7 @@ class NeRFModel:
         sampling_config = self.config.sampling
         t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
                                                  self.near, self.far)
-        edges = sampling.stratified_edges(t_start, t_end, sampling_config.samples_coarse, rng)
+        edges = sampling.stratified_edges(t_start, t_end, self.coarse_samples(training=rng is not None), rng)
         terminate = sampling_config.termination_threshold > 0
         if memory.trains_packed(self.config):
             coarse, intervals, coarse_count, coarse_sums = self._evaluate_packed(self.coarse, rays, edges, terminate,
@@ -355,6 +355,15 @@ class NeRFModel:
         fine, fine_count, fine_sums = self._evaluate(self.fine, rays, fine_edges, stop, step=step)
         return ModelOutput(coarse, fine, coarse_count, fine_count, fine_edges,
                            surface_terms(coarse_sums, fine_sums, coarse_count + fine_count))
+
+    def coarse_samples(self, training: bool) -> int:
+        """S, the coarse field's stratified samples per ray: ``sampling.warmup_samples`` (when
+        set, and at most samples_coarse) for a training pass while the occupancy grid has not
+        been refreshed yet, else ``sampling.samples_coarse``."""
+        settings = self.config.sampling
+        if training and settings.warmup_samples and self.grid is not None and not self.grid.refreshed:
+            return min(settings.warmup_samples, settings.samples_coarse)
+        return settings.samples_coarse
 
     def render(self, rays: RayBatch, packed: bool = True) -> ModelOutput:
         """Render a batch of rays deterministically and without gradients (evaluation, video):

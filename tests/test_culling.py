@@ -258,3 +258,25 @@ def test_rays_that_miss_the_box_cost_the_coarse_and_fine_networks_nothing(monkey
     for name, gradient in skipped_gradients.items():
         assert np.any(gradient != 0.0), name
         np.testing.assert_allclose(gradient, full_gradients[name], rtol=1e-4, atol=1e-7, err_msg=name)
+
+
+def test_training_passes_take_the_warm_up_sample_count_until_the_grid_is_refreshed():
+    """sampling.warmup_samples: every ray crosses the box and every cell counts as occupied
+    before the first refresh, so a training pass evaluates exactly R x warmup_samples samples;
+    a render, and any pass after a refresh (or from a restored measured grid), takes
+    samples_coarse."""
+    model = sphere_model("sampling.grid_resolution=8", "sampling.warmup_samples=24")
+    rays = rays_at_sphere(100, spread=0.6)
+    with dr.suspend_grad():
+        assert model(rays, rng=dr.rng(seed=1)).coarse_samples == 100 * 24
+        assert model(rays).coarse_samples == 100 * 96, "a render is not a warm-up step"
+        model.grid.update(lambda points: dr.full(TensorXf, 50.0, (points.shape[1],)), None)
+        assert model.grid.refreshed
+        assert model(rays, rng=dr.rng(seed=1)).coarse_samples == 100 * 96
+        model.grid.load_state(np.full(model.grid.cell_count, np.inf, np.float32))  # a checkpoint from the warm-up
+        assert not model.grid.refreshed
+        assert model(rays, rng=dr.rng(seed=1)).coarse_samples == 100 * 24
+        model.grid.load_state(np.full(model.grid.cell_count, 50.0, np.float32))
+        assert model(rays, rng=dr.rng(seed=1)).coarse_samples == 100 * 96
+    assert sphere_model("sampling.grid_resolution=8", "sampling.warmup_samples=200").coarse_samples(True) == 96
+    assert sphere_model("sampling.warmup_samples=24").coarse_samples(True) == 96, "no grid, no warm-up"

@@ -220,6 +220,11 @@ class SamplingConfig:
     """Steps between occupancy-grid refreshes."""
     grid_warmup: int = 256
     """Steps before the first refresh; until then every cell counts as occupied."""
+    warmup_samples: int = 0
+    """Stratified samples per ray for the coarse field in training steps before the grid's
+    first refresh, when every cell counts as occupied and each ray evaluates all its samples
+    in the box (0 = samples_coarse; the smaller of the two is used). Renders, and every step
+    after the first refresh, take samples_coarse."""
     grid_threshold: float = 0.01
     """Opacity that an interval of the coarse sample spacing (box diagonal / samples_coarse)
     must exceed in a cell for the cell to count as occupied."""
@@ -252,7 +257,8 @@ class SamplingConfig:
     def __post_init__(self):
         _positive("sampling", self, "rays_per_step", "samples_coarse", "grid_update_every", "segment_samples",
                   "min_rays_per_step")
-        _non_negative("sampling", self, "samples_fine", "grid_resolution", "grid_warmup", "samples_per_step")
+        _non_negative("sampling", self, "samples_fine", "grid_resolution", "grid_warmup", "samples_per_step",
+                      "warmup_samples")
         _check(self.max_rays_per_step >= self.min_rays_per_step, "sampling.max_rays_per_step",
                f"be at least sampling.min_rays_per_step ({self.min_rays_per_step})", self.max_rays_per_step)
         _check(self.foreground_weight >= 1, "sampling.foreground_weight", "be >= 1", self.foreground_weight)

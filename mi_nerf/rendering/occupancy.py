@@ -49,6 +49,8 @@ class OccupancyGrid:
                                   index % resolution]).astype(np.float64)  # (3, G^3) cell coordinates
         self.density = dr.full(backend.Float, math.inf, cells)  # unknown: occupied until measured
         self.occupied = dr.full(dr.mask_t(backend.Float), True, cells)
+        self.refreshed = False
+        """Whether any cell has been measured (by :meth:`update` or a restored state)."""
 
     @property
     def cell_count(self) -> int:
@@ -74,6 +76,7 @@ class OccupancyGrid:
         measured = dr.select(dr.isinf(self.density), sigma, dr.maximum(self.decay * self.density, sigma))
         self.density = dr.select(dr.isfinite(measured), measured, 0.0)
         self.occupied = self.density > self.threshold
+        self.refreshed = True
         dr.eval(self.density, self.occupied)
 
     def cell_index(self, points):
@@ -104,4 +107,5 @@ class OccupancyGrid:
             raise ValueError(f"occupancy grid of {density.shape} cells, expected {self.cell_count}")
         self.density = backend.Float(density)
         self.occupied = self.density > self.threshold
+        self.refreshed = bool(np.isfinite(density).any())
         dr.eval(self.density, self.occupied)
