@@ -7,7 +7,7 @@ import pytest
 
 from mi_nerf import cli, config
 from mi_nerf.errors import UserError
-from mi_nerf.training import run_folder
+from mi_nerf.training import loop, run_folder
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +117,9 @@ def test_training_refuses_to_overwrite_a_run(trained_run, training_dataset, caps
     (["iterations"], "expected group.key=value"),
     (["depth=4"], "did you mean field.mlp_depth?"),
     (["field.levels=4"], "field.levels does not apply to the 'mlp' field"),
+    (["sampling.warmup_samples=-1"], "warmup_samples must be zero or positive"),
+    (["optimisation.adam_beta_2=1"], r"adam_beta_2 must be in \[0, 1\)"),
+    (["optimisation.adam_epsilon=0"], "adam_epsilon must be positive"),
 ])
 def test_bad_config_values_are_refused(overrides, message):
     with pytest.raises(UserError, match=message):
@@ -187,3 +190,11 @@ def test_threads_are_set_through_drjit_before_or_after_the_command(training_data
         assert dr.thread_count() == 2
     finally:
         dr.set_thread_count(threads)
+
+
+def test_adam_takes_the_configured_second_moment_decay_and_epsilon(training_dataset):
+    settings = config.resolve("tiny", None, ["optimisation.adam_beta_2=0.99", "optimisation.adam_epsilon=1e-15"])
+    run = loop.start(loop.load_training_data(training_dataset), settings)
+    assert (run.optimizer.beta_2, run.optimizer.epsilon) == (0.99, 1e-15)
+    default = loop.start(loop.load_training_data(training_dataset), config.resolve("tiny", None, []))
+    assert (default.optimizer.beta_2, default.optimizer.epsilon) == (0.999, 1e-8)

@@ -293,6 +293,10 @@ class OptimisationConfig:
     """Decay factor of the schedule per decay_steps steps."""
     decay_steps: int = 1000
     """Steps per decay of the schedule."""
+    adam_beta_2: float = 0.999
+    """Adam's second-moment decay (instant-ngp: 0.99)."""
+    adam_epsilon: float = 1e-8
+    """Adam's epsilon in m / (sqrt(v) + epsilon) (instant-ngp: 1e-15)."""
     memory_budget_gb: float = 0.0
     """Memory one training step (and one render chunk) may use for its activations, in GB
     (10^9 bytes); a step whose estimate exceeds it is split into micro-batches whose
@@ -305,6 +309,8 @@ class OptimisationConfig:
         _check(self.schedule in SCHEDULES, "optimisation.schedule", "be step, exponential or constant",
                self.schedule)
         _check(0 < self.lr_decay <= 1, "optimisation.lr_decay", "be in (0, 1]", self.lr_decay)
+        _check(0 <= self.adam_beta_2 < 1, "optimisation.adam_beta_2", "be in [0, 1)", self.adam_beta_2)
+        _check(self.adam_epsilon > 0, "optimisation.adam_epsilon", "be positive", self.adam_epsilon)
         _check(self.memory_budget_gb >= 0, "optimisation.memory_budget_gb", "be zero (automatic) or positive",
                self.memory_budget_gb)
 

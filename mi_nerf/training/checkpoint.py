@@ -26,16 +26,17 @@ import numpy as np
 from mi_nerf import backend
 from mi_nerf.data import files
 from mi_nerf import config as configuration
-from mi_nerf.config import TrainConfig
+from mi_nerf.config import OptimisationConfig, TrainConfig
 from mi_nerf.data.splits import scene_bounds
 from mi_nerf.errors import UserError
 from mi_nerf.model import NeRFModel
 from mi_nerf.training import run_folder
 
 
-def new_optimizer(model: NeRFModel, learning_rate: float) -> dr.opt.Adam:
-    """A fresh Adam that owns every parameter of ``model``."""
-    optimizer = dr.opt.Adam(lr=learning_rate)
+def new_optimizer(model: NeRFModel, settings: OptimisationConfig) -> dr.opt.Adam:
+    """A fresh Adam that owns every parameter of ``model``, at ``settings``' initial learning
+    rate, second-moment decay and epsilon."""
+    optimizer = dr.opt.Adam(lr=settings.learning_rate, beta_2=settings.adam_beta_2, epsilon=settings.adam_epsilon)
     optimizer.update(model.parameters())
     return optimizer
 

@@ -148,7 +148,7 @@ def start(training: TrainingData, config: TrainConfig, initialise: str | Path | 
     model = NeRFModel(config, training.bounds)
     if initialise is not None:
         checkpoint.initialise_from(initialise, model)
-    return TrainingRun(config, training, model, checkpoint.new_optimizer(model, config.optimisation.learning_rate),
+    return TrainingRun(config, training, model, checkpoint.new_optimizer(model, config.optimisation),
                        plan)
 
 
