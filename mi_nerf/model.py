@@ -331,8 +331,9 @@ class NeRFModel:
         return index, kept, found, evaluated
 
     def __call__(self, rays: RayBatch, rng=None, step: int | None = None) -> ModelOutput:
-        """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training) or None;
-        ``step``: the training step (an SDF field's cos-annealing), None when rendering."""
+        """Render a batch of rays. ``rng``: a ``drjit.rng`` generator (training: jittered
+        strata, and :meth:`coarse_samples`' count in the grid's warm-up) or None; ``step``:
+        the training step (an SDF field's cos-annealing), None when rendering."""
         sampling_config = self.config.sampling
         t_start, t_end, _ = sampling.clip_to_box(rays.origins, rays.directions, self.box_min, self.box_max,
                                                  self.near, self.far)

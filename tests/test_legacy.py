@@ -68,7 +68,9 @@ BEFORE_LAYERS_RUNS = {
     "mlp": ("tiny", 2, ["optimisation.iterations=20", "sampling.samples_fine=8"]),
     "hash": ("fast", 1, ["optimisation.iterations=12", "field.levels=4", "field.table_size_log2=10",
                          "field.hidden_width=16", "field.colour_width=16", "sampling.grid_resolution=8",
-                         "sampling.rays_per_step=64"]),
+                         "sampling.rays_per_step=64",
+                         # The preset's 32 warm-up samples came after these parameters were pinned.
+                         "sampling.warmup_samples=0"]),
 }
 
 
