@@ -198,3 +198,23 @@ def test_adam_takes_the_configured_second_moment_decay_and_epsilon(training_data
     assert (run.optimizer.beta_2, run.optimizer.epsilon) == (0.99, 1e-15)
     default = loop.start(loop.load_training_data(training_dataset), config.resolve("tiny", None, []))
     assert (default.optimizer.beta_2, default.optimizer.epsilon) == (0.999, 1e-8)
+
+
+def test_a_run_resumed_inside_the_grid_warm_up_keeps_its_sample_count_and_equals_the_whole_run(training_dataset,
+                                                                                                 tmp_path):
+    """Checkpointed at step 4 of a warm-up that ends with the refresh after step 8: the resumed
+    run takes the warm-up's 8 samples a ray up to step 8 and 32 after it, as the whole run does."""
+    settings = ["--preset", "tiny", "--set", "logging.log_every=1", "--set", "logging.checkpoint_every=4",
+                "--set", "logging.validate_every=0", "--set", "sampling.samples_coarse=32",
+                "--set", "sampling.grid_resolution=8", "--set", "sampling.grid_warmup=8",
+                "--set", "sampling.grid_update_every=4", "--set", "sampling.grid_threshold=0",
+                "--set", "sampling.warmup_samples=8"]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert cli.main(["train", str(training_dataset), "--out", str(whole), "--iters", "12", *settings]) == 0
+    assert cli.main(["train", str(training_dataset), "--out", str(parts), "--iters", "4", *settings]) == 0
+    assert cli.main(["train", str(training_dataset), "--out", str(parts), "--resume", "--iters", "12"]) == 0
+    uninterrupted, resumed = read_metrics(whole), read_metrics(parts)
+    assert [r["samples_per_ray"] for r in resumed] == [r["samples_per_ray"] for r in uninterrupted]
+    per_ray = [r["samples_per_ray"] for r in uninterrupted]
+    assert max(per_ray[:8]) <= 8 < max(per_ray[8:]), per_ray
+    np.testing.assert_allclose([r["loss"] for r in resumed], [r["loss"] for r in uninterrupted], rtol=1e-4)
