@@ -8,7 +8,7 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from mi_nerf import config, memory
+from mi_nerf import backend, config, memory
 from mi_nerf.data import splits
 from mi_nerf.data.rays import RayTable
 from mi_nerf.rendering import images, march, sampling
@@ -86,6 +86,26 @@ def test_packed_rendering_skips_the_grids_empty_cells_like_the_dense_path():
     assert evaluated == 0
     np.testing.assert_array_equal(empty.colour.numpy(), 1.0)
     np.testing.assert_array_equal(empty.z_depth.numpy(), 0.0)
+
+
+def test_the_interval_pass_packs_every_ray_s_kept_intervals_in_order():
+    """The pass loops over each ray's intervals; against the grid queried at all R x S midpoints
+    at once and packed in numpy: the same sample numbers, counts and offsets."""
+    batch = rays_at_sphere(spread=2.0)
+    model = sphere_model("sampling.grid_resolution=16", field=SolidSphere(density=8.0, fog=1.5))
+    model.grid.update(model.density, None)
+    with dr.suspend_grad():
+        marching = march._PackedMarch(model, batch)
+    ray_count = dr.width(marching.t_start)
+    ray, sample = sampling.sample_indices(ray_count, SAMPLES)
+    near, midpoint, delta = marching._interval(ray, sample)
+    keep = (delta > 0) & model.grid.query(backend.as_columns(marching._points(ray, midpoint)))
+    keep = keep.numpy().reshape(ray_count, SAMPLES)
+    counts = keep.sum(axis=1)
+    assert 0 < counts.sum() < keep.size / 2 and (counts == 0).any() and (counts == SAMPLES).sum() < ray_count
+    np.testing.assert_array_equal(marching.kept_count.numpy(), counts)
+    np.testing.assert_array_equal(marching.offset.numpy(), np.concatenate([[0], np.cumsum(counts)[:-1]]))
+    np.testing.assert_array_equal(marching.kept_samples.numpy(), np.nonzero(keep)[1])
 
 
 def stopped_against_full(field, threshold: float = 1e-4):

@@ -8,7 +8,8 @@ neither (instant-ngp's and nerfacc's marching):
 1. one pass over the S uniform intervals of the rays that cross the box queries the
    occupancy grid at their midpoints (with a grid) and packs each ray's kept intervals in
    order: their sample numbers, and per ray their count and offset (rays that miss the box,
-   more than half of an 800 px view of `blocks` or `plant`, keep none and cost no pass);
+   more than half of an 800 px view of `blocks` or `plant`, keep none and cost no pass). It
+   runs one lane a ray, looping over the ray's intervals twice: to count, then to write;
 2. the rays then march through their kept intervals in segments of ``segment_samples``
    kept intervals, then twice, four times as many (each segment costs a fixed amount of
    tracing and host synchronisation, so they grow). A segment runs only on the rays still
@@ -130,6 +131,11 @@ class _PackedMarch:
         """(near edge, midpoint, length) of uniform interval ``sample`` (UInt32) of ``ray``
         (UInt32), as the dense path's edges (:func:`mi_nerf.rendering.sampling.uniform_edge`)."""
         start, span = dr.gather(backend.Float, self.t_start, ray), dr.gather(backend.Float, self.length, ray)
+        return self._interval_of(start, span, sample)
+
+    def _interval_of(self, start, span, sample):
+        """(near edge, midpoint, length) of uniform interval ``sample`` (UInt32) of a box segment
+        [start, start + span] (Float, scene units)."""
         near_edge = sampling.uniform_edge(start, span, backend.Float(sample), self.sample_count)
         far_edge = sampling.uniform_edge(start, span, backend.Float(sample + 1), self.sample_count)
         return near_edge, 0.5 * (far_edge + near_edge), far_edge - near_edge
@@ -142,20 +148,50 @@ class _PackedMarch:
     def _pack_kept_intervals(self):
         """(kept sample numbers UInt32 (K), kept count UInt32 (R), offset UInt32 (R)) of the
         non-empty intervals in occupied grid cells (module docstring, step 1), found on the
-        rays that cross the box only."""
+        rays that cross the box only.
+
+        One lane a crossing ray, looping over its S intervals (a symbolic loop, so the ray's
+        data stays in registers): a first loop counts its kept intervals, a second writes
+        their numbers from the ray's offset on. Laid out as one lane an interval (R S lanes,
+        each gathering its ray's data, then a compaction) the pass took 0.70 s of an 800 px
+        `blocks` view, against 0.26 s so (docs/measurements.md).
+        """
         kept_count = dr.zeros(backend.UInt32, self.ray_count)
         crossing = dr.compress(self.length > 0)
-        if dr.width(crossing) == 0:
+        lanes = dr.width(crossing)
+        if lanes == 0:
             return dr.zeros(backend.UInt32, 0), kept_count, kept_count
-        slot, sample = sampling.sample_indices(dr.width(crossing), self.sample_count)
-        ray = dr.gather(backend.UInt32, crossing, slot)
-        _, midpoint, delta = self._interval(ray, sample)
-        keep = delta > 0
-        if self.model.grid is not None:
-            keep &= self.model.grid.query(backend.as_columns(self._points(ray, midpoint)))
-        dr.scatter(kept_count, dr.block_sum(backend.UInt32(keep), self.sample_count), crossing)
-        kept = dr.compress(keep)  # local flat ids slot * S + sample
-        samples = kept % self.sample_count if dr.width(kept) else kept
+        start, span = (dr.gather(backend.Float, values, crossing) for values in (self.t_start, self.length))
+        origin, direction = (dr.gather(backend.Array3f, vectors, crossing) for vectors in (self.origins, self.directions))
+        dr.eval(start, span, origin, direction)  # a symbolic loop may read no pending result
+        grid = self.model.grid
+
+        def kept(sample):
+            _, midpoint, delta = self._interval_of(start, span, sample)
+            keep = delta > 0
+            return keep if grid is None else keep & grid.occupied_at(dr.fma(direction, midpoint, origin))
+
+        def more(sample, _):
+            return sample < self.sample_count
+
+        def count(sample, total):
+            return sample + 1, total + backend.UInt32(kept(sample))
+
+        first = (dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes))
+        _, counts = dr.while_loop(first, more, count)
+        dr.scatter(kept_count, counts, crossing)
+        total = int(dr.sum(counts)[0])
+        samples = dr.zeros(backend.UInt32, total)
+        if total == 0:
+            return samples, kept_count, kept_count
+        lane_offset = dr.prefix_sum(counts)
+
+        def write(sample, written):
+            keep = kept(sample)
+            dr.scatter(samples, sample, lane_offset + written, keep)
+            return sample + 1, written + backend.UInt32(keep)
+
+        dr.while_loop((dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes)), more, write)
         return samples, kept_count, dr.prefix_sum(kept_count)
 
     def run(self) -> int:

@@ -81,21 +81,29 @@ class OccupancyGrid:
 
     def cell_index(self, points):
         """Flat cell index (UInt32 (N)) of (3, N) points in scene units, and whether each is in the box."""
+        return self._cell_of(backend.as_array3f(dr.detach(points)))
+
+    def _cell_of(self, point):
+        """(flat cell index UInt32, inside Bool) of an Array3f ``point`` (scene units)."""
         resolution = self.resolution
-        inside = dr.full(backend.Bool, True, points.shape[1])
-        components = backend.as_array3f(dr.detach(points))
+        inside = backend.Bool(True)
         coordinates = []
         for axis in range(3):
             scale = resolution / float(self.box_max[axis] - self.box_min[axis])
-            value = (components[axis] - float(self.box_min[axis])) * scale
+            value = (point[axis] - float(self.box_min[axis])) * scale
             inside &= (value >= 0) & (value < resolution)
             coordinates.append(backend.UInt32(dr.clip(value, 0, resolution - 1)))
         return (coordinates[0] * resolution + coordinates[1]) * resolution + coordinates[2], inside
 
     def query(self, points):
         """Bool (N): the cells of (3, N) ``points`` are occupied (False outside the box)."""
-        index, inside = self.cell_index(points)
-        return dr.gather(type(inside), self.occupied, index, inside) & inside
+        return self.occupied_at(backend.as_array3f(dr.detach(points)))
+
+    def occupied_at(self, point):
+        """Bool: the cell of the Array3f ``point`` (scene units) is occupied (False outside the
+        box). It builds no tensor, so it can run inside a symbolic loop."""
+        index, inside = self._cell_of(point)
+        return dr.gather(backend.Bool, self.occupied, index, inside) & inside
 
     def state(self) -> np.ndarray:
         """The cell densities as float32 numpy (inf = not yet measured), for checkpoints."""
