@@ -170,6 +170,7 @@ def hash_run(sphere_dataset, tmp_path_factory):
 
     settings = config.resolve("fast", None, ["optimisation.iterations=60", "sampling.rays_per_step=256",
                                              "sampling.samples_coarse=32", "sampling.grid_warmup=20",
+                                             "sampling.grid_update_every=16",
                                              "field.levels=4", "field.table_size_log2=12", "logging.validate_every=0",
                                              "logging.checkpoint_every=60"])
     folder = tmp_path_factory.mktemp("march") / "run"
