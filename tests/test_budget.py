@@ -68,8 +68,8 @@ def test_decisions_fix_the_count_from_the_remaining_time_and_the_schedule_contin
         assert budget.from_record(json.loads(json.dumps(budget.as_record(recorded))), "c") == recorded
     # Timing starts after the grid's first refresh and a restart, each with its compiling steps.
     assert budget.first_timed_step(112, 0) == 118 and budget.first_timed_step(0, 30) == 36
-    refreshes = [config.resolve("fast", None, [f"sampling.grid_warmup={warmup}", "sampling.grid_update_every=16"]).sampling
-                 for warmup in (100, 0, 32)]
+    refreshes = [config.resolve("fast", None, [f"sampling.grid_warmup={warmup}",
+                                               "sampling.grid_update_every=16"]).sampling for warmup in (100, 0, 32)]
     assert [loop.first_refresh(sampling) for sampling in refreshes] == [112, 16, 32]
     assert loop.first_refresh(config.resolve("fast", None, []).sampling) == 128  # warm-up 100, every 64
 

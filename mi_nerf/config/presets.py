@@ -36,8 +36,8 @@ def validate_and_save_every(steps: int) -> dict:
 PRESETS: dict[str, Preset] = {
     "fast": Preset(
         "the default: hash grid + 32-wide MLPs, 128 samples per ray culled by a 64^3 occupancy grid (32 until "
-        "its first refresh; refreshed every 64 steps), random backgrounds and a distortion loss; about 2 minutes on 2 CPU cores, the best "
-        "images and depth per minute",
+        "its first refresh; refreshed every 64 steps), random backgrounds and a distortion loss; about 2 minutes "
+        "on 2 CPU cores, the best images and depth per minute",
         {"field": dict(kind="hash", hidden_width=32, colour_width=32, direction_frequencies=4),
          "sampling": dict(rays_per_step=1024, samples_coarse=128, samples_fine=0, grid_resolution=64,
                           grid_warmup=100, grid_update_every=64, grid_decay=0.8145,

@@ -162,7 +162,8 @@ class _PackedMarch:
         if lanes == 0:
             return dr.zeros(backend.UInt32, 0), kept_count, kept_count
         start, span = (dr.gather(backend.Float, values, crossing) for values in (self.t_start, self.length))
-        origin, direction = (dr.gather(backend.Array3f, vectors, crossing) for vectors in (self.origins, self.directions))
+        origin, direction = (dr.gather(backend.Array3f, vectors, crossing)
+                             for vectors in (self.origins, self.directions))
         dr.eval(start, span, origin, direction)  # a symbolic loop may read no pending result
         grid = self.model.grid
 
@@ -177,8 +178,11 @@ class _PackedMarch:
         def count(sample, total):
             return sample + 1, total + backend.UInt32(kept(sample))
 
-        first = (dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes))
-        _, counts = dr.while_loop(first, more, count)
+        def from_zero():
+            """The loops' state at the start: (interval number, running count), 0 in every lane."""
+            return dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes)
+
+        _, counts = dr.while_loop(from_zero(), more, count)
         dr.scatter(kept_count, counts, crossing)
         total = int(dr.sum(counts)[0])
         samples = dr.zeros(backend.UInt32, total)
@@ -191,7 +195,7 @@ class _PackedMarch:
             dr.scatter(samples, sample, lane_offset + written, keep)
             return sample + 1, written + backend.UInt32(keep)
 
-        dr.while_loop((dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes)), more, write)
+        dr.while_loop(from_zero(), more, write)
         return samples, kept_count, dr.prefix_sum(kept_count)
 
     def run(self) -> int:

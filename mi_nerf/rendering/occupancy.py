@@ -79,10 +79,6 @@ class OccupancyGrid:
         self.refreshed = True
         dr.eval(self.density, self.occupied)
 
-    def cell_index(self, points):
-        """Flat cell index (UInt32 (N)) of (3, N) points in scene units, and whether each is in the box."""
-        return self._cell_of(backend.as_array3f(dr.detach(points)))
-
     def _cell_of(self, point):
         """(flat cell index UInt32, inside Bool) of an Array3f ``point`` (scene units)."""
         resolution = self.resolution
