@@ -224,8 +224,9 @@ class NeRFModel:
         """
         columns, _, keep = self._candidates(rays, edges, stop)
         if in_segments:
-            index, kept, found, evaluated = self._in_segments(field, columns, keep, step, edges.shape[1] - 1)
-            field_samples = self._expand(field, found, evaluated)
+            counts = dr.block_sum(backend.UInt32(keep), edges.shape[1] - 1)
+            index, kept, found, _ = self._in_segments(field, rays, edges, dr.compress(keep), counts, step)
+            field_samples = self._expand(field, found, _flags(index, kept, dr.width(keep)))
         else:
             index, inverse, kept = culling.compact(keep)
             if kept == dr.width(keep):  # nothing to skip: no gathers
@@ -254,24 +255,23 @@ class NeRFModel:
 
     def _evaluate_packed(self, field: RadianceField, rays: RayBatch, edges, in_segments: bool, step: int | None):
         """Composite ``field`` over the kept samples of ``edges`` (R, S + 1), packed
-        (mi_nerf.rendering.packed): :meth:`_candidates`' kept samples, with ``in_segments``
-        only those of rays not yet opaque (:meth:`_in_segments`). Returns (rendered rays,
-        packed intervals, samples evaluated, residual sums as :meth:`_evaluate`)."""
+        (mi_nerf.rendering.packed): :meth:`_kept_intervals`, with ``in_segments`` only those of
+        rays not yet opaque (:meth:`_in_segments`). Returns (rendered rays, packed intervals,
+        samples evaluated, residual sums as :meth:`_evaluate`)."""
         samples = edges.shape[1] - 1
-        columns, _, keep = self._candidates(rays, edges)
+        ids, counts = self._kept_intervals(rays, edges)
         if in_segments:
-            index, kept, found, keep = self._in_segments(field, columns, keep, step, samples)
+            index, kept, found, counts = self._in_segments(field, rays, edges, ids, counts, step)
         else:
-            index, _, kept = culling.compact(keep)
-            found = None if kept == 0 else self.field_samples(field, *_selected(columns, index), step)
+            index, kept = culling.padded(ids), dr.width(ids)
+            found = None if kept == 0 else self.field_samples(field, *self._interval_columns(rays, edges, index), step)
         if kept == 0:  # no sample anywhere: one padding entry, every ray empty
             index = dr.zeros(backend.UInt32, 1)
             found = FieldSamples(dr.zeros(backend.TensorXf, (1, 1)), dr.zeros(backend.TensorXf, (3, 1)),
                                  None if field_hands(field) == DENSITY else dr.zeros(backend.TensorXf, (2, 1)))
-        segments = packed.segments_of(index, kept, keep, samples)
-        thickness = _thickness(field, found.values, columns[2], index)
-        near = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray)
-        far = dr.gather(backend.Float, dr.detach(edges.array), index + segments.ray + 1)
+        segments = packed.segments_of(index, kept, counts, samples)
+        near, far = _edges_at(edges, index)
+        thickness = _thickness(field, found.values, far - near)
         colour = backend.as_array3f(found.colour)
         # Evaluated once here: left lazy, each of the compositing's scans recomputed the
         # field's last layers (an sdf field's opacity from its seven points: a `surface`
@@ -284,47 +284,98 @@ class NeRFModel:
             residual_sums = dr.sum(found.residuals * valid, axis=1)
         return rendered, intervals, kept, residual_sums
 
-    def _in_segments(self, field: RadianceField, columns, keep, step: int | None, samples: int):
+    def _kept_intervals(self, rays: RayBatch, edges):
+        """(ids UInt32 (K), counts UInt32 (R)): the flat ids r S + j, increasing, of the
+        intervals of ``edges`` (R, S + 1) that :meth:`_candidates` keeps without a ``stop``
+        (non-empty, and in occupied grid cells with a grid), and each ray's count; found one
+        lane a ray that crosses the box (:func:`~mi_nerf.rendering.culling.pack_in_order`),
+        so no (R, S) layout is built."""
+        ray_count, samples = edges.shape[0], edges.shape[1] - 1
+        values = dr.detach(edges.array)
+        counts = dr.zeros(backend.UInt32, ray_count)
+        first_edge = dr.arange(backend.UInt32, ray_count) * (samples + 1)
+        crossing = dr.compress(dr.gather(backend.Float, values, first_edge + samples)
+                               > dr.gather(backend.Float, values, first_edge))
+        if dr.width(crossing) == 0:
+            return dr.zeros(backend.UInt32, 0), counts
+        first_edge = crossing * (samples + 1)
+        origin, direction = (dr.gather(backend.Array3f, dr.detach(vectors), crossing)
+                             for vectors in (rays.origins, rays.directions))
+        dr.eval(values, first_edge, origin, direction)  # a symbolic loop may read no pending result
+        grid = self.grid
+
+        def kept(sample):
+            near = dr.gather(backend.Float, values, first_edge + sample)
+            far = dr.gather(backend.Float, values, first_edge + sample + 1)
+            keep = far - near > 0
+            return keep if grid is None else keep & grid.occupied_at(dr.fma(direction, 0.5 * (far + near), origin))
+
+        ids, crossing_counts = culling.pack_in_order(kept, dr.width(crossing), samples, crossing * samples)
+        dr.scatter(counts, crossing_counts, crossing)
+        return ids, counts
+
+    @staticmethod
+    def _interval_columns(rays: RayBatch, edges, index):
+        """(points (3, P), directions (3, P), lengths (1, P)) TensorXf, scene units, of the
+        intervals of flat ids ``index`` (UInt32 (P), r S + j) of ``edges`` (R, S + 1): the
+        midpoints o + t d, t = (e_j + e_(j+1)) / 2, :meth:`_candidates`' columns at those ids."""
+        near, far = _edges_at(edges, index)
+        ray = index // (edges.shape[1] - 1)
+        origin, direction = (dr.gather(backend.Array3f, dr.detach(vectors), ray)
+                             for vectors in (rays.origins, rays.directions))
+        return (backend.as_columns(dr.fma(direction, 0.5 * (far + near), origin)), backend.as_columns(direction),
+                backend.TensorXf(far - near, (1, dr.width(index))))
+
+    def _in_segments(self, field: RadianceField, rays: RayBatch, edges, ids, counts, step: int | None):
         """Early termination in a single pass (instant-ngp, nerfacc): evaluate each ray's kept
-        samples (Bool (R S) ``keep``) in order, in segments of ``sampling.segment_samples``, then
-        twice, four times as many (each segment costs a fixed amount of tracing, so they grow),
-        each segment only on the rays whose transmittance before it, exp(-sum tau) over the
-        samples evaluated so far, is still at least ``sampling.termination_threshold``; the
-        live rays' samples are compacted, so the field runs only on them. A skipped sample
-        would have had weight below the threshold. The segments' outputs are then put in ray
-        order (:func:`~mi_nerf.rendering.culling.place_columns`, a permuting scatter whose
-        adjoint is a gather). ``columns``: the (points,
-        directions, lengths) of the R S candidates (:meth:`_candidates`); ``samples``: S.
-        Returns (index UInt32 (P): the evaluated samples' flat ids in order, padded; their
-        count; their :class:`FieldSamples` (P columns), None if there are none; Bool (R S):
-        the evaluated samples)."""
-        ray_count = dr.width(keep) // samples
+        samples in order, in segments of ``sampling.segment_samples``, then twice, four times
+        as many (each segment costs a fixed amount of tracing, so they grow), each segment
+        only on the rays whose transmittance before it, exp(-sum tau) over the samples
+        evaluated so far, is still at least ``sampling.termination_threshold``; the live rays'
+        samples are compacted, so the field runs only on them. A skipped sample would have
+        had weight below the threshold. The segments' outputs are then put in ray order
+        (:func:`~mi_nerf.rendering.culling.place_columns`, a permuting scatter whose adjoint is
+        a gather). ``ids``: UInt32 (K), the kept samples' flat ids r S + j of ``edges`` (R, S +
+        1) in increasing order; ``counts``: UInt32 (R), each ray's. Returns (index UInt32 (P):
+        the evaluated samples' flat ids in order, padded; their count; their
+        :class:`FieldSamples` (P columns), None if there are none; UInt32 (R): each ray's
+        evaluated samples)."""
+        samples = edges.shape[1] - 1
+        evaluated = dr.zeros(backend.UInt32, dr.width(counts))
+        if dr.width(ids) == 0:
+            return None, 0, None, evaluated
         limit = -math.log(self.config.sampling.termination_threshold)
-        # Each sample's rank among its ray's kept samples.
-        rank = backend.UInt32(dr.block_prefix_sum(backend.Float(keep), samples, exclusive=True))
-        optical_depth = dr.zeros(backend.Float, ray_count)
-        evaluated = dr.zeros(backend.Bool, dr.width(keep))
+        ray = ids // samples
+        rank = dr.arange(backend.UInt32, dr.width(ids)) - dr.gather(backend.UInt32, dr.prefix_sum(counts), ray)
+        optical_depth = dr.zeros(backend.Float, dr.width(counts))
         parts = []
         for first, end in march.segment_bounds(samples, self.config.sampling.segment_samples):
-            chosen = keep & dr.repeat(optical_depth < limit, samples) & (rank >= first) & (rank < end)
-            index, _, kept = culling.compact(chosen)
+            alive = optical_depth < limit
+            chosen_counts = dr.select(alive, dr.clip(counts, first, end) - first, 0)
+            selected, _, kept = culling.compact(dr.gather(backend.Bool, alive, ray) & (rank >= first) & (rank < end))
             if kept == 0:  # every live ray has run out of kept samples (or none is live)
                 break
-            found = self.field_samples(field, *_selected(columns, index), step)
-            parts.append((index, kept, found))
-            evaluated |= chosen
-            segments = packed.segments_of(index, kept, chosen, samples)
-            thickness = _thickness(field, dr.detach(found.values), columns[2], index)
+            index = dr.gather(backend.UInt32, ids, selected)
+            columns = self._interval_columns(rays, edges, index)
+            found = self.field_samples(field, *columns, step)
+            parts.append((index, kept, found, dr.gather(backend.UInt32, rank, selected)))
+            evaluated += chosen_counts
+            segments = packed.segments_of(index, kept, chosen_counts, samples)
+            thickness = _thickness(field, dr.detach(found.values), columns[2].array)
             optical_depth += packed.ray_sums([dr.select(segments.valid, thickness, 0.0)], segments)[0]
         if len(parts) <= 1:
-            return (None, 0, None, evaluated) if not parts else (*parts[0], evaluated)
-        # Each evaluated sample's column in ray order is its rank among the evaluated ones.
-        index, position, kept = culling.compact(evaluated)
-        places = [dr.gather(backend.UInt32, position, part_index) for part_index, _, _ in parts]
+            return (None, 0, None, evaluated) if not parts else (*parts[0][:3], evaluated)
+        # Each evaluated sample's column in ray order: its ray's offset plus its rank.
+        selected, _, kept = culling.compact(rank < dr.gather(backend.UInt32, evaluated, ray))
+        index = dr.gather(backend.UInt32, ids, selected)
+        offsets = dr.prefix_sum(evaluated)
+        places = [dr.gather(backend.UInt32, offsets, part_index // samples) + part_rank
+                  for part_index, _, _, part_rank in parts]
         actives = [dr.arange(backend.UInt32, dr.width(part_index)) < dr.opaque(backend.UInt32, part_kept)
-                   for part_index, part_kept, _ in parts]
-        channels = ([dr.reshape(backend.TensorXf, part.values, (1, dr.width(part_index))) for part_index, _, part in parts],
-                    [part.colour for _, _, part in parts], [part.residuals for _, _, part in parts])
+                   for part_index, part_kept, _, _ in parts]
+        channels = ([dr.reshape(backend.TensorXf, part.values, (1, dr.width(part_index)))
+                     for part_index, _, part, _ in parts],
+                    [part.colour for _, _, part, _ in parts], [part.residuals for _, _, part, _ in parts])
         found = FieldSamples(*(None if tensors[0] is None else culling.place_columns(tensors, places, actives,
                                                                                      dr.width(index))
                                for tensors in channels))
@@ -443,13 +494,29 @@ class NeRFModel:
         return float(np.linalg.norm(np.subtract(self.box_max, self.box_min)))
 
 
-def _thickness(field: RadianceField, values, lengths, index):
+def _thickness(field: RadianceField, values, lengths):
     """Float (P): tau of P compacted samples from the field's ``values`` at them: sigma delta
-    for a density field, with delta the columns ``index`` of ``lengths`` (1, R S); an SDF
-    field's values are tau already."""
+    for a density field, with delta their ``lengths`` (Float (P)); an SDF field's values are
+    tau already."""
     if field_hands(field) == DENSITY:
-        return values.array * culling.select_columns(lengths, index).array
+        return values.array * lengths
     return values.array
+
+
+def _edges_at(edges, index):
+    """(near, far) Float (P), scene units: the edges e_j, e_(j+1) of the intervals of flat
+    ids ``index`` (UInt32 (P), r S + j) of ``edges`` (R, S + 1), detached."""
+    edge = index + index // (edges.shape[1] - 1)
+    values = dr.detach(edges.array)
+    return dr.gather(backend.Float, values, edge), dr.gather(backend.Float, values, edge + 1)
+
+
+def _flags(index, kept: int, width: int):
+    """Bool (``width``): True at the first ``kept`` entries of ``index`` (UInt32 (P))."""
+    flags = dr.zeros(backend.Bool, width)
+    if kept:
+        dr.scatter(flags, True, index, dr.arange(backend.UInt32, dr.width(index)) < dr.opaque(backend.UInt32, kept))
+    return flags
 
 
 def _selected(columns, index) -> list:

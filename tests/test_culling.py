@@ -28,6 +28,24 @@ def test_compact_and_expand_round_trip():
                                   [[0, 1, 2, 0, 4], [0, 6, 7, 0, 9]])
 
 
+def test_pack_in_order_packs_each_lane_s_kept_numbers_by_hand():
+    # The docstring's example, then lanes of 0, 1 and 3 kept intervals of S = 3 with bases.
+    entries, counts = culling.pack_in_order(lambda sample: sample != 1, 2, 3, UInt32([0, 3]))
+    assert entries.numpy().tolist() == [0, 2, 3, 5] and counts.numpy().tolist() == [2, 2]
+    lane_kept = UInt32([0b000, 0b010, 0b111])  # bit j: interval j is kept
+    entries, counts = culling.pack_in_order(lambda sample: (lane_kept >> sample) & 1 == 1, 3, 3, UInt32([0, 10, 20]))
+    assert entries.numpy().tolist() == [11, 20, 21, 22] and counts.numpy().tolist() == [0, 1, 3]
+    entries, counts = culling.pack_in_order(lambda sample: sample < 0, 3, 3)  # nothing kept
+    assert dr.width(entries) == 0 and counts.numpy().tolist() == [0, 0, 0]
+    entries, counts = culling.pack_in_order(lambda sample: sample >= 0, 0, 3)  # no lane
+    assert dr.width(entries) == 0 and dr.width(counts) == 0
+
+
+def test_padded_repeats_the_last_entry_up_to_the_bucket_size():
+    assert culling.padded(UInt32([1, 2, 5, 7, 9])).numpy().tolist() == [1, 2, 5, 7, 9, 9]
+    assert culling.padded(UInt32([3, 4])).numpy().tolist() == [3, 4]
+
+
 @pytest.mark.parametrize("count, size", [(0, 0), (1, 1), (2, 2), (3, 4), (100, 108), (128, 128), (129, 153)])
 def test_bucket_sizes_hold_the_count_with_bounded_padding(count, size):
     assert culling.bucket_size(count) == size

@@ -10,12 +10,12 @@ from mi_nerf import config
 from mi_nerf.backend import Array3f, Bool, Float, TensorXf, UInt32
 from mi_nerf.data.splits import SceneBounds
 from mi_nerf.model import NeRFModel, loss_weights
-from mi_nerf.rendering import compositing, packed
+from mi_nerf.rendering import compositing, packed, sampling
 
 
 def hand_segments():
     """Two rays of S = 2 samples, mask (T, F, T, T), packed into 4 entries (one padding)."""
-    return packed.segments_of(UInt32([0, 2, 3, 3]), 3, Bool([True, False, True, True]), 2)
+    return packed.segments_of(UInt32([0, 2, 3, 3]), 3, UInt32([1, 2]), 2)
 
 
 def test_segments_sums_and_scans_by_hand():
@@ -40,7 +40,7 @@ def random_packing(seed, rays=37, samples=11):
     mask[::7] = False  # rays without a kept sample
     index = np.flatnonzero(mask).astype(np.uint32)
     padded = np.concatenate([index, np.full(5, index[-1], np.uint32)])
-    return packed.segments_of(UInt32(padded), len(index), Bool(mask.ravel()), samples), mask
+    return packed.segments_of(UInt32(padded), len(index), UInt32(mask.sum(axis=1)), samples), mask
 
 
 def test_sums_and_scans_and_their_gradients_match_numpy_on_random_packings():
@@ -175,6 +175,25 @@ def test_a_packed_step_gives_the_dense_steps_loss_and_gradients(make_model, over
     for quantity in ("colour", "opacity", "distance", "median_distance", "z_depth"):
         np.testing.assert_allclose(getattr(pack.final, quantity).numpy(), getattr(dense.final, quantity).numpy(),
                                    atol=2e-5, err_msg=quantity)
+
+
+def test_the_training_interval_pass_keeps_what_the_dense_candidates_keep():
+    # Jittered edges, rays that miss the box and rays whose intervals all lie in empty cells.
+    model = hash_model("sampling.grid_resolution=16")
+    model.grid.update(SolidSphere(fog=5.0).density_at, None)
+    batch = rays_at_sphere(count=300, spread=1.3, seed=7)
+    t_start, t_end, _ = sampling.clip_to_box(batch.origins, batch.directions, model.box_min, model.box_max,
+                                             model.near, model.far)
+    edges = sampling.stratified_edges(t_start, t_end, 24, dr.rng(3))
+    columns, _, keep = model._candidates(batch, edges)
+    ids, counts = model._kept_intervals(batch, edges)
+    mask = keep.numpy().reshape(300, 24)
+    assert 0 < mask.sum() < 0.5 * mask.size and (mask.sum(axis=1) == 0).sum() > 30
+    assert ids.numpy().tolist() == np.flatnonzero(mask).tolist()
+    assert counts.numpy().tolist() == mask.sum(axis=1).tolist()
+    # The intervals' columns at those ids are the dense layout's, bit for bit.
+    for gathered, dense in zip(model._interval_columns(batch, edges, ids), columns):
+        np.testing.assert_array_equal(gathered.numpy(), dense.numpy()[:, np.flatnonzero(mask)])
 
 
 def test_packed_rays_with_no_kept_sample_are_empty_and_a_batch_of_them_has_no_gradient():

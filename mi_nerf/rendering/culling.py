@@ -6,7 +6,8 @@ which synchronises once to learn M) and the inverse map; the field runs on (C, P
 tensors (M padded to a few bucket sizes so kernels are compiled once), and :func:`expand_columns` gathers its outputs back to (C, N) with zeros at the
 removed samples, so compositing keeps its fixed (R, S) layout and a removed sample simply
 has zero density. Gathers are used in both directions, so gradients flow back through
-their scatter-add adjoints.
+their scatter-add adjoints. Without the mask, :func:`pack_in_order` finds each ray's kept
+intervals in one lane a ray, in order, and packs them the same way.
 """
 
 from __future__ import annotations
@@ -48,11 +49,61 @@ def compact(mask):
     index = dr.compress(mask)
     kept = dr.width(index)
     inverse = dr.prefix_sum(backend.UInt32(mask))  # exclusive scan
-    padded = bucket_size(kept)
-    if padded > kept:
-        last = dr.opaque(backend.UInt32, kept - 1)
-        index = dr.gather(backend.UInt32, index, dr.minimum(dr.arange(backend.UInt32, padded), last))
-    return index, inverse, kept
+    return padded(index), inverse, kept
+
+
+def padded(index):
+    """``index`` (UInt32 (M)) padded to P = bucket_size(M) entries by repeating its last one,
+    as :func:`compact` pads (an empty one stays empty). Example: (1, 2, 5, 7, 9) -> (1, 2, 5, 7, 9, 9)."""
+    kept = dr.width(index)
+    size = bucket_size(kept)
+    if size == kept:
+        return index
+    last = dr.opaque(backend.UInt32, kept - 1)
+    return dr.gather(backend.UInt32, index, dr.minimum(dr.arange(backend.UInt32, size), last))
+
+
+def pack_in_order(kept, lanes: int, sample_count: int, base=None):
+    """Each lane's kept interval numbers, packed lane after lane: (UInt32 (K) entries, UInt32
+    (``lanes``) counts), entry base_l + j for every j in 0..S-1 (S = ``sample_count``) of
+    lane l where ``kept(j)`` holds, in increasing j, lane l's from offset sum_(m < l) count_m on.
+
+    ``kept`` maps a UInt32 (lanes) interval number to Bool (lanes); it runs in two symbolic
+    loops, so everything it reads must be evaluated. One lane loops over its S intervals with
+    its data in registers: a first loop counts the kept ones, a second writes them. Laid out
+    as one lane an interval (lanes x S lanes, each gathering its ray's data, then a
+    compaction) the render's interval pass took 0.70 s of an 800 px `blocks` view, against
+    0.26 s so (docs/measurements.md). ``base``: UInt32 (lanes), 0 when None.
+    Example: S = 3, kept(j) = j != 1 on two lanes, base (0, 3) -> entries (0, 2, 3, 5), counts (2, 2).
+    """
+    if lanes == 0:
+        return dr.zeros(backend.UInt32, 0), dr.zeros(backend.UInt32, 0)
+
+    def more(sample, _):
+        return sample < sample_count
+
+    def count(sample, total):
+        return sample + 1, total + backend.UInt32(kept(sample))
+
+    def from_zero():
+        """The loops' state at the start: (interval number, running count), 0 in every lane."""
+        return dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes)
+
+    _, counts = dr.while_loop(from_zero(), more, count)
+    total = int(dr.sum(counts)[0])
+    entries = dr.zeros(backend.UInt32, total)
+    if total == 0:
+        return entries, counts
+    lane_offset = dr.prefix_sum(counts)
+    first = dr.zeros(backend.UInt32, lanes) if base is None else base
+
+    def write(sample, written):
+        keep = kept(sample)
+        dr.scatter(entries, first + sample, lane_offset + written, keep)
+        return sample + 1, written + backend.UInt32(keep)
+
+    dr.while_loop(from_zero(), more, write)
+    return entries, counts
 
 
 def _entries(rows: int, columns: int):

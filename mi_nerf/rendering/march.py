@@ -148,18 +148,10 @@ class _PackedMarch:
     def _pack_kept_intervals(self):
         """(kept sample numbers UInt32 (K), kept count UInt32 (R), offset UInt32 (R)) of the
         non-empty intervals in occupied grid cells (module docstring, step 1), found on the
-        rays that cross the box only.
-
-        One lane a crossing ray, looping over its S intervals (a symbolic loop, so the ray's
-        data stays in registers): a first loop counts its kept intervals, a second writes
-        their numbers from the ray's offset on. Laid out as one lane an interval (R S lanes,
-        each gathering its ray's data, then a compaction) the pass took 0.70 s of an 800 px
-        `blocks` view, against 0.26 s so (docs/measurements.md).
-        """
+        rays that cross the box only, one lane a ray (:func:`~mi_nerf.rendering.culling.pack_in_order`)."""
         kept_count = dr.zeros(backend.UInt32, self.ray_count)
         crossing = dr.compress(self.length > 0)
-        lanes = dr.width(crossing)
-        if lanes == 0:
+        if dr.width(crossing) == 0:
             return dr.zeros(backend.UInt32, 0), kept_count, kept_count
         start, span = (dr.gather(backend.Float, values, crossing) for values in (self.t_start, self.length))
         origin, direction = (dr.gather(backend.Array3f, vectors, crossing)
@@ -172,30 +164,8 @@ class _PackedMarch:
             keep = delta > 0
             return keep if grid is None else keep & grid.occupied_at(dr.fma(direction, midpoint, origin))
 
-        def more(sample, _):
-            return sample < self.sample_count
-
-        def count(sample, total):
-            return sample + 1, total + backend.UInt32(kept(sample))
-
-        def from_zero():
-            """The loops' state at the start: (interval number, running count), 0 in every lane."""
-            return dr.zeros(backend.UInt32, lanes), dr.zeros(backend.UInt32, lanes)
-
-        _, counts = dr.while_loop(from_zero(), more, count)
+        samples, counts = culling.pack_in_order(kept, dr.width(crossing), self.sample_count)
         dr.scatter(kept_count, counts, crossing)
-        total = int(dr.sum(counts)[0])
-        samples = dr.zeros(backend.UInt32, total)
-        if total == 0:
-            return samples, kept_count, kept_count
-        lane_offset = dr.prefix_sum(counts)
-
-        def write(sample, written):
-            keep = kept(sample)
-            dr.scatter(samples, sample, lane_offset + written, keep)
-            return sample + 1, written + backend.UInt32(keep)
-
-        dr.while_loop(from_zero(), more, write)
         return samples, kept_count, dr.prefix_sum(kept_count)
 
     def run(self) -> int:

@@ -58,15 +58,14 @@ class RaySegments(NamedTuple):
         return dr.opaque(backend.UInt32, self.size)
 
 
-def segments_of(index, kept: int, mask, samples: int) -> RaySegments:
-    """The :class:`RaySegments` of the samples of a dense (R, S) layout chosen by ``mask``
-    (Bool (R S), the samples of a ray contiguous), packed in order: ``index`` (UInt32 (P)) their
-    flat ids ray S + sample in increasing order, padded after the ``kept`` real ones
-    (:func:`mi_nerf.rendering.culling.compact`). Example: S = 2, mask (T, F, T, T), index
-    (0, 2, 3, 3), kept 3 -> ray (0, 1, 1, 1), valid (T, T, T, F), offset (0, 1), count (1, 2)."""
+def segments_of(index, kept: int, counts, samples: int) -> RaySegments:
+    """The :class:`RaySegments` of samples of a dense (R, S) layout packed in order: ``index``
+    (UInt32 (P)) their flat ids ray S + sample in increasing order, padded after the ``kept``
+    real ones (:func:`mi_nerf.rendering.culling.compact`), ``counts`` (UInt32 (R)) each ray's
+    number of them. Example: S = 2, index (0, 2, 3, 3), kept 3, counts (1, 2) -> ray (0, 1, 1, 1),
+    valid (T, T, T, F), offset (0, 1), count (1, 2)."""
     valid = dr.arange(backend.UInt32, dr.width(index)) < dr.opaque(backend.UInt32, kept)
-    count = dr.block_sum(backend.UInt32(mask), samples)
-    return RaySegments(index // samples, valid, dr.prefix_sum(count), count)
+    return RaySegments(index // samples, valid, dr.prefix_sum(counts), counts)
 
 
 def _prefix(channels):

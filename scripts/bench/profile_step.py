@@ -110,7 +110,8 @@ STAGE_FUNCTIONS = [
       ("clip_to_box", "stratified_edges", "importance_samples", "merge_sorted", "sample_positions",
        "sample_directions", "interval_midpoints", "interval_lengths")),
     *(("mi_nerf.rendering.culling", name, "sampling") for name in
-      ("compact", "select_columns", "expand_columns", "stop_distance")),
+      ("compact", "padded", "pack_in_order", "select_columns", "expand_columns", "stop_distance")),
+    ("mi_nerf.model", "_edges_at", "sampling"),
     ("mi_nerf.model", "normalize_to_box", "encoding"),
     ("mi_nerf.fields.mlp_field", "positional_encoding", "encoding"),
     ("mi_nerf.fields.hash_field", "positional_encoding", "encoding"),
