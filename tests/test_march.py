@@ -205,6 +205,16 @@ def test_the_render_benchmark_compares_both_paths(hash_run):
     assert results[1]["colour_difference"] < 0.02 and results[1]["samples_per_ray"] <= results[0]["samples_per_ray"]
 
 
+def test_the_step_benchmark_times_a_trained_run_from_its_checkpoint(hash_run):
+    """scripts/bench/step_speed.py --resume: the trained run's own steps from its checkpoint,
+    culled by its grid, with --set applied over its config."""
+    completed = run_script("bench/step_speed.py", "--resume", str(hash_run), "--steps", "3", "--threads", "1",
+                           "--set", "sampling.rays_per_step=64", timeout=300)
+    result = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert result["run"] == str(hash_run) and result["preset"] is None and result["rays_per_step"] == 64
+    assert result["step_ms"] > 0 and 0 < result["samples_per_step"] < 0.5 * 64 * 32, "the grid culls"
+
+
 def test_eval_renders_with_the_threshold_it_is_given(hash_run, tmp_path):
     from mi_nerf import cli
 
