@@ -7,7 +7,7 @@ import pytest
 
 from analytic_fields import SolidSphere, rays_at_sphere, sphere_model
 from mi_nerf import config
-from mi_nerf.backend import Array3f, Bool, Float, TensorXf, UInt32
+from mi_nerf.backend import Array3f, Float, TensorXf, UInt32
 from mi_nerf.data.splits import SceneBounds
 from mi_nerf.model import NeRFModel, loss_weights
 from mi_nerf.rendering import compositing, packed, sampling
