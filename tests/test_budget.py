@@ -74,6 +74,30 @@ def test_decisions_fix_the_count_from_the_remaining_time_and_the_schedule_contin
     assert loop.first_refresh(config.resolve("fast", None, []).sampling) == 128  # warm-up 100, every 64
 
 
+def test_the_timed_window_holds_whole_refresh_periods():
+    # Hand values: the smallest multiple of the refresh period that is at least TIMED_STEPS.
+    assert [budget.timed_steps(every) for every in (0, 4, 16, 20, 64, 100)] == [32, 32, 32, 40, 64, 100]
+    window = budget.Budget(1.0, planned=2000, timed_steps=64)
+    assert window.describe() == "budget: 1 min; the step count is fixed after 64 timed steps"
+    decided = window.with_decision(197, 10.0, 0.05)
+    assert "over steps 134-197" in decided.describe()
+    assert window.with_decision(197, 59.0, 0.05).next_decision() is None  # 20 steps left, fewer than 2 W
+    assert budget.from_record(json.loads(json.dumps(budget.as_record(decided))), "c") == decided
+    # A record written before the window was kept timed TIMED_STEPS.
+    old = budget.from_record({"minutes": 1.0, "planned": 2000, "decisions": []}, "c")
+    assert old.timed_steps == budget.TIMED_STEPS
+
+
+def test_a_budget_times_whole_refresh_periods_of_the_grid(sphere_dataset, tmp_path):
+    settings = ["sampling.grid_resolution=8", "sampling.grid_warmup=6", "sampling.grid_update_every=40",
+                "logging.validate_every=0"]  # the first refresh after step 40, a window of 40 steps
+    run, _ = loop.train_in_folder(sphere_dataset, tmp_path / "run", config.resolve("tiny", None, settings),
+                                  progress=False, time_budget=budget.Budget(0.05))
+    assert run.budget.timed_steps == 40
+    assert run.budget.decisions[0].step == 40 + budget.COMPILING_STEPS + 40
+    assert run_folder.recorded_budget(tmp_path / "run") == run.budget
+
+
 # The tiny preset with a learning rate that decays tenfold over its run.
 DECAYING = ["--preset", "tiny", "--set", "logging.validate_every=0", "--set", "optimisation.schedule=exponential",
             "--set", "optimisation.lr_decay=0.1", "--set", "optimisation.decay_steps=60"]

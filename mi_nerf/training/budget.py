@@ -2,15 +2,17 @@
 
 ``mi-nerf train --minutes M`` starts the run on the configuration's own schedule (its
 ``optimisation.iterations`` I steps) and times its steps. Once it has timed
-:data:`TIMED_STEPS` steps past the occupancy grid's first refresh (and past the
+:func:`timed_steps` steps past the occupancy grid's first refresh (and past the
 :data:`COMPILING_STEPS` after it or after a restart, which compile Dr.Jit's kernels), at
 step D_1, it decides the run's step count (:meth:`Budget.with_decision`):
 
     N_j = D_j + max(0, floor((60 M - t_j) / s_j))
 
-with t_j the training seconds of the first D_j steps and s_j the mean of the TIMED_STEPS
-steps before D_j (two refresh periods of the grid at the presets' refresh every 16 steps, so
-the refreshes' cost is in s). The steps are timed after the first refresh because until it
+with t_j the training seconds of the first D_j steps and s_j the mean of the W steps before
+D_j, W = :func:`timed_steps`: TIMED_STEPS rounded up to whole refresh periods of the grid, so
+that every window holds the same number of refreshes and s_j their share of the cost (at
+`fast`'s refresh every 64 steps a window of 32 held one refresh or none: s was 1/32 of a
+refresh too high or 1/64 too low). The steps are timed after the first refresh because until it
 every sample in the box is evaluated: at 800 px a `fast` step before it takes two to three
 times one after it. Steps keep getting cheaper as the grid culls more of a sharpening field
 (on `blocks` at 800 px from 117 ms a step at step 500 to 66 ms at step 4500), so the run
@@ -45,7 +47,7 @@ from mi_nerf.config import TrainConfig
 from mi_nerf.errors import UserError
 
 TIMED_STEPS = 32
-"""Steps timed before each decision on the step count."""
+"""The fewest steps timed before each decision on the step count (:func:`timed_steps`)."""
 COMPILING_STEPS = 5
 """Steps left out before the timed ones, after the grid's first refresh or a restart: they compile kernels."""
 DECISIONS = 3
@@ -62,7 +64,7 @@ class Decision:
     steps: int
     """N_j, the step count it fixed."""
     step_seconds: float
-    """s_j, the mean seconds of the TIMED_STEPS steps before it."""
+    """s_j, the mean seconds of the :attr:`Budget.timed_steps` steps before it."""
     seconds: float
     """t_j, the training seconds of the first D_j steps."""
 
@@ -78,6 +80,9 @@ class Budget:
     """I, the configuration's own iterations, whose pace the steps before the first decision follow."""
     decisions: tuple[Decision, ...] = ()
     """The decisions so far, in order (none until the first steps are timed)."""
+    timed_steps: int = TIMED_STEPS
+    """W, the steps timed before each decision (:func:`timed_steps`; records written before
+    it was kept timed TIMED_STEPS)."""
 
     @property
     def decided(self) -> bool:
@@ -92,11 +97,11 @@ class Budget:
     def next_decision(self) -> int | None:
         """The step from which the next decision is due: 0 before the first, then halfway
         through the steps the last one left, D + (N - D) // 2; None after DECISIONS of them,
-        or when fewer than 2 TIMED_STEPS steps were left."""
+        or when fewer than 2 W steps were left."""
         if not self.decisions:
             return 0
         last = self.decisions[-1]
-        if len(self.decisions) >= DECISIONS or last.steps - last.step < 2 * TIMED_STEPS:
+        if len(self.decisions) >= DECISIONS or last.steps - last.step < 2 * self.timed_steps:
             return None
         return last.step + (last.steps - last.step) // 2
 
@@ -134,10 +139,10 @@ class Budget:
     def describe(self) -> str:
         """One line for the user on the last decision (or the pending first one)."""
         if not self.decided:
-            return f"budget: {self.minutes:g} min; the step count is fixed after {TIMED_STEPS} timed steps"
+            return f"budget: {self.minutes:g} min; the step count is fixed after {self.timed_steps} timed steps"
         last = self.decisions[-1]
         return (f"budget: {self.minutes:g} min -> {last.steps} steps ({last.step_seconds:.3f} s a step over steps "
-                f"{last.step - TIMED_STEPS + 1}-{last.step}, {last.seconds:.1f} s trained by then)")
+                f"{last.step - self.timed_steps + 1}-{last.step}, {last.seconds:.1f} s trained by then)")
 
 
 def _towards(decision: Decision, start: float, step: int, planned: int) -> float:
@@ -146,6 +151,15 @@ def _towards(decision: Decision, start: float, step: int, planned: int) -> float
     if decision.steps == decision.step:
         return start
     return start + (step - decision.step) * (planned - start) / (decision.steps - decision.step)
+
+
+def timed_steps(refresh_every: int) -> int:
+    """W, the steps a budget times before each decision: the smallest multiple of the grid's
+    ``refresh_every`` (0 without a grid) that is at least TIMED_STEPS. Any W consecutive steps
+    then hold W / refresh_every refreshes. Example: 16 -> 32, 64 -> 64, 20 -> 40, 0 -> 32."""
+    if refresh_every <= 0:
+        return TIMED_STEPS
+    return refresh_every * math.ceil(TIMED_STEPS / refresh_every)
 
 
 def first_timed_step(first_refresh: int, started: int) -> int:
@@ -199,7 +213,8 @@ def from_record(record: dict, source: str) -> Budget:
             return Budget(minutes, int(record.get("planned", steps)), (decision,))
         decisions = tuple(Decision(int(item["step"]), int(item["steps"]), float(item["step_seconds"]),
                                    float(item["seconds"])) for item in record.get("decisions", ()))
-        return Budget(minutes, int(record["planned"]) if decisions else int(record.get("planned", 0)), decisions)
+        return Budget(minutes, int(record["planned"]) if decisions else int(record.get("planned", 0)), decisions,
+                      int(record.get("timed_steps", TIMED_STEPS)))
     except (KeyError, TypeError, ValueError):
         raise UserError(f"{source}: the 'budget' record must hold minutes, planned and decisions (each step, "
                         f"steps, step_seconds, seconds), got {record!r}") from None

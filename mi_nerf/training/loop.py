@@ -252,7 +252,7 @@ class StepTimes:
 
 class StepBudget:
     """Decides a budgeted run's step count (mi_nerf.training.budget): once the decision due
-    (Budget.next_decision) has budget.TIMED_STEPS timed steps behind it, from
+    (Budget.next_decision) has Budget.timed_steps timed steps behind it, from
     budget.first_timed_step on, it adds the decision to ``run.budget``. A run given a
     budget with decisions at step 0 follows them without timing anything (a replay); a run
     resumed after its first decision keeps its recorded count. At each decision's step the
@@ -266,7 +266,7 @@ class StepBudget:
         self.deciding = recorded is not None and not recorded.decided
         refresh = first_refresh(run.config.sampling) if run.model.grid is not None else 0
         self.first = budget.first_timed_step(refresh, run.step)
-        self.times = StepTimes(run, budget.TIMED_STEPS)
+        self.times = StepTimes(run, recorded.timed_steps if recorded is not None else budget.TIMED_STEPS)
         if self.replay and recorded.in_force(0) is not None:  # a record decided at step 0 (older runs)
             self._follow(run, recorded.in_force(0).steps)
 
@@ -279,8 +279,8 @@ class StepBudget:
         if not self.deciding:
             return
         self.times.after_step(run)
-        # The last TIMED_STEPS steps are all timed ones (from self.first on) from this step on.
-        if run.step < max(recorded.next_decision(), self.first + budget.TIMED_STEPS - 1):
+        # The last W steps are all timed ones (from self.first on) from this step on.
+        if run.step < max(recorded.next_decision(), self.first + recorded.timed_steps - 1):
             return
         run.budget = recorded.with_decision(run.step, run.trained_seconds, statistics.mean(self.times.durations))
         self.deciding = run.budget.next_decision() is not None
@@ -440,6 +440,9 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
     run = start(training, config, initialise)
     if recorded is not None and not recorded.decided:  # the pace before the first decision
         recorded = dataclasses.replace(recorded, planned=run.config.optimisation.iterations)
+    if recorded is not None and not recorded.decided and not resume_run:  # a resumed run keeps its record's
+        every = run.config.sampling.grid_update_every if run.model.grid is not None else 0
+        recorded = dataclasses.replace(recorded, timed_steps=budget.timed_steps(every))
     run.budget = recorded
     if resume_run:
         resume(run, folder / run_folder.CHECKPOINT)
