@@ -11,8 +11,8 @@ step D_1, it decides the run's step count (:meth:`Budget.with_decision`):
 with t_j the training seconds of the first D_j steps and s_j the mean of the W steps before
 D_j, W = :func:`timed_steps`: TIMED_STEPS rounded up to whole refresh periods of the grid, so
 that every window holds the same number of refreshes and s_j their share of the cost (at
-`fast`'s refresh every 64 steps a window of 32 held one refresh or none: s was 1/32 of a
-refresh too high or 1/64 too low). The steps are timed after the first refresh because until it
+`fast`'s refresh every 64 steps a window of 32 held one refresh or none: s was 1/64 of a
+refresh too high or too low). The steps are timed after the first refresh because until it
 every sample in the box is evaluated: at 800 px a `fast` step before it takes two to three
 times one after it. Steps keep getting cheaper as the grid culls more of a sharpening field
 (on `blocks` at 800 px from 117 ms a step at step 500 to 66 ms at step 4500), so the run
