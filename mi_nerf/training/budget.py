@@ -81,8 +81,8 @@ class Budget:
     decisions: tuple[Decision, ...] = ()
     """The decisions so far, in order (none until the first steps are timed)."""
     timed_steps: int = TIMED_STEPS
-    """W, the steps timed before each decision (:func:`timed_steps`; records written before
-    it was kept timed TIMED_STEPS)."""
+    """W, the steps timed before each decision (:func:`timed_steps`); a record written before
+    W was recorded reads as TIMED_STEPS, what its run timed."""
 
     @property
     def decided(self) -> bool:
