@@ -438,11 +438,10 @@ def train_in_folder(dataset: str | Path, folder: str | Path, config: TrainConfig
                                   downscale)
     recorded = _resumed_budget(folder, config, announce) if resume_run else time_budget
     run = start(training, config, initialise)
-    if recorded is not None and not recorded.decided:  # the pace before the first decision
-        recorded = dataclasses.replace(recorded, planned=run.config.optimisation.iterations)
-    if recorded is not None and not recorded.decided and not resume_run:  # a resumed run keeps its record's
+    if recorded is not None and not recorded.decided:  # the pace and window before the first decision
         every = run.config.sampling.grid_update_every if run.model.grid is not None else 0
-        recorded = dataclasses.replace(recorded, timed_steps=budget.timed_steps(every))
+        recorded = dataclasses.replace(recorded, planned=run.config.optimisation.iterations,
+                                       timed_steps=budget.timed_steps(every))
     run.budget = recorded
     if resume_run:
         resume(run, folder / run_folder.CHECKPOINT)
